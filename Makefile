@@ -1,0 +1,33 @@
+# LENS farm: set-up commands for a fresh machine (see README.md).
+PYTHON ?= python3.11
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed
+
+.PHONY: install demo test lint bench services clean
+
+$(STAMP): pyproject.toml
+	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11" >&2; exit 1; }
+	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+## The main job on embedded defaults: local files, SQLite, no services.
+demo: $(STAMP)
+	$(BIN)/lens demo --out demo_output
+
+## Start Redis and PostgreSQL if they are down, then run the whole test suite.
+test: $(STAMP) services
+	$(BIN)/python -m pytest
+
+services:
+	@bash scripts/ensure_services.sh
+
+lint: $(STAMP)
+	$(BIN)/ruff check .
+
+clean:
+	rm -rf $(VENV) .pytest_cache .ruff_cache demo_output

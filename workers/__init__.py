@@ -1,0 +1,1 @@
+"""Celery workers: thin adapters from job ids to lens_core functions."""
