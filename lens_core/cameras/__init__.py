@@ -1,6 +1,7 @@
 """Cameras and poses: intrinsics, OpenCV camera-to-world poses, rotations and rays."""
 
 from lens_core.cameras.intrinsics import Distortion, Intrinsics
+from lens_core.cameras.normalization import SceneNormalization
 from lens_core.cameras.poses import (
     camera_centres,
     check_poses,
@@ -26,6 +27,7 @@ __all__ = [
     "Distortion",
     "Intrinsics",
     "RayBundle",
+    "SceneNormalization",
     "camera_centres",
     "camera_rays",
     "check_poses",
