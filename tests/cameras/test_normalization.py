@@ -7,8 +7,9 @@ from lens_core.cameras import SceneNormalization, make_pose
 
 
 def test_fit_cameras_centres_and_scales():
-    # Centres span x in [0, 4]: mid (2, 0, 0), farthest centre 2 away -> scale 1/2 for radius 1.
-    norm = SceneNormalization.fit_cameras(np.array([[0, 0, 0], [4, 0, 0], [2, 1, 0]]), metric_scale=1.0)
+    # Box of the centres: x in [0, 4], y in [-1, 1] -> mid (2, 0, 0); the farthest centre is 2
+    # away, so radius 1 needs scale 1/2.
+    norm = SceneNormalization.fit_cameras(np.array([[0, 0, 0], [4, 0, 0], [2, 1, 0], [2, -1, 0]]), metric_scale=1.0)
     assert norm.centre == (2.0, 0.0, 0.0) and norm.scale == pytest.approx(0.5)
     np.testing.assert_allclose(norm.points_to_nerf([4, 0, 0]), [1, 0, 0])
     np.testing.assert_allclose(norm.points_from_nerf(norm.points_to_nerf([[3, 2, 1]])), [[3, 2, 1]])
