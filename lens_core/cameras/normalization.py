@@ -32,7 +32,9 @@ class SceneNormalization:
         object.__setattr__(self, "centre", tuple(float(c) for c in self.centre))
 
     @classmethod
-    def fit_cameras(cls, centres: np.ndarray, radius: float = 1.0, metric_scale: float | None = None) -> SceneNormalization:
+    def fit_cameras(
+        cls, centres: np.ndarray, radius: float = 1.0, metric_scale: float | None = None
+    ) -> SceneNormalization:
         """Centre the cameras and scale them into a sphere of `radius` NeRF units."""
         centres = np.asarray(centres, dtype=np.float64)  # (N, 3)
         mid = (centres.min(axis=0) + centres.max(axis=0)) / 2

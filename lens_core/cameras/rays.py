@@ -40,4 +40,5 @@ def camera_rays(c2w: np.ndarray, intrinsics: Intrinsics, pixels: np.ndarray | No
     dirs_cam = dirs_cam / norms
     directions = dirs_cam @ c2w[:3, :3].T  # (N, 3)
     origins = np.broadcast_to(c2w[:3, 3], directions.shape).copy()
-    return RayBundle(origins=origins, directions=directions, depth_scale=dirs_cam[:, 2], pixels=np.asarray(pixels, dtype=np.float64))
+    pixels = np.asarray(pixels, dtype=np.float64)
+    return RayBundle(origins=origins, directions=directions, depth_scale=dirs_cam[:, 2], pixels=pixels)

@@ -51,14 +51,17 @@ def matrix_to_quaternion(R: np.ndarray) -> np.ndarray:
             continue
         s = np.sqrt(np.maximum(candidates[sel, k], 1e-300)) * 2  # = 4 * |component k|
         r = m[sel]
+        # Off-diagonal sums and differences, each 4 * (product of two components).
+        w_x, w_y, w_z = r[:, 2, 1] - r[:, 1, 2], r[:, 0, 2] - r[:, 2, 0], r[:, 1, 0] - r[:, 0, 1]
+        x_y, x_z, y_z = r[:, 0, 1] + r[:, 1, 0], r[:, 0, 2] + r[:, 2, 0], r[:, 1, 2] + r[:, 2, 1]
         if k == 0:
-            q[sel] = np.stack([s / 4, (r[:, 2, 1] - r[:, 1, 2]) / s, (r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 1, 0] - r[:, 0, 1]) / s], -1)
+            q[sel] = np.stack([s / 4, w_x / s, w_y / s, w_z / s], -1)
         elif k == 1:
-            q[sel] = np.stack([(r[:, 2, 1] - r[:, 1, 2]) / s, s / 4, (r[:, 0, 1] + r[:, 1, 0]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s], -1)
+            q[sel] = np.stack([w_x / s, s / 4, x_y / s, x_z / s], -1)
         elif k == 2:
-            q[sel] = np.stack([(r[:, 0, 2] - r[:, 2, 0]) / s, (r[:, 0, 1] + r[:, 1, 0]) / s, s / 4, (r[:, 1, 2] + r[:, 2, 1]) / s], -1)
+            q[sel] = np.stack([w_y / s, x_y / s, s / 4, y_z / s], -1)
         else:
-            q[sel] = np.stack([(r[:, 1, 0] - r[:, 0, 1]) / s, (r[:, 0, 2] + r[:, 2, 0]) / s, (r[:, 1, 2] + r[:, 2, 1]) / s, s / 4], -1)
+            q[sel] = np.stack([w_z / s, x_z / s, y_z / s, s / 4], -1)
     return normalize_quaternion(q).reshape(R.shape[:-2] + (4,))
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import click
 
 from lens_core import __version__
+from lens_core.cli.demo import demo
 from lens_core.cli.scene import scene
 
 
@@ -18,4 +19,5 @@ def main() -> None:
     """
 
 
+main.add_command(demo)
 main.add_command(scene)
