@@ -147,11 +147,12 @@ def camera_paths(config: ToyWorldConfig) -> CameraPaths:
         train_view, test_view = dict(heading_offset=0.0), dict(heading_offset=deg(35))
         heading_peak, pitch_peak, roll_peak = deg(30), deg(4), deg(2)
     else:
-        # Indoor: train walks an inner loop anticlockwise looking inwards across the room
-        # (65 degrees left of ahead); test walks an outer loop clockwise, looking 50 degrees
-        # right of ahead (also inwards, from elsewhere and another angle).
+        # Indoor: train walks a loop anticlockwise looking inwards across the room (65 degrees
+        # left of ahead); test walks a smaller loop clockwise inside the training cameras' box
+        # (as in 7-Scenes, where test frames lie in the region the training video covers),
+        # looking 50 degrees right of ahead (inwards, from elsewhere and another angle).
         train_shape = dict(centre=(0.0, 0.0), radii=(0.49 * hx, 0.46 * hy), angle=0.0, clockwise=False)
-        test_shape = dict(centre=(0.0, 0.0), radii=(0.69 * hx, 0.67 * hy), angle=deg(4), clockwise=True)
+        test_shape = dict(centre=(0.0, 0.0), radii=(0.34 * hx, 0.30 * hy), angle=deg(4), clockwise=True)
         train_view, test_view = dict(heading_offset=deg(65)), dict(heading_offset=deg(-50))
         heading_peak, pitch_peak, roll_peak = deg(30), deg(8), deg(4)
 
