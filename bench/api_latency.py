@@ -1,0 +1,210 @@
+"""Latency of POST /v1/jobs with 50 concurrent clients, against a real uvicorn process.
+
+For each job store (SQLite file, or a scratch PostgreSQL database) it starts the API (Redis db 13 under a
+unique key prefix), uploads one scene, opens C clients (one httpx.AsyncClient and one connection each), warms
+them up, then times `nerf_train` submissions in two modes:
+
+- closed: every client sends its next request as soon as the last one is answered (the server saturates, so
+  latency is queueing: by Little's law about C / throughput);
+- paced: requests arrive at random (Poisson) at a fixed total rate below saturation; latency is counted from
+  the scheduled send time, so a client held up by a slow answer still pays for it.
+
+Prints a table and writes bench/results/api_latency.json (machine, command, rows; headline p50_ms and p99_ms
+from the closed-loop SQLite row, the default deployment).
+
+    .venv/bin/python bench/api_latency.py --requests 1000 --paced-rate 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import json
+import os
+import platform
+import random
+import sys
+import tempfile
+import time
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import httpx
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
+
+from farm_servers import ApiServer, ScratchPostgres  # noqa: E402
+
+RESULTS = REPO_ROOT / "bench" / "results" / "api_latency.json"
+GOAL_P99_MS = 50.0
+
+
+@dataclass
+class Row:
+    backend: str
+    mode: str
+    clients: int
+    offered_rps: float | None
+    requests: int
+    errors: int
+    throughput_rps: float
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    max_ms: float
+
+
+def percentile(sorted_values: list[float], q: float) -> float:
+    """Nearest-rank percentile: the smallest value with at least q% of the values at or below it."""
+    rank = max(1, -(-len(sorted_values) * q // 100))  # ceil(n q / 100)
+    return sorted_values[int(rank) - 1]
+
+
+def scene_archive() -> bytes:
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w") as archive:
+        archive.writestr("bench/transforms.json", "{}")
+    return buffer.getvalue()
+
+
+async def drive(
+    base_url: str, key: str, body: dict, clients: int, requests: int, warmup: int, rate: float | None
+) -> tuple[list[float], int, float]:
+    """(latencies in ms, error count, timed seconds) of `requests` submissions spread over `clients`."""
+    headers = {"Authorization": f"Bearer {key}"}
+    latencies: list[float] = []
+    errors = 0
+    ready = asyncio.Barrier(clients + 1)
+    go = asyncio.Event()
+    # Paced: one Poisson arrival process at `rate` for the whole run, dealt to the clients in turn.
+    rng = random.Random(0)
+    arrivals, t = [], 0.0
+    for _ in range(requests):
+        t += rng.expovariate(rate) if rate is not None else 0.0
+        arrivals.append(t)
+    shares = [arrivals[i::clients] for i in range(clients)]
+
+    async def client(offsets: list[float]) -> None:
+        nonlocal errors
+        async with httpx.AsyncClient(base_url=base_url, headers=headers, timeout=60) as http:
+            for _ in range(warmup):
+                await http.post("/v1/jobs", json=body)
+            await ready.wait()
+            await go.wait()
+            for offset in offsets:
+                if rate is not None:
+                    await asyncio.sleep(max(0.0, start + offset - time.perf_counter()))
+                sent = start + offset if rate is not None else time.perf_counter()
+                response = await http.post("/v1/jobs", json=body)
+                latencies.append((time.perf_counter() - sent) * 1000)
+                errors += response.status_code != 202
+
+    tasks = [asyncio.create_task(client(share)) for share in shares]
+    await ready.wait()
+    start = time.perf_counter()
+    go.set()
+    await asyncio.gather(*tasks)
+    return latencies, errors, time.perf_counter() - start
+
+
+def measure(backend: str, args: argparse.Namespace, workdir: Path) -> list[Row]:
+    database = ScratchPostgres() if backend == "postgresql" else None
+    folder = workdir / backend
+    folder.mkdir()
+    url = database.url if database else f"sqlite:///{folder / 'lens.db'}"
+    server = ApiServer(folder, url, {"LENS_MAX_UPLOAD_BYTES": str(1024**2), "LENS_MAX_POSES": "100000"})
+    rows = []
+    try:
+        key = server.create_key("bench")
+        scene = httpx.post(
+            f"{server.base_url}/v1/scenes",
+            files={"archive": ("bench.zip", scene_archive())},
+            headers={"Authorization": f"Bearer {key}"},
+        )
+        scene.raise_for_status()
+        body = {"kind": "nerf_train", "scene_id": scene.json()["id"], "preset": "small"}
+        for mode, rate in (("closed", None), ("paced", args.paced_rate)):
+            latencies, errors, seconds = asyncio.run(
+                drive(server.base_url, key, body, args.clients, args.requests, args.warmup, rate)
+            )
+            ordered = sorted(latencies)
+            rows.append(
+                Row(
+                    backend=backend,
+                    mode=mode,
+                    clients=args.clients,
+                    offered_rps=rate,
+                    requests=len(ordered),
+                    errors=errors,
+                    throughput_rps=round(len(ordered) / seconds, 1),
+                    p50_ms=round(percentile(ordered, 50), 2),
+                    p90_ms=round(percentile(ordered, 90), 2),
+                    p99_ms=round(percentile(ordered, 99), 2),
+                    max_ms=round(ordered[-1], 2),
+                )
+            )
+    finally:
+        server.stop()
+        server.clear_broker()
+        if database:
+            database.drop()
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--backend", choices=["sqlite", "postgresql"], action="append", help="default: both")
+    parser.add_argument("--clients", type=int, default=50)
+    parser.add_argument("--requests", type=int, default=1000, help="timed requests per mode")
+    parser.add_argument("--warmup", type=int, default=2, help="untimed requests per client first")
+    parser.add_argument("--paced-rate", type=float, default=100.0, help="total offered rate of the paced mode")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    load_before = os.getloadavg()[0]
+    rows: list[Row] = []
+    print(
+        f"{'backend':<11}{'mode':<8}{'offered':>9}{'n':>6}{'err':>5}{'req/s':>8}{'p50 ms':>9}{'p90 ms':>9}"
+        f"{'p99 ms':>9}{'max ms':>9}"
+    )
+    with tempfile.TemporaryDirectory(prefix="lens-bench-") as workdir:
+        for backend in args.backend or ["sqlite", "postgresql"]:
+            for row in measure(backend, args, Path(workdir)):
+                rows.append(row)
+                offered = f"{row.offered_rps:.0f}/s" if row.offered_rps else "-"
+                print(
+                    f"{row.backend:<11}{row.mode:<8}{offered:>9}{row.requests:>6}{row.errors:>5}"
+                    f"{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}"
+                    f"{row.max_ms:>9.2f}",
+                    flush=True,
+                )
+    headline = next((r for r in rows if r.backend == "sqlite" and r.mode == "closed"), rows[0])
+    paced = next((r for r in rows if r.backend == headline.backend and r.mode == "paced"), None)
+    result = {
+        "machine": {
+            "platform": platform.platform(),
+            "python": platform.python_version(),
+            "cpus": os.cpu_count(),
+            "load_average_1m_before": round(load_before, 2),
+            "load_average_1m_after": round(os.getloadavg()[0], 2),
+            "note": "2 shared cores; other processes were loading the CPU during the run; "
+            "server, load generator, Redis and PostgreSQL share the machine",
+        },
+        "command": " ".join(["python", *sys.argv]),
+        "rows": [asdict(row) for row in rows],
+        "p50_ms": headline.p50_ms,
+        "p99_ms": headline.p99_ms,
+        "p99_ms_paced": paced.p99_ms if paced else None,
+        "paced_rate_rps": args.paced_rate,
+        "p99_goal_ms": GOAL_P99_MS,
+        "headline": f"{headline.backend}, {headline.mode} loop, {headline.clients} clients",
+    }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

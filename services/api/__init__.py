@@ -1,0 +1,1 @@
+"""The farm HTTP API (FastAPI). Never imports torch or worker code."""

@@ -1,0 +1,60 @@
+"""API keys: generated once, shown once, stored as HMAC-SHA256 under the farm's secret."""
+
+from __future__ import annotations
+
+import hashlib
+import hmac
+import secrets
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from services.db.models import ApiKey, utcnow
+
+KEY_PREFIX = "lens_"
+DISPLAY_PREFIX_LENGTH = 12
+
+
+def hash_key(secret: str, key: str) -> str:
+    """Hex HMAC-SHA256 of `key` under `secret` (what the database stores)."""
+    return hmac.new(secret.encode(), key.encode(), hashlib.sha256).hexdigest()
+
+
+@dataclass(frozen=True)
+class NewKey:
+    """A freshly created key: `token` is shown to the user once and never stored."""
+
+    id: str
+    name: str
+    token: str
+
+
+def create_key(session: Session, secret: str, name: str) -> NewKey:
+    """Create and store a key named `name`."""
+    token = KEY_PREFIX + secrets.token_urlsafe(32)
+    row = ApiKey(name=name, prefix=token[:DISPLAY_PREFIX_LENGTH], key_hash=hash_key(secret, token))
+    session.add(row)
+    session.flush()
+    return NewKey(row.id, name, token)
+
+
+def find_key(session: Session, secret: str, token: str) -> ApiKey | None:
+    """The active key whose token is `token`, or None."""
+    row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(secret, token)))
+    if row is None or row.revoked_at is not None:
+        return None
+    return row
+
+
+def revoke_key(session: Session, key_id: str) -> bool:
+    """Revoke the key `key_id`; False when there is no such active key."""
+    row = session.get(ApiKey, key_id)
+    if row is None or row.revoked_at is not None:
+        return False
+    row.revoked_at = utcnow()
+    return True
+
+
+def list_keys(session: Session) -> list[ApiKey]:
+    return list(session.scalars(select(ApiKey).order_by(ApiKey.created_at)))

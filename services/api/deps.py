@@ -1,0 +1,99 @@
+"""FastAPI dependencies (Annotated): settings, database session, object store, dispatcher, current API key."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+from typing import Annotated
+
+from fastapi import Depends, Request
+from fastapi.concurrency import run_in_threadpool
+from sqlalchemy.orm import Session
+
+from services.api.auth import find_key
+from services.api.errors import ApiError
+from services.api.metrics import HttpMetrics
+from services.db import ApiKey, Database
+from services.dispatch import Dispatcher
+from services.settings import Settings
+from services.storage import ObjectStore, open_store
+
+
+@dataclass
+class AppServices:
+    """Everything a request handler may use; one per app, made by `create_app`."""
+
+    settings: Settings
+    db: Database
+    store: ObjectStore
+    dispatcher: Dispatcher
+    metrics: HttpMetrics
+
+    @classmethod
+    def open(cls, settings: Settings) -> AppServices:
+        return cls(
+            settings=settings,
+            db=Database(settings.resolved_database_url),
+            store=open_store(settings.resolved_storage_url, settings.s3_endpoint_url, settings.s3_region),
+            dispatcher=Dispatcher(settings.broker_url, settings.broker_timeout_s, settings.broker_key_prefix),
+            metrics=HttpMetrics(),
+        )
+
+    def close(self) -> None:
+        self.dispatcher.close()
+        self.db.dispose()
+
+
+async def get_services(request: Request) -> AppServices:
+    return request.app.state.services
+
+
+ServicesDep = Annotated[AppServices, Depends(get_services)]
+
+
+async def get_settings(services: ServicesDep) -> Settings:
+    return services.settings
+
+
+async def get_store(services: ServicesDep) -> ObjectStore:
+    return services.store
+
+
+async def get_dispatcher(services: ServicesDep) -> Dispatcher:
+    return services.dispatcher
+
+
+async def get_session(services: ServicesDep) -> AsyncIterator[Session]:
+    """A session for the request. It connects on first use (in the handler's thread); handlers commit."""
+    with services.db.sessions() as session:
+        yield session
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+StoreDep = Annotated[ObjectStore, Depends(get_store)]
+DispatcherDep = Annotated[Dispatcher, Depends(get_dispatcher)]
+SessionDep = Annotated[Session, Depends(get_session)]
+
+_UNAUTHORIZED_HEADERS = {"WWW-Authenticate": "Bearer"}
+
+
+def _lookup_key(services: AppServices, token: str) -> ApiKey | None:
+    with services.db.sessions() as session:
+        return find_key(session, services.settings.secret_key.get_secret_value(), token)
+
+
+async def current_api_key(request: Request, services: ServicesDep) -> ApiKey:
+    """The API key of `Authorization: Bearer <key>`; 401 when missing, malformed, unknown or revoked."""
+    header = request.headers.get("authorization")
+    if not header:
+        raise ApiError(401, "unauthorized", "missing Authorization: Bearer <api key>", headers=_UNAUTHORIZED_HEADERS)
+    scheme, _, token = header.partition(" ")
+    if scheme.lower() != "bearer" or not token.strip():
+        raise ApiError(401, "unauthorized", "expected Authorization: Bearer <api key>", headers=_UNAUTHORIZED_HEADERS)
+    key = await run_in_threadpool(_lookup_key, services, token.strip())
+    if key is None:
+        raise ApiError(401, "unauthorized", "invalid or revoked API key", headers=_UNAUTHORIZED_HEADERS)
+    return key
+
+
+ApiKeyDep = Annotated[ApiKey, Depends(current_api_key)]

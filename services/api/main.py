@@ -1,0 +1,77 @@
+"""The FastAPI app factory: `uvicorn --factory services.api.main:create_app`. Imports no torch and no workers."""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+from typing import Any
+
+import anyio.to_thread
+from fastapi import FastAPI
+from fastapi.concurrency import run_in_threadpool
+from pydantic import BaseModel
+
+from lens_core import __version__
+from services.api.deps import AppServices
+from services.api.errors import install_error_handlers
+from services.api.limits import BodyLimitMiddleware, RouteLimit
+from services.api.metrics import MetricsMiddleware
+from services.api.routes import artifacts, health, jobs, scenes
+from services.api.schemas.scenes import SceneFromUri
+from services.settings import Settings, load_settings
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """The API for `settings` (default: from the `LENS_` environment). The schema is migrated at start-up."""
+    settings = settings or load_settings()
+    services = AppServices.open(settings)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        # Few threads serve the blocking handlers: with the GIL, more only adds switching and unfair queueing.
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads
+        await run_in_threadpool(services.db.migrate)
+        try:
+            yield
+        finally:
+            services.close()
+
+    app = FastAPI(
+        title="LENS farm API",
+        version=__version__,
+        description="Scenes and jobs of the LENS rendering farm. Every route but the health probes needs "
+        "`Authorization: Bearer <api key>` (create one with `lens admin create-key`).",
+        lifespan=lifespan,
+    )
+    app.state.services = services
+    install_error_handlers(app)
+    app.add_middleware(
+        BodyLimitMiddleware,
+        default_bytes=settings.max_request_bytes,
+        routes=(RouteLimit("POST", "/v1/scenes", settings.max_upload_bytes),),
+    )
+    app.add_middleware(MetricsMiddleware, metrics=services.metrics)
+    app.include_router(health.router)
+    app.include_router(scenes.router)
+    app.include_router(jobs.router)
+    app.include_router(artifacts.router)
+    _document_schemas(app, (SceneFromUri,))
+    return app
+
+
+def _document_schemas(app: FastAPI, models: tuple[type[BaseModel], ...]) -> None:
+    """Add schemas that routes reference only through `openapi_extra` (the JSON form of POST /v1/scenes)."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            spec = generate()
+            schemas = spec.setdefault("components", {}).setdefault("schemas", {})
+            for model in models:
+                schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                schemas.update(schema.pop("$defs", {}))
+                schemas[model.__name__] = schema
+            app.openapi_schema = spec
+        return app.openapi_schema
+
+    app.openapi = openapi

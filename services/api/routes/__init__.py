@@ -1,0 +1,1 @@
+"""API routers: health, metrics, scenes, jobs, artifacts."""

@@ -1,0 +1,340 @@
+"""Jobs: submit (202 + Location, Idempotency-Key, priority), list, read, cancel.
+
+The API validates the body and every job or scene it refers to, stores the body as JSON, and sends the kind's
+entry task by name with the job id only (`services.contracts.ENTRY_TASKS`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from datetime import datetime
+from typing import Annotated
+
+from fastapi import APIRouter, Body, Header, Query
+from fastapi.responses import JSONResponse
+from sqlalchemy import func, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session
+
+from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
+from services.api.errors import ERROR_RESPONSES, ApiError, FieldError, not_found
+from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, IdPath
+from services.api.schemas.jobs import (
+    JobCreate,
+    JobError,
+    JobLinks,
+    JobList,
+    JobPublic,
+    JobRef,
+    JobSummary,
+    NerfTrainJobCreate,
+    PipelineJobCreate,
+    PosesJobCreate,
+    Progress,
+    RenderJobCreate,
+    StagePublic,
+    Timings,
+    TrainRegressorJobCreate,
+)
+from services.contracts import (
+    ENTRY_TASKS,
+    PIPELINE_STAGES,
+    TERMINAL_STATES,
+    JobKind,
+    JobPayload,
+    JobState,
+    ValidationStatus,
+)
+from services.db import Job, JobStage, RenderChunk, Scene, utcnow
+from services.dispatch import DispatchError
+from services.settings import Settings
+
+router = APIRouter(prefix="/v1", tags=["jobs"], responses={401: ERROR_RESPONSES[401]})
+
+_CHECKPOINT_KINDS = (JobKind.nerf_train, JobKind.pipeline)
+_POSES_KINDS = (JobKind.poses, JobKind.pipeline)
+_DATASET_KINDS = (JobKind.render, JobKind.pipeline)
+_DEAD_STATES = (JobState.failed.value, JobState.cancelled.value)
+
+
+def _seconds(start: datetime | None, end: datetime | None) -> float | None:
+    return None if start is None or end is None else round((end - start).total_seconds(), 6)
+
+
+def _progress(done: int, total: int) -> Progress:
+    return Progress(done=done, total=total, fraction=round(done / total, 6) if total else None)
+
+
+def _summary_fields(job: Job) -> dict:
+    now = utcnow()
+    ended = job.finished_at or (None if job.state in TERMINAL_STATES else now)
+    return {
+        "id": job.id,
+        "kind": JobKind(job.kind),
+        "state": JobState(job.state),
+        "priority": job.priority,
+        "scene_id": job.scene_id,
+        "stage": job.stage,
+        "progress": _progress(job.progress_done, job.progress_total),
+        "error": JobError(reason=job.error_reason, message=job.error_message or "") if job.error_reason else None,
+        "attempts": job.attempts,
+        "timings": Timings(
+            created_at=job.created_at,
+            dispatched_at=job.dispatched_at,
+            started_at=job.started_at,
+            finished_at=job.finished_at,
+            queued_s=_seconds(job.created_at, job.started_at or ended),
+            running_s=_seconds(job.started_at, ended),
+        ),
+        "links": JobLinks(
+            self=f"/v1/jobs/{job.id}", artifacts=f"/v1/jobs/{job.id}/artifacts", cancel=f"/v1/jobs/{job.id}/cancel"
+        ),
+    }
+
+
+def job_summary(job: Job) -> JobSummary:
+    return JobSummary(**_summary_fields(job))
+
+
+def job_public(job: Job) -> JobPublic:
+    stages = [
+        StagePublic(
+            name=stage.name,
+            state=JobState(stage.state),
+            progress=_progress(stage.progress_done, stage.progress_total),
+            started_at=stage.started_at,
+            finished_at=stage.finished_at,
+            error=stage.error_message,
+        )
+        for stage in job.stages
+    ]
+    return JobPublic(**_summary_fields(job), stages=stages, depends_on=list(job.depends_on), request=job.request)
+
+
+def canonical_hash(request: dict) -> str:
+    """SHA-256 of the request's canonical JSON (sorted keys, defaults filled): equal bodies hash equal."""
+    return hashlib.sha256(json.dumps(request, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+class _References:
+    """What a job body points to, once checked: its scene and the jobs it depends on."""
+
+    def __init__(self, session: Session, services: ServicesDep) -> None:
+        self.session = session
+        self.services = services
+        self.scene_id: str | None = None
+        self.depends_on: list[str] = []
+
+    def scene(self, scene_id: str, loc: tuple) -> None:
+        scene = self.session.get(Scene, scene_id)
+        if scene is None:
+            raise FieldError(loc, f"no scene with id {scene_id!r}", "not_found")
+        if scene.validation_status == ValidationStatus.invalid.value:
+            raise FieldError(loc, f"scene {scene_id} failed validation: {scene.validation_error}", "scene_invalid")
+        self.scene_id = scene_id
+
+    def job(self, job_id: str, kinds: tuple[JobKind, ...], loc: tuple) -> None:
+        job = self.session.get(Job, job_id)
+        if job is None:
+            raise FieldError(loc, f"no job with id {job_id!r}", "not_found")
+        if job.kind not in kinds:
+            expected = " or ".join(kind.value for kind in kinds)
+            raise FieldError(loc, f"job {job_id} is a {job.kind} job; expected {expected}", "wrong_job_kind")
+        if job.state in _DEAD_STATES:
+            raise FieldError(loc, f"job {job_id} is {job.state}", "job_unusable")
+        self.depends_on.append(job_id)
+        self.scene_id = self.scene_id or job.scene_id
+
+    def ref(self, ref: JobRef, kinds: tuple[JobKind, ...], loc: tuple) -> None:
+        if ref.job_id is not None:
+            self.job(ref.job_id, kinds, (*loc, "job_id"))
+            return
+        key = self.services.store.key_from_uri(ref.uri or "")
+        if key is None:
+            raise FieldError((*loc, "uri"), f"{ref.uri!r} is not inside the farm's store {self.services.store.url}")
+        if not self.services.store.exists(key):
+            raise FieldError((*loc, "uri"), f"no object at {ref.uri!r}", "not_found")
+
+
+def _check_limits(body: JobCreate, settings: Settings) -> None:
+    resolution, resolution_loc, pose_count, pose_loc = None, (), None, ()
+    if isinstance(body, RenderJobCreate):
+        resolution, resolution_loc = body.resolution, ("body", "resolution")
+        pose_count, pose_loc = (len(body.poses), ("body", "poses")) if body.poses else (None, ())
+    elif isinstance(body, PipelineJobCreate):
+        resolution, resolution_loc = body.render.resolution, ("body", "render", "resolution")
+        pose_count, pose_loc = body.poses.n, ("body", "poses", "n")
+    elif isinstance(body, PosesJobCreate):
+        pose_count, pose_loc = body.n, ("body", "n")
+    if resolution is not None:
+        for axis in ("width", "height"):
+            if getattr(resolution, axis) > settings.max_resolution:
+                raise FieldError(
+                    (*resolution_loc, axis),
+                    f"{getattr(resolution, axis)} exceeds {settings.max_resolution} pixels",
+                    "less_than_equal",
+                )
+    if pose_count is not None and pose_count > settings.max_poses:
+        raise FieldError(pose_loc, f"{pose_count} poses exceed the limit of {settings.max_poses}", "too_long")
+
+
+def _check_references(body: JobCreate, session: Session, services: ServicesDep) -> _References:
+    refs = _References(session, services)
+    if isinstance(body, NerfTrainJobCreate | PipelineJobCreate):
+        refs.scene(body.scene_id, ("body", "scene_id"))
+    elif isinstance(body, PosesJobCreate):
+        refs.ref(body.checkpoint, _CHECKPOINT_KINDS, ("body", "checkpoint"))
+    elif isinstance(body, RenderJobCreate):
+        refs.ref(body.checkpoint, _CHECKPOINT_KINDS, ("body", "checkpoint"))
+        if body.poses_job_id is not None:
+            refs.job(body.poses_job_id, _POSES_KINDS, ("body", "poses_job_id"))
+    elif isinstance(body, TrainRegressorJobCreate):
+        refs.scene(body.scene_id, ("body", "scene_id"))
+        for index, ref in enumerate(body.synthetic):
+            refs.ref(ref, _DATASET_KINDS, ("body", "synthetic", index))
+    return refs
+
+
+def _stage_names(kind: JobKind) -> tuple[str, ...]:
+    return PIPELINE_STAGES if kind == JobKind.pipeline else (kind.value,)
+
+
+def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
+    headers = {"Location": f"/v1/jobs/{job.id}"}
+    if replayed:
+        headers["Idempotent-Replayed"] = "true"
+    return JSONResponse(job_public(job).model_dump(mode="json"), status_code=202, headers=headers)
+
+
+def _dispatch(services: ServicesDep, session: Session, job: Job) -> None:
+    """Send the job's entry task; on a broker failure record it and answer 503."""
+    try:
+        services.dispatcher.send(ENTRY_TASKS[JobKind(job.kind)], JobPayload(job_id=job.id), job.id, job.priority)
+    except DispatchError as exc:
+        job.dispatched_at = None
+        job.error_reason, job.error_message = "dispatch_failed", str(exc)
+        if job.idempotency_key is None:
+            # Nobody can retry this job; with a key, a replay of the request sends it again.
+            job.state, job.finished_at = JobState.failed.value, utcnow()
+        session.commit()
+        raise ApiError(503, "broker_unavailable", str(exc), headers={"Retry-After": "5"}) from None
+
+
+def _find_idempotent(session: Session, api_key_id: str, key: str) -> Job | None:
+    return session.scalar(select(Job).where(Job.api_key_id == api_key_id, Job.idempotency_key == key))
+
+
+def _replay(services: ServicesDep, session: Session, job: Job, request_hash: str) -> JSONResponse:
+    if job.request_hash != request_hash:
+        raise FieldError(
+            ("header", "Idempotency-Key"),
+            f"this key was used for job {job.id} with a different body",
+            "idempotency_key_reused",
+        )
+    if job.dispatched_at is None and job.state == JobState.queued.value:
+        job.dispatched_at, job.error_reason, job.error_message = utcnow(), None, None
+        session.commit()
+        _dispatch(services, session, job)
+    return _accepted(job, replayed=True)
+
+
+@router.post("/jobs", status_code=202, response_model=JobPublic, responses=ERROR_RESPONSES)
+def create_job(
+    body: Annotated[JobCreate, Body()],
+    services: ServicesDep,
+    session: SessionDep,
+    api_key: ApiKeyDep,
+    idempotency_key: Annotated[str | None, Header(min_length=1, max_length=255)] = None,
+) -> JSONResponse:
+    """Submit a job; 202 with `Location: /v1/jobs/{id}`. Reusing an `Idempotency-Key` returns the same job."""
+    request = body.model_dump(mode="json")
+    request_hash = canonical_hash(request)
+    if idempotency_key is not None and (existing := _find_idempotent(session, api_key.id, idempotency_key)):
+        return _replay(services, session, existing, request_hash)
+    _check_limits(body, services.settings)
+    refs = _check_references(body, session, services)
+    kind = JobKind(body.kind)
+    job = Job(
+        kind=kind.value,
+        priority=body.priority,
+        scene_id=refs.scene_id,
+        depends_on=refs.depends_on,
+        request=request,
+        request_hash=request_hash,
+        idempotency_key=idempotency_key,
+        api_key_id=api_key.id,
+        progress_total=len(body.poses) if isinstance(body, RenderJobCreate) and body.poses else 0,
+        dispatched_at=utcnow(),
+        stages=[JobStage(position=i, name=name) for i, name in enumerate(_stage_names(kind))],
+    )
+    session.add(job)
+    try:
+        session.commit()
+    except IntegrityError:
+        # Two requests raced with the same Idempotency-Key; the other one's job stands.
+        session.rollback()
+        existing = _find_idempotent(session, api_key.id, idempotency_key) if idempotency_key else None
+        if existing is None:
+            raise
+        return _replay(services, session, existing, request_hash)
+    _dispatch(services, session, job)
+    return _accepted(job)
+
+
+@router.get("/jobs", response_model=JobList, responses=ERROR_RESPONSES)
+def list_jobs(
+    session: SessionDep,
+    api_key: ApiKeyDep,
+    state: JobState | None = None,
+    kind: JobKind | None = None,
+    scene_id: Annotated[str | None, Query(min_length=1, max_length=64)] = None,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = DEFAULT_PAGE_SIZE,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> JobList:
+    """Jobs, newest first, filtered by state, kind and scene."""
+    query = select(Job)
+    if state is not None:
+        query = query.where(Job.state == state.value)
+    if kind is not None:
+        query = query.where(Job.kind == kind.value)
+    if scene_id is not None:
+        query = query.where(Job.scene_id == scene_id)
+    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
+    rows = session.scalars(query.order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)).all()
+    return JobList(items=[job_summary(row) for row in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/jobs/{job_id}", response_model=JobPublic, responses=ERROR_RESPONSES)
+def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> JobPublic:
+    """A job: state, progress, stage, timings, error, attempts."""
+    job = session.get(Job, job_id)
+    if job is None:
+        raise not_found("job", job_id)
+    return job_public(job)
+
+
+@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, responses=ERROR_RESPONSES)
+def cancel_job(job_id: IdPath, services: ServicesDep, session: SessionDep, api_key: ApiKeyDep) -> JobPublic:
+    """Cancel a queued or running job (running work stops at its next check); 409 once it has finished."""
+    job = session.get(Job, job_id, with_for_update=True)
+    if job is None:
+        raise not_found("job", job_id)
+    if job.state in TERMINAL_STATES:
+        raise ApiError(409, "job_finished", f"job {job_id} is already {job.state}")
+    now = utcnow()
+    job.state, job.finished_at = JobState.cancelled.value, now
+    for stage in job.stages:
+        if stage.state not in TERMINAL_STATES:
+            stage.state, stage.finished_at = JobState.cancelled.value, stage.finished_at or now
+    session.execute(
+        update(RenderChunk)
+        .where(RenderChunk.job_id == job_id, RenderChunk.state == JobState.queued.value)
+        .values(state=JobState.cancelled.value, finished_at=now)
+    )
+    session.commit()
+    try:
+        services.dispatcher.revoke(job_id)
+    except DispatchError:
+        pass  # workers check the job state before and while they run; the revoke only saves them the trip
+    return job_public(job)

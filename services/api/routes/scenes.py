@@ -1,0 +1,329 @@
+"""Scenes: upload an archive (multipart) or register one already in the store (JSON); list, read, delete.
+
+The upload is streamed to a temporary file (the body limit is enforced while it streams: 413), every member is
+checked and the format detected from member names, then the archive and its manifest (last) go to the store
+and a `validate_scene` job is queued. The worker fills the summary (frames, splits, bounds) later.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from pathlib import PurePosixPath
+from typing import Annotated, Any, BinaryIO
+
+from fastapi import APIRouter, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session
+from starlette.datastructures import UploadFile
+
+from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
+from services.api.errors import (
+    ERROR_RESPONSES,
+    ApiError,
+    not_found,
+    validation_error_response,
+    validation_issues,
+)
+from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, IdPath
+from services.api.schemas.scenes import (
+    Bounds,
+    SceneArchive,
+    SceneFromUri,
+    SceneList,
+    ScenePublic,
+    SceneValidation,
+)
+from services.archives import ArchiveError, ArchiveLimits, ArchiveSummary, inspect_archive
+from services.contracts import (
+    TERMINAL_STATES,
+    JobKind,
+    JobState,
+    TaskName,
+    ValidateScenePayload,
+    ValidationStatus,
+)
+from services.db import ApiKey, Job, JobStage, Scene, new_id, utcnow
+from services.dispatch import DispatchError
+from services.settings import Settings
+from services.storage import ObjectNotFound, StorageError
+from services.storage.keys import scene_archive_key, scene_manifest_key, scene_prefix
+from services.storage.manifest import write_manifest
+
+router = APIRouter(prefix="/v1", tags=["scenes"], responses={401: ERROR_RESPONSES[401]})
+
+_MAX_FORM_FIELDS = 4
+_MAX_FORM_TEXT_BYTES = 4096
+_COPY_CHUNK = 1024 * 1024
+
+_UPLOAD_OPENAPI: dict[str, Any] = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["archive"],
+                    "properties": {
+                        "archive": {"type": "string", "format": "binary", "description": "zip or tar(.gz|.bz2|.xz)"},
+                        "name": {"type": "string", "maxLength": 200},
+                    },
+                }
+            },
+            "application/json": {"schema": {"$ref": "#/components/schemas/SceneFromUri"}},
+        },
+    }
+}
+
+
+def archive_limits(settings: Settings) -> ArchiveLimits:
+    return ArchiveLimits(
+        max_members=settings.max_archive_members,
+        max_uncompressed_bytes=settings.max_archive_uncompressed_bytes,
+        max_compression_ratio=settings.max_compression_ratio,
+        max_image_pixels=settings.max_image_pixels,
+    )
+
+
+def scene_public(scene: Scene) -> ScenePublic:
+    bounds = Bounds(min=scene.bounds["min"], max=scene.bounds["max"]) if scene.bounds else None
+    return ScenePublic(
+        id=scene.id,
+        name=scene.name,
+        format=scene.format,
+        root=scene.root,
+        archive=SceneArchive(
+            key=scene.archive_key, kind=scene.archive_kind, bytes=scene.archive_bytes, members=scene.archive_members
+        ),
+        source_uri=scene.source_uri,
+        frames=scene.frames,
+        split_sizes=scene.split_sizes,
+        bounds=bounds,
+        metric_scale=scene.metric_scale,
+        validation=SceneValidation(
+            status=ValidationStatus(scene.validation_status),
+            error=scene.validation_error,
+            job_id=scene.validation_job_id,
+            validated_at=scene.validated_at,
+        ),
+        created_at=scene.created_at,
+    )
+
+
+def _inspect(fileobj: BinaryIO, limits: ArchiveLimits, field: str) -> ArchiveSummary:
+    fileobj.seek(0)
+    try:
+        return inspect_archive(fileobj, limits)
+    except ArchiveError as exc:
+        raise ApiError(413 if exc.too_large else 422, exc.code, str(exc), field) from None
+
+
+def register_archive(
+    services: ServicesDep, fileobj: BinaryIO, name: str, api_key: ApiKey, field: str, source_uri: str | None = None
+) -> Scene:
+    """Check the archive, store it and its manifest, record the scene and queue its validation."""
+    summary = _inspect(fileobj, archive_limits(services.settings), field)
+    scene_id, store = new_id(), services.store
+    fileobj.seek(0)
+    try:
+        archive = store.put_file(scene_archive_key(scene_id, summary.kind), fileobj)
+        write_manifest(
+            store,
+            scene_manifest_key(scene_id),
+            [archive],
+            {
+                "scene_id": scene_id,
+                "format": summary.scene_format,
+                "root": summary.scene_root,
+                "archive_kind": summary.kind,
+                "members": summary.member_count,
+                "uncompressed_bytes": summary.uncompressed_bytes,
+                "source_uri": source_uri,
+            },
+        )
+    except StorageError as exc:
+        store.delete_prefix(scene_prefix(scene_id))
+        raise ApiError(503, "storage_unavailable", str(exc)) from None
+    scene = Scene(
+        id=scene_id,
+        name=name,
+        format=summary.scene_format,
+        root=summary.scene_root,
+        archive_key=archive.key,
+        archive_kind=summary.kind,
+        archive_bytes=archive.size,
+        archive_members=summary.member_count,
+        source_uri=source_uri,
+        api_key_id=api_key.id,
+    )
+    job = Job(
+        kind=JobKind.validate_scene.value,
+        scene_id=scene_id,
+        priority=5,
+        request={"scene_id": scene_id},
+        request_hash="",
+        api_key_id=api_key.id,
+        dispatched_at=utcnow(),
+        stages=[JobStage(position=0, name=JobKind.validate_scene.value)],
+    )
+    with services.db.session() as session:
+        session.add(scene)
+        session.flush()
+        session.add(job)
+        session.flush()
+        scene.validation_job_id = job.id
+    try:
+        payload = ValidateScenePayload(job_id=job.id, scene_id=scene_id)
+        services.dispatcher.send(TaskName.validate_scene, payload, job.id)
+    except DispatchError as exc:
+        with services.db.session() as session:
+            session.delete(session.get(Scene, scene_id))
+            session.execute(update(Job).where(Job.id == job.id).values(scene_id=None, state=JobState.failed.value))
+        store.delete_prefix(scene_prefix(scene_id))
+        raise ApiError(503, "broker_unavailable", str(exc), headers={"Retry-After": "5"}) from None
+    return scene
+
+
+def _name_from(filename: str | None, given: str | None) -> str:
+    if given:
+        return given
+    stem = PurePosixPath((filename or "scene").replace("\\", "/")).name
+    for suffix in (".tar.gz", ".tar.bz2", ".tar.xz", ".tgz", ".zip", ".tar"):
+        stem = stem.removesuffix(suffix)
+    return (stem or "scene")[:200]
+
+
+async def _from_upload(request: Request, services: ServicesDep, api_key: ApiKey) -> Scene:
+    form = await request.form(max_files=1, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_FORM_TEXT_BYTES)
+    try:
+        upload, name = form.get("archive"), form.get("name")
+        if not isinstance(upload, UploadFile):
+            raise ApiError(422, "validation_error", "archive: a file part named `archive` is required", "archive")
+        if name is not None and (not isinstance(name, str) or not 1 <= len(name) <= 200):
+            raise ApiError(422, "validation_error", "name: 1 to 200 characters", "name")
+        return await run_in_threadpool(
+            register_archive, services, upload.file, _name_from(upload.filename, name), api_key, "archive"
+        )
+    finally:
+        await form.close()
+
+
+def _from_uri(services: ServicesDep, body: SceneFromUri, api_key: ApiKey) -> Scene:
+    store = services.store
+    key = store.key_from_uri(body.uri)
+    if key is None:
+        raise ApiError(422, "validation_error", f"uri: {body.uri!r} is not inside the farm's store {store.url}", "uri")
+    try:
+        size = store.stat(key).size
+        if size > services.settings.max_upload_bytes:
+            raise ApiError(
+                413, "content_too_large", f"uri: {size} bytes, limit {services.settings.max_upload_bytes}", "uri"
+            )
+        with tempfile.TemporaryFile() as local:
+            for chunk in store.iter_chunks(key, _COPY_CHUNK):
+                local.write(chunk)
+            return register_archive(services, local, _name_from(key, body.name), api_key, "uri", source_uri=body.uri)
+    except ObjectNotFound:
+        raise ApiError(422, "validation_error", f"uri: no object at {body.uri!r}", "uri") from None
+
+
+async def _read_json_body(request: Request, limit: int) -> bytes:
+    """The body, refused with 413 past `limit` (this route's own limit is the much larger upload one)."""
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise ApiError(413, "content_too_large", f"a JSON body is limited to {limit} bytes")
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
+@router.post(
+    "/scenes",
+    status_code=201,
+    response_model=ScenePublic,
+    responses={**ERROR_RESPONSES, 415: {"description": "neither multipart/form-data nor application/json"}},
+    openapi_extra=_UPLOAD_OPENAPI,
+)
+async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyDep) -> JSONResponse:
+    """Upload a scene archive (multipart field `archive`) or name one in the object store (JSON `uri`)."""
+    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if content_type == "multipart/form-data":
+        scene = await _from_upload(request, services, api_key)
+    elif content_type == "application/json":
+        raw = await _read_json_body(request, services.settings.max_request_bytes)
+        try:
+            body = SceneFromUri.model_validate_json(raw)
+        except ValidationError as exc:
+            errors = [{**error, "loc": ("body", *error["loc"])} for error in exc.errors()]
+            return validation_error_response(validation_issues(errors))
+        scene = await run_in_threadpool(_from_uri, services, body, api_key)
+    else:
+        raise ApiError(415, "unsupported_media_type", "send multipart/form-data (field `archive`) or JSON (`uri`)")
+    public = scene_public(scene)
+    return JSONResponse(public.model_dump(mode="json"), status_code=201, headers={"Location": f"/v1/scenes/{scene.id}"})
+
+
+@router.get("/scenes", response_model=SceneList, responses=ERROR_RESPONSES)
+def list_scenes(
+    session: SessionDep,
+    api_key: ApiKeyDep,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = DEFAULT_PAGE_SIZE,
+    offset: Annotated[int, Query(ge=0)] = 0,
+    validation: ValidationStatus | None = None,
+) -> SceneList:
+    """Scenes, newest first."""
+    query = select(Scene)
+    if validation is not None:
+        query = query.where(Scene.validation_status == validation.value)
+    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
+    rows = session.scalars(query.order_by(Scene.created_at.desc(), Scene.id).limit(limit).offset(offset)).all()
+    return SceneList(items=[scene_public(row) for row in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/scenes/{scene_id}", response_model=ScenePublic, responses=ERROR_RESPONSES)
+def get_scene(scene_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ScenePublic:
+    """A scene: format, frames, split sizes, bounds and validation status."""
+    scene = session.get(Scene, scene_id)
+    if scene is None:
+        raise not_found("scene", scene_id)
+    return scene_public(scene)
+
+
+def _active_jobs_using(session: Session, scene: Scene) -> list[str]:
+    query = select(Job.id).where(
+        Job.scene_id == scene.id,
+        Job.kind != JobKind.validate_scene.value,
+        Job.state.not_in([state.value for state in TERMINAL_STATES]),
+    )
+    return list(session.scalars(query.limit(10)))
+
+
+@router.delete("/scenes/{scene_id}", status_code=204, responses=ERROR_RESPONSES)
+def delete_scene(scene_id: IdPath, services: ServicesDep, session: SessionDep, api_key: ApiKeyDep) -> Response:
+    """Delete a scene and its stored archive; 409 while a queued or running job uses it."""
+    scene = session.get(Scene, scene_id)
+    if scene is None:
+        raise not_found("scene", scene_id)
+    users = _active_jobs_using(session, scene)
+    if users:
+        raise ApiError(409, "scene_in_use", f"scene {scene_id} is used by active jobs: {', '.join(users)}")
+    now = utcnow()
+    session.execute(
+        update(Job)
+        .where(
+            Job.scene_id == scene_id,
+            Job.kind == JobKind.validate_scene.value,
+            Job.state.not_in([state.value for state in TERMINAL_STATES]),
+        )
+        .values(state=JobState.cancelled.value, finished_at=now, error_reason="scene_deleted")
+    )
+    session.delete(scene)
+    session.commit()
+    try:
+        services.store.delete_prefix(scene_prefix(scene_id))
+    except StorageError:
+        pass  # the record is gone; leftover objects under scenes/{id}/ are unreachable and harmless
+    return Response(status_code=204)

@@ -1,0 +1,31 @@
+"""Schema pieces shared by the scene, job and artifact schemas."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import Path
+from pydantic import BaseModel, ConfigDict, Field
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+MAX_ID_LENGTH = 64
+IdPath = Annotated[str, Path(min_length=1, max_length=MAX_ID_LENGTH, description="A scene or job id.")]
+"""An id in a URL path (422 when longer than any id the server makes)."""
+"""A float that is neither NaN nor infinite."""
+
+DEFAULT_PAGE_SIZE = 50
+MAX_PAGE_SIZE = 200
+
+
+class StrictModel(BaseModel):
+    """Request bodies: unknown fields are errors."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class Page(BaseModel):
+    """Offset pagination of a list."""
+
+    total: int = Field(description="Items matching the filters, over all pages.")
+    limit: int = Field(description="Page size asked for.")
+    offset: int = Field(description="Items skipped before this page.")

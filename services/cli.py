@@ -1,0 +1,133 @@
+"""The `lens` executable: lens_core's local commands plus the farm's.
+
+lens_core never imports the farm (DESIGN.md), so the full command group is assembled
+here, at the application layer: `admin` (API keys) and `serve` (the API under uvicorn)
+live in this module; worker-side commands are named by import path and loaded only when
+invoked, so the API's CLI never imports worker code.
+
+Also runnable alone: `python -m services.cli admin create-key --name NAME`.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+import click
+from pydantic import ValidationError
+
+from services.api.auth import create_key, list_keys, revoke_key
+from services.db import Database
+from services.settings import Settings, load_settings
+
+
+def _settings() -> Settings:
+    try:
+        return load_settings()
+    except ValidationError as exc:
+        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'settings'}: {e['msg']}" for e in exc.errors())
+        raise click.ClickException(f"bad LENS_* settings: {problems}") from None
+
+
+def _database(settings: Settings) -> Database:
+    db = Database(settings.resolved_database_url)
+    db.migrate()
+    return db
+
+
+@click.group()
+def admin() -> None:
+    """Manage API keys (stored hashed in the job store named by LENS_DATABASE_URL)."""
+
+
+@admin.command("create-key")
+@click.option("--name", required=True, help="Who or what the key is for.")
+def create_key_command(name: str) -> None:
+    """Create an API key and print it once (it cannot be shown again)."""
+    settings = _settings()
+    db = _database(settings)
+    try:
+        with db.session() as session:
+            key = create_key(session, settings.secret_key.get_secret_value(), name)
+    finally:
+        db.dispose()
+    click.echo(f"id: {key.id}", err=True)
+    click.echo(key.token)
+
+
+@admin.command("list-keys")
+def list_keys_command() -> None:
+    """List API keys: id, prefix, name, created, revoked."""
+    db = _database(_settings())
+    try:
+        with db.session() as session:
+            for key in list_keys(session):
+                revoked = key.revoked_at.isoformat() if key.revoked_at else "-"
+                click.echo(f"{key.id}\t{key.prefix}...\t{key.name}\t{key.created_at.isoformat()}\t{revoked}")
+    finally:
+        db.dispose()
+
+
+@admin.command("revoke-key")
+@click.argument("key_id")
+def revoke_key_command(key_id: str) -> None:
+    """Revoke the API key KEY_ID (see list-keys)."""
+    db = _database(_settings())
+    try:
+        with db.session() as session:
+            if not revoke_key(session, key_id):
+                raise click.ClickException(f"no active API key with id {key_id!r}")
+    finally:
+        db.dispose()
+    click.echo(f"revoked {key_id}")
+
+
+@click.command()
+@click.option("--host", default="127.0.0.1", show_default=True)
+@click.option("--port", default=8000, show_default=True, type=int)
+@click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="uvicorn processes.")
+@click.option("--log-level", default="info", show_default=True)
+def serve(host: str, port: int, workers: int, log_level: str) -> None:
+    """Serve the farm API (settings from LENS_* variables)."""
+    import uvicorn
+
+    _settings()  # fail fast, with a readable message, before uvicorn starts
+    uvicorn.run(
+        "services.api.main:create_app", factory=True, host=host, port=port, workers=workers, log_level=log_level
+    )
+
+
+class LensGroup(click.Group):
+    """lens_core's command group plus farm commands, some loaded lazily by "module:attribute"."""
+
+    def __init__(self, *args, lazy_commands: dict[str, str] | None = None, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.lazy_commands = dict(lazy_commands or {})
+
+    def list_commands(self, ctx: click.Context) -> list[str]:
+        return sorted({*super().list_commands(ctx), *self.lazy_commands})
+
+    def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
+        if name in self.lazy_commands:
+            module_name, attribute = self.lazy_commands[name].split(":")
+            return getattr(importlib.import_module(module_name), attribute)
+        return super().get_command(ctx, name)
+
+
+def _build_main() -> LensGroup:
+    from lens_core.cli import main as core
+
+    return LensGroup(
+        name="lens",
+        help=core.help,
+        params=list(core.params),
+        context_settings=core.context_settings,
+        commands={**core.commands, "admin": admin, "serve": serve},
+        lazy_commands={},
+    )
+
+
+main = _build_main()
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""Farm settings, read once from the environment (`LENS_` prefix). Bad values fail at start, naming the variable.
+
+The API, the CLI and the workers all read this one `Settings` class. Defaults run the farm embedded: a SQLite
+file and a local storage folder under `LENS_DATA_DIR`, Redis on localhost.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_SECRET = "lens-development-secret-do-not-use-in-production"
+"""The development secret; production refuses to start with it."""
+MIN_PRODUCTION_SECRET_LENGTH = 32
+
+
+class Settings(BaseSettings):
+    """Every knob of the API and its helpers. Each field is the environment variable `LENS_<NAME>`."""
+
+    model_config = SettingsConfigDict(env_prefix="LENS_", extra="ignore", frozen=True)
+
+    env: Literal["development", "production"] = "development"
+    """`production` refuses defaults that are only safe on a developer's machine (the secret)."""
+    data_dir: Path = Path("lens_data")
+    """Folder for the embedded defaults: the SQLite file and the local object store."""
+    database_url: str = ""
+    """SQLAlchemy URL of the job store; empty means `sqlite:///<data_dir>/lens.db`."""
+    storage_url: str = ""
+    """`file:///folder` (local store) or `s3://bucket/prefix`; empty means `file://<data_dir>/storage`."""
+    s3_endpoint_url: str | None = None
+    """Endpoint of an S3-compatible server (MinIO, Ceph, moto); None for AWS itself."""
+    s3_region: str = "us-east-1"
+    """Region used to sign S3 requests."""
+    presign_expiry_s: int = Field(3600, ge=1, le=7 * 24 * 3600)
+    """Lifetime of presigned artifact URLs, seconds."""
+    broker_url: str = "redis://127.0.0.1:6379/0"
+    """Celery broker (Redis URL)."""
+    broker_key_prefix: str = ""
+    """Prefix of every Redis key the farm's queues use, to share one Redis between farms (workers must match)."""
+    broker_timeout_s: float = Field(2.0, gt=0)
+    """How long a send to the broker may wait for a connection before the API answers 503."""
+    api_threads: int = Field(4, ge=1, le=256)
+    """Threads running the API's blocking handlers (database and broker calls), per process."""
+    secret_key: SecretStr = SecretStr(DEFAULT_SECRET)
+    """Key of the HMAC that hashes API keys; changing it invalidates every key."""
+    max_request_bytes: int = Field(8 * 1024**2, ge=1024)
+    """Largest JSON request body (413 above)."""
+    max_upload_bytes: int = Field(4 * 1024**3, ge=1024)
+    """Largest scene archive upload, bytes (413 above)."""
+    max_archive_members: int = Field(200_000, ge=1)
+    """Most members a scene archive may hold."""
+    max_archive_uncompressed_bytes: int = Field(32 * 1024**3, ge=1024)
+    """Largest total uncompressed size of a scene archive (decompression-bomb limit, 413 above)."""
+    max_compression_ratio: float = Field(200.0, gt=1)
+    """Largest uncompressed / compressed size of one zip member (decompression-bomb limit)."""
+    max_image_pixels: int = Field(50_000_000, ge=1)
+    """Largest width x height of any image in a scene (decompression-bomb limit)."""
+    max_poses: int = Field(100_000, ge=1)
+    """Most poses in one render job."""
+    max_resolution: int = Field(4096, ge=16)
+    """Largest render width or height, pixels."""
+
+    @field_validator("database_url", "storage_url", "broker_url")
+    @classmethod
+    def _strip(cls, value: str) -> str:
+        return value.strip()
+
+    @model_validator(mode="after")
+    def _check_production(self) -> Settings:
+        if self.env == "production":
+            secret = self.secret_key.get_secret_value()
+            if not secret or secret == DEFAULT_SECRET or len(secret) < MIN_PRODUCTION_SECRET_LENGTH:
+                raise ValueError(
+                    "LENS_SECRET_KEY: production needs a secret of at least "
+                    f"{MIN_PRODUCTION_SECRET_LENGTH} characters that is not the development default"
+                )
+        if not (self.storage_url == "" or self.storage_url.startswith(("file://", "s3://"))):
+            raise ValueError(
+                f"LENS_STORAGE_URL: expected file:///folder or s3://bucket/prefix, got {self.storage_url!r}"
+            )
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The job store URL, the SQLite default filled in."""
+        return self.database_url or f"sqlite:///{(self.data_dir / 'lens.db').resolve()}"
+
+    @property
+    def resolved_storage_url(self) -> str:
+        """The object store URL, the local default filled in."""
+        return self.storage_url or (self.data_dir / "storage").resolve().as_uri()
+
+
+def load_settings() -> Settings:
+    """Read the settings from the environment; a bad value raises pydantic's ValidationError naming it."""
+    return Settings()

@@ -1,0 +1,120 @@
+"""Deterministic object keys. Only the server builds keys; every builder checks the ids it is given.
+
+scenes/{scene_id}/archive.{zip|tar}        the uploaded scene archive
+scenes/{scene_id}/manifest.json            written last, after the archive
+jobs/{job_id}/checkpoint/{name}            NeRF-W checkpoint (safetensors + JSON metadata)
+jobs/{job_id}/poses.json                   virtual camera poses of a `poses` job
+jobs/{job_id}/views/{index:06d}.png        rendered views
+jobs/{job_id}/dataset.json                 dataset manifest (real + synthetic frames)
+jobs/{job_id}/regressor/{name}             CoordiNet weights
+jobs/{job_id}/metrics.json                 regressor metrics
+jobs/{job_id}/plots/{name}                 plots
+jobs/{job_id}/manifest.json                every artifact of the job, written last
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+from services.storage.base import InvalidKey, validate_key
+
+SCENES = "scenes"
+JOBS = "jobs"
+ARCHIVE_KINDS = ("zip", "tar")
+
+
+class ArtifactKind(StrEnum):
+    """What an object under `jobs/{id}/` is."""
+
+    checkpoint = "checkpoint"
+    poses = "poses"
+    view = "view"
+    dataset_manifest = "dataset_manifest"
+    regressor = "regressor"
+    metrics = "metrics"
+    plot = "plot"
+    manifest = "manifest"
+    other = "other"
+
+
+def _id(value: str) -> str:
+    if "/" in value:
+        raise InvalidKey(f"{value!r}: an id is one key segment")
+    return validate_key(value)
+
+
+def scene_prefix(scene_id: str) -> str:
+    return f"{SCENES}/{_id(scene_id)}/"
+
+
+def scene_archive_key(scene_id: str, archive_kind: str) -> str:
+    if archive_kind not in ARCHIVE_KINDS:
+        raise InvalidKey(f"{archive_kind!r}: archive kind must be one of {ARCHIVE_KINDS}")
+    return f"{scene_prefix(scene_id)}archive.{archive_kind}"
+
+
+def scene_manifest_key(scene_id: str) -> str:
+    return f"{scene_prefix(scene_id)}manifest.json"
+
+
+def job_prefix(job_id: str) -> str:
+    return f"{JOBS}/{_id(job_id)}/"
+
+
+def job_manifest_key(job_id: str) -> str:
+    return f"{job_prefix(job_id)}manifest.json"
+
+
+def checkpoint_key(job_id: str, name: str = "model.safetensors") -> str:
+    return f"{job_prefix(job_id)}checkpoint/{_id(name)}"
+
+
+def poses_key(job_id: str) -> str:
+    return f"{job_prefix(job_id)}poses.json"
+
+
+def view_key(job_id: str, index: int) -> str:
+    if index < 0:
+        raise InvalidKey(f"view index {index}: must be >= 0")
+    return f"{job_prefix(job_id)}views/{index:06d}.png"
+
+
+def dataset_manifest_key(job_id: str) -> str:
+    return f"{job_prefix(job_id)}dataset.json"
+
+
+def regressor_key(job_id: str, name: str = "model.safetensors") -> str:
+    return f"{job_prefix(job_id)}regressor/{_id(name)}"
+
+
+def metrics_key(job_id: str) -> str:
+    return f"{job_prefix(job_id)}metrics.json"
+
+
+def plot_key(job_id: str, name: str) -> str:
+    return f"{job_prefix(job_id)}plots/{_id(name)}"
+
+
+_KIND_OF_FOLDER = {
+    "checkpoint": ArtifactKind.checkpoint,
+    "views": ArtifactKind.view,
+    "regressor": ArtifactKind.regressor,
+    "plots": ArtifactKind.plot,
+}
+_KIND_OF_FILE = {
+    "poses.json": ArtifactKind.poses,
+    "dataset.json": ArtifactKind.dataset_manifest,
+    "metrics.json": ArtifactKind.metrics,
+    "manifest.json": ArtifactKind.manifest,
+}
+
+
+def artifact_kind(key: str) -> ArtifactKind:
+    """The kind of a key under `jobs/{id}/`, from its layout above."""
+    parts = validate_key(key).split("/")
+    if len(parts) < 3 or parts[0] != JOBS:
+        return ArtifactKind.other
+    rest = parts[2:]
+    if len(rest) == 1:
+        return _KIND_OF_FILE.get(rest[0], ArtifactKind.other)
+    return _KIND_OF_FOLDER.get(rest[0], ArtifactKind.other)
