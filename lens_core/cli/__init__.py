@@ -6,6 +6,9 @@ import click
 
 from lens_core import __version__
 from lens_core.cli.demo import demo
+from lens_core.cli.nerf import nerf
+from lens_core.cli.poses import poses
+from lens_core.cli.regress import regress
 from lens_core.cli.scene import scene
 
 
@@ -20,4 +23,7 @@ def main() -> None:
 
 
 main.add_command(demo)
+main.add_command(nerf)
+main.add_command(poses)
+main.add_command(regress)
 main.add_command(scene)

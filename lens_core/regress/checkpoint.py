@@ -1,0 +1,209 @@
+"""Safe CoordiNet checkpoints: safetensors weights plus JSON metadata, never a pickle.
+
+Files in the checkpoint folder:
+- `regress.safetensors`: the CoordiNet state dict (backbone, head, BatchNorm statistics).
+- `regress_optimizer.safetensors` (training runs): the optimiser's moments, for an exact resume.
+- `regress.json`: format name and version, the RegressConfig, the pose normalisation, the
+  epoch, the optimiser's hyper-parameters, the history and the last evaluation. Written
+  last, each file through a temporary name, so a folder with regress.json is complete.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, save_file
+
+from lens_core.cameras import SceneNormalization
+from lens_core.regress.config import RegressConfig
+from lens_core.regress.errors import RegressError
+from lens_core.regress.evaluate import PoseRegressor
+from lens_core.regress.model import CoordiNet
+
+FORMAT = "lens-coordinet-checkpoint"
+FORMAT_VERSION = 1
+METADATA_FILE = "regress.json"
+WEIGHTS_FILE = "regress.safetensors"
+OPTIMIZER_FILE = "regress_optimizer.safetensors"
+
+
+@dataclass
+class RegressCheckpoint:
+    """The metadata of a checkpoint (regress.json), validated."""
+
+    folder: Path
+    """The checkpoint folder."""
+    config: RegressConfig
+    """Network and training configuration."""
+    normalization: SceneNormalization
+    """Normalisation of the pose targets."""
+    epoch: int
+    """Epochs completed when it was saved."""
+    scene_name: str = ""
+    """Name of the real scene it was trained on."""
+    real_frames: int = 0
+    """Real training frames."""
+    synthetic_frames: int = 0
+    """Synthetic training frames, all synthetic scenes together."""
+    history: list[dict[str, Any]] = field(default_factory=list)
+    """One record per epoch (lens_core.regress.train.EpochRecord as a dict)."""
+    evaluation: dict[str, Any] | None = None
+    """The last evaluation (split, frames, median errors), if any."""
+    optimizer_groups: list[dict[str, Any]] | None = None
+    """The optimiser's param_groups (hyper-parameters), when its state was saved."""
+
+
+def save_checkpoint(
+    folder: str | Path, regressor: PoseRegressor, config: RegressConfig, epoch: int,
+    history: list[dict[str, Any]] | None = None, optimizer: torch.optim.Optimizer | None = None,
+    scene_name: str = "", real_frames: int = 0, synthetic_frames: int = 0, evaluation: dict[str, Any] | None = None,
+) -> Path:
+    """Write the regressor (and the optimiser state, for resume) into `folder`; returns the folder."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    weights = {name: value.detach().cpu().contiguous() for name, value in regressor.model.state_dict().items()}
+    _atomic(folder / WEIGHTS_FILE, lambda tmp: save_file(weights, str(tmp)))
+    groups = None
+    if optimizer is not None:
+        tensors, groups = _flatten_optimizer(optimizer)
+        _atomic(folder / OPTIMIZER_FILE, lambda tmp: save_file(tensors, str(tmp)))
+    metadata = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "config": config.to_dict(),
+        "normalization": regressor.normalization.to_dict(),
+        "epoch": int(epoch),
+        "scene_name": scene_name,
+        "real_frames": int(real_frames),
+        "synthetic_frames": int(synthetic_frames),
+        "history": list(history or []),
+        "evaluation": evaluation,
+        "optimizer_groups": groups,
+    }
+    _atomic(folder / METADATA_FILE, lambda tmp: tmp.write_text(json.dumps(metadata, indent=2)))
+    return folder
+
+
+def checkpoint_folder(path: str | Path) -> Path:
+    """The checkpoint folder for `path` (the folder, its regress.json or its regress.safetensors)."""
+    path = Path(path)
+    if path.is_file() and path.name in (METADATA_FILE, WEIGHTS_FILE):
+        path = path.parent
+    if not path.exists():
+        raise RegressError(path, "no such file or folder")
+    if not path.is_dir() or not (path / METADATA_FILE).is_file():
+        raise RegressError(
+            path, f"not a CoordiNet checkpoint: expected a folder with {METADATA_FILE} and {WEIGHTS_FILE}"
+        )
+    return path
+
+
+def has_checkpoint(folder: str | Path) -> bool:
+    """Whether `folder` holds a complete checkpoint."""
+    return (Path(folder) / METADATA_FILE).is_file()
+
+
+def read_checkpoint(path: str | Path) -> RegressCheckpoint:
+    """The validated metadata of the checkpoint at `path`."""
+    folder = checkpoint_folder(path)
+    meta_path = folder / METADATA_FILE
+    try:
+        data = json.loads(meta_path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise RegressError(meta_path, f"not valid JSON: {exc}") from None
+    if not isinstance(data, dict) or data.get("format") != FORMAT:
+        raise RegressError(meta_path, f"format: expected {FORMAT!r}")
+    if data.get("version") != FORMAT_VERSION:
+        raise RegressError(meta_path, f"version: expected {FORMAT_VERSION}, got {data.get('version')!r}")
+    for key in ("config", "normalization", "epoch"):
+        if key not in data:
+            raise RegressError(meta_path, f"missing key {key!r}")
+    try:
+        return RegressCheckpoint(
+            folder=folder,
+            config=RegressConfig.from_dict(data["config"]),
+            normalization=SceneNormalization.from_dict(data["normalization"]),
+            epoch=int(data["epoch"]),
+            scene_name=str(data.get("scene_name", "")),
+            real_frames=int(data.get("real_frames", 0)),
+            synthetic_frames=int(data.get("synthetic_frames", 0)),
+            history=list(data.get("history") or []),
+            evaluation=data.get("evaluation"),
+            optimizer_groups=data.get("optimizer_groups"),
+        )
+    except (KeyError, TypeError, ValueError) as exc:
+        raise RegressError(meta_path, f"invalid metadata: {exc}") from None
+
+
+def load_regressor(path: str | Path, device: torch.device | str = "cpu") -> PoseRegressor:
+    """Rebuild the regressor saved at `path`, in eval mode on `device`."""
+    checkpoint = read_checkpoint(path)
+    model = CoordiNet(checkpoint.config.model)
+    load_model_weights(model, checkpoint.folder / WEIGHTS_FILE)
+    return PoseRegressor(model.to(device).eval(), checkpoint.normalization)
+
+
+def load_model_weights(model: CoordiNet, path: Path) -> None:
+    """Load regress.safetensors into `model`, naming missing, unexpected or mis-shaped tensors."""
+    tensors = _read_safetensors(path)
+    expected = model.state_dict()
+    missing = sorted(set(expected) - set(tensors))
+    unexpected = sorted(set(tensors) - set(expected))
+    if missing or unexpected:
+        raise RegressError(path, f"tensors do not match the config: missing {missing[:4]}, unexpected {unexpected[:4]}")
+    for name, value in tensors.items():
+        if value.shape != expected[name].shape:
+            raise RegressError(path, f"{name}: shape {tuple(value.shape)} does not match {tuple(expected[name].shape)}")
+    model.load_state_dict(tensors)
+
+
+def load_optimizer_state(optimizer: torch.optim.Optimizer, checkpoint: RegressCheckpoint) -> bool:
+    """Restore the optimiser saved with `checkpoint`; False when it has none."""
+    path = checkpoint.folder / OPTIMIZER_FILE
+    if checkpoint.optimizer_groups is None or not path.is_file():
+        return False
+    tensors = _read_safetensors(path)
+    state: dict[int, dict[str, torch.Tensor]] = {}
+    for key, value in tensors.items():
+        _, index, name = key.split(".", 2)
+        state.setdefault(int(index), {})[name] = value
+    try:
+        optimizer.load_state_dict({"state": state, "param_groups": checkpoint.optimizer_groups})
+    except (KeyError, ValueError) as exc:
+        raise RegressError(path, f"optimiser state does not match the model: {exc}") from None
+    return True
+
+
+def _flatten_optimizer(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torch.Tensor], list[dict[str, Any]]]:
+    """Optimiser state -> ({"state.<param>.<name>": tensor}, JSON-able param_groups)."""
+    state_dict = optimizer.state_dict()
+    tensors = {}
+    for index, values in state_dict["state"].items():
+        for name, value in values.items():
+            tensor = value if isinstance(value, torch.Tensor) else torch.tensor(value)
+            tensors[f"state.{index}.{name}"] = tensor.detach().cpu().contiguous()
+    groups = [{k: list(v) if isinstance(v, tuple) else v for k, v in group.items()}
+              for group in state_dict["param_groups"]]
+    return tensors, groups
+
+
+def _read_safetensors(path: Path) -> dict[str, torch.Tensor]:
+    if not path.is_file():
+        raise RegressError(path, "file missing")
+    try:
+        return load_file(str(path))
+    except (SafetensorError, OSError, ValueError) as exc:
+        raise RegressError(path, f"not a readable safetensors file: {exc}") from None
+
+
+def _atomic(target: Path, write: Callable[[Path], object]) -> None:
+    tmp = target.with_name(target.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, target)

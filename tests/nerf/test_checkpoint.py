@@ -1,0 +1,119 @@
+"""Checkpoints: safetensors + JSON round trip, resume, and refusal of anything that needs unpickling."""
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+import torch
+
+from lens_core.cameras import Intrinsics
+from lens_core.nerf.checkpoint import NerfCheckpointError, load_checkpoint, save_checkpoint
+from lens_core.nerf.nerf_pl import import_nerf_pl
+from lens_core.nerf.renderer import NerfRenderer
+from lens_core.nerf.train import Trainer
+
+
+class CreatesFileWhenUnpickled:
+    """Unpickling an instance calls open(marker, "w"), creating the marker file."""
+
+    def __init__(self, marker):
+        self.marker = str(marker)
+
+    def __reduce__(self):
+        return (open, (self.marker, "w"))
+
+
+@pytest.mark.parametrize("encoding", ["frequency", "hash"])
+def test_save_load_round_trip_renders_identically(tmp_path, sphere_scene, tiny_config, encoding):
+    trainer = Trainer(sphere_scene, tiny_config("marching", encoding=encoding), device="cpu", progress=False)
+    trainer.train_step()
+    folder = save_checkpoint(tmp_path / "ck", trainer.model, trainer.bounds, sphere_scene.name)
+    metadata = json.loads((folder / "checkpoint.json").read_text())
+    assert metadata["format"] == "lens-nerfw-checkpoint" and metadata["version"] == 1
+    assert metadata["appearance_count"] == 5 and metadata["appearance_ids"] == [10, 11, 12, 13, 14]
+    assert metadata["bounds"]["normalization"]["scale"] == trainer.bounds.normalization.scale
+    loaded = load_checkpoint(folder)
+    camera = Intrinsics.from_fov(6, 5, 50.0)
+    before = NerfRenderer(trainer.model, trainer.bounds, device="cpu").render_view(sphere_scene.poses[1], camera, 12)
+    after = NerfRenderer(loaded.model, loaded.bounds, device="cpu").render_view(sphere_scene.poses[1], camera, 12)
+    assert np.array_equal(before.rgb, after.rgb) and np.array_equal(before.depth, after.depth)
+    assert torch.equal(loaded.model.occupancy.occupancy, trainer.model.occupancy.occupancy)
+
+
+def test_resume_continues_exactly(tmp_path, sphere_scene, tiny_config):
+    # lr == lr_final in the tiny config, so the schedule does not depend on the total iterations.
+    straight = Trainer(sphere_scene, tiny_config("marching", iterations=6), device="cpu", progress=False)
+    straight.fit()
+    first = Trainer(sphere_scene, tiny_config("marching", iterations=3), out=tmp_path / "run", device="cpu",
+                    progress=False)
+    first.fit()
+    resumed = Trainer.resume(tmp_path / "run", sphere_scene, tiny_config("marching", iterations=6), progress=False)
+    assert resumed.step == 3
+    resumed.fit()
+    for name, value in straight.model.state_dict().items():
+        assert torch.equal(value, resumed.model.state_dict()[name]), name
+    with pytest.raises(NerfCheckpointError, match="only the train section"):
+        Trainer.resume(tmp_path / "run", sphere_scene, tiny_config("hierarchical"), progress=False)
+
+
+def test_not_a_checkpoint_is_a_clear_error(tmp_path):
+    text = tmp_path / "notes.txt"
+    text.write_text("hello")
+    with pytest.raises(NerfCheckpointError, match="notes.txt: not a LENS NeRF checkpoint"):
+        load_checkpoint(text)
+    with pytest.raises(NerfCheckpointError, match="missing.ckpt: no such file"):
+        load_checkpoint(tmp_path / "missing.ckpt")
+    broken = tmp_path / "broken"
+    broken.mkdir()
+    (broken / "checkpoint.json").write_text("{not json")
+    with pytest.raises(NerfCheckpointError, match="checkpoint.json: not valid JSON"):
+        load_checkpoint(broken)
+    (broken / "checkpoint.json").write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(NerfCheckpointError, match="format: expected 'lens-nerfw-checkpoint'"):
+        load_checkpoint(broken)
+    with pytest.raises(NerfCheckpointError, match="notes.txt: not a PyTorch checkpoint"):
+        import_nerf_pl(text)
+
+
+def test_mismatched_weights_are_named(tmp_path, sphere_scene, tiny_config):
+    trainer = Trainer(sphere_scene, tiny_config(), device="cpu", progress=False)
+    folder = save_checkpoint(tmp_path / "ck", trainer.model, trainer.bounds)
+    metadata = json.loads((folder / "checkpoint.json").read_text())
+    metadata["config"]["field"]["width"] = 32
+    (folder / "checkpoint.json").write_text(json.dumps(metadata))
+    # Saved with width 16: the coarse colour layer reads 16 + 15 (2 direction frequencies) = 31 inputs,
+    # the edited config expects 32 + 15 = 47. The first such tensor in name order is named.
+    with pytest.raises(NerfCheckpointError, match=r"model.safetensors: coarse.colour_hidden.weight: shape \(8, 31\) "
+                                                  r"does not match \(8, 47\)"):
+        load_checkpoint(folder)
+
+
+def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
+    live_marker = tmp_path / "proof_payload_is_live"
+    pickle.loads(pickle.dumps(CreatesFileWhenUnpickled(live_marker)))
+    assert live_marker.exists()  # the payload really creates a file when unpickled
+
+    marker = tmp_path / "pwned"
+    raw = tmp_path / "evil.ckpt"
+    raw.write_bytes(pickle.dumps({"state_dict": CreatesFileWhenUnpickled(marker)}))
+    zipped = tmp_path / "evil_zip.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": CreatesFileWhenUnpickled(marker)}, zipped)
+    disguised = tmp_path / "disguised"
+    disguised.mkdir()
+    (disguised / "checkpoint.json").write_text(json.dumps({
+        "format": "lens-nerfw-checkpoint", "version": 1, "config": {}, "bounds": {
+            "normalization": {"centre": [0, 0, 0], "scale": 1.0}, "near": 0.1, "far": 1.0, "aabb": [0, 0, 0, 1, 1, 1]},
+        "appearance_ids": [0]}))
+    (disguised / "model.safetensors").write_bytes(raw.read_bytes())
+
+    for path in (raw, zipped, disguised):
+        with pytest.raises(NerfCheckpointError):
+            load_checkpoint(path)
+    with pytest.raises(NerfCheckpointError, match="not a PyTorch checkpoint"):
+        import_nerf_pl(raw)
+    with pytest.raises(NerfCheckpointError, match="refused: loading it would run code"):
+        import_nerf_pl(zipped)
+    with pytest.raises(NerfCheckpointError, match="model.safetensors: not a readable safetensors file"):
+        load_checkpoint(disguised)
+    assert not marker.exists()
