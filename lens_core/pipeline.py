@@ -1,42 +1,57 @@
 """The LENS pipeline, embedded and in one process (`lens demo`, `lens pipeline`).
 
-Stages, in order: scene -> (NeRF-W -> density volume -> virtual cameras -> renders ->
-CoordiNet -> report, as those steps land). Each stage writes under `out/` and returns a
-small record; the report lists them.
+Stages, in order (paper sec. 3): scene -> NeRF-W -> density volume + virtual cameras ->
+renders of the virtual views. Each stage writes under `out/` and returns a StageRecord;
+the report lists them as markdown and JSON.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import torch
+
 from lens_core.contact_sheet import contact_sheet, save_png
 from lens_core.datasets import Scene, load_scene
+from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
+from lens_core.lens.plan import LensPlan, plan_virtual_views, save_plan
+from lens_core.lens.presets import lens_preset
+from lens_core.nerf.config import NerfConfig
+from lens_core.nerf.config import preset as nerf_preset
+from lens_core.nerf.renderer import NerfRenderer, iter_pose_query, scene_sigma_fn
+from lens_core.nerf.train import Trainer
+
+SYNTHETIC_FOLDER = "lens_views"
 
 
 @dataclass(frozen=True)
-class DemoConfig:
-    """The demo: a toy world run through every pipeline stage on CPU-sized presets."""
+class PipelineConfig:
+    """One pipeline run on any scene."""
 
-    out: Path = Path("demo_output")
-    """Folder for every output."""
-    world: str = "outdoor"
-    """Toy-world preset: "outdoor" (2D plane) or "indoor" (3D)."""
-    n_train: int = 60
-    """Training frames (the biased video trajectory)."""
-    n_test: int = 20
-    """Test frames (a different path)."""
-    width: int = 160
-    """Image width in pixels."""
-    height: int = 120
-    """Image height in pixels."""
+    nerf_preset: str = "fast"
+    """NeRF-W preset ("fast" for CPUs, "paper" for nerf_pl's defaults)."""
+    nerf_seconds: float = 240.0
+    """Wall-time budget of NeRF-W training."""
+    nerf_downscale: int = 1
+    """Train the NeRF on images shrunk by this factor."""
+    lens_preset: str | None = None
+    """LENS preset "outdoor" or "indoor"; None picks indoor for 7-Scenes, outdoor otherwise."""
+    lens_overrides: dict = field(default_factory=dict)
+    """Any LENS parameter by name (e.g. {"resolution": 32, "views_per_image": 2})."""
+    render_chunk: int = 8192
+    """Rays per rendering chunk (bounds memory)."""
     seed: int = 0
-    """Seed for the world and every random step."""
+    """Seed for every random step."""
     progress: bool | None = None
     """Progress bars: None shows them on a terminal only."""
+    device: str | None = None
+    """Torch device; None picks CUDA when present."""
 
 
 @dataclass(frozen=True)
@@ -71,34 +86,134 @@ class PipelineReport:
         return path
 
 
+def _timed(name: str, run: Callable[[], tuple[object, dict[str, str], dict[str, float]]]) -> tuple[object, StageRecord]:
+    start = time.perf_counter()
+    result, outputs, numbers = run()
+    return result, StageRecord(name, time.perf_counter() - start, outputs, numbers)
+
+
 def scene_stage(scene: Scene, out: Path, progress: bool | None) -> tuple[Scene, StageRecord]:
     """Write the scene to disk as nerfstudio json + PNGs, read it back, and draw a preview."""
-    start = time.perf_counter()
-    folder = out / "scene"
-    write_scene(scene, folder, progress=progress)
-    loaded = load_scene(folder)
-    preview = [loaded.image(int(i)) for i in loaded.indices("train")[:: max(1, len(loaded) // 16)][:8]]
-    preview += [loaded.image(int(i)) for i in loaded.indices("test")[:4]]
-    sheet = save_png(contact_sheet(preview, columns=4), out / "scene_preview.png")
-    summary = loaded.summary()
-    record = StageRecord(
-        name="scene",
-        seconds=time.perf_counter() - start,
-        outputs={"scene": str(folder / "transforms.json"), "preview": str(sheet)},
-        numbers={"train_frames": summary["splits"].get("train", 0), "test_frames": summary["splits"].get("test", 0)},
+
+    def run():
+        folder = out / "scene"
+        write_scene(scene, folder, progress=progress)
+        loaded = load_scene(folder)
+        train, test = loaded.indices("train"), loaded.indices("test")
+        preview = [loaded.image(int(i)) for i in train[:: max(1, len(train) // 8)][:8]]
+        preview += [loaded.image(int(i)) for i in test[:4]]
+        sheet = save_png(contact_sheet(preview, columns=4), out / "scene_preview.png")
+        outputs = {"scene": str(folder / "transforms.json"), "preview": str(sheet)}
+        return loaded, outputs, {"train_frames": len(train), "test_frames": len(test)}
+
+    return _timed("scene", run)
+
+
+def nerf_stage(scene: Scene, out: Path, config: PipelineConfig) -> tuple[Trainer, StageRecord]:
+    """Train NeRF-W on the training frames within the time budget; evaluate on held-out ones."""
+
+    def run():
+        base: NerfConfig = nerf_preset(config.nerf_preset)
+        nerf_config = base.replace(
+            train=dataclasses.replace(
+                base.train, max_seconds=config.nerf_seconds, seed=config.seed, downscale=config.nerf_downscale
+            )
+        )
+        trainer = Trainer(scene, nerf_config, out=out / "nerf", device=config.device, progress=config.progress)
+        result = trainer.fit()
+        numbers = {"steps": result.steps, "train_rays_per_s": round(result.rays_per_second, 1)}
+        if result.eval is not None:
+            numbers["test_psnr_db"] = round(result.eval.psnr_db, 2)
+        return trainer, {"checkpoint": str(result.checkpoint)}, numbers
+
+    return _timed("nerf", run)
+
+
+def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig) -> tuple[LensPlan, StageRecord]:
+    """Density volume from the NeRF's own density, then the virtual cameras (LENS sec. 3.2-3.4)."""
+
+    def run():
+        name = config.lens_preset or ("indoor" if _is_indoor(scene) else "outdoor")
+        sigma_fn = scene_sigma_fn(trainer.model.eval(), trainer.bounds)
+        plan = plan_virtual_views(scene, sigma_fn, lens_preset(name, **config.lens_overrides), seed=config.seed,
+                                  progress=config.progress)
+        files = save_plan(plan, out / "poses")
+        outputs = {"pose_query": str(files.pose_query), "top_down": str(files.top_down_png)}
+        numbers = {"virtual_cameras": len(plan.cameras), "dense_points": 0 if plan.volume is None else len(plan.volume)}
+        return plan, outputs, numbers
+
+    return _timed("lens", run)
+
+
+def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineConfig) -> tuple[Path, StageRecord]:
+    """Render every virtual view with the NeRF into a loadable synthetic dataset (transforms.json)."""
+
+    def run():
+        folder = out / SYNTHETIC_FOLDER
+        renderer = NerfRenderer(trainer.model, trainer.bounds, chunk=config.render_chunk, device=config.device)
+        thumbnails = []
+        with torch.no_grad():
+            for k, (name, view) in enumerate(iter_pose_query(renderer, plan.query, progress=bool(config.progress))):
+                save_png(view.rgb, folder / name)
+                if k < 16:
+                    thumbnails.append(view.rgb)
+        query = plan.query
+        manifest = write_transforms_json(folder / "transforms.json", query.names, query.poses, query.intrinsics,
+                                         metric_scale=query.metric_scale)
+        sheet = save_png(contact_sheet(thumbnails, columns=4), out / "lens_views_preview.png")
+        return manifest, {"dataset": str(manifest), "preview": str(sheet)}, {"views": len(query)}
+
+    return _timed("render", run)
+
+
+def run_pipeline(scene: Scene, out: Path, config: PipelineConfig) -> PipelineReport:
+    """NeRF-W, virtual cameras and their renders for `scene`; returns the written report."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    trainer, nerf_record = nerf_stage(scene, out, config)
+    plan, lens_record = lens_stage(scene, trainer, out, config)
+    _, render_record = render_stage(plan, trainer, out, config)
+    report = PipelineReport(stages=(nerf_record, lens_record, render_record), out=out)
+    report.write()
+    return report
+
+
+def _is_indoor(scene: Scene) -> bool:
+    return scene.source_format == "7scenes"
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The demo: a toy world run through every pipeline stage on CPU-sized presets."""
+
+    out: Path = Path("demo_output")
+    """Folder for every output."""
+    world: str = "outdoor"
+    """Toy-world preset: "outdoor" (2D plane) or "indoor" (3D)."""
+    n_train: int = 60
+    """Training frames (the biased video trajectory)."""
+    n_test: int = 20
+    """Test frames (a different path)."""
+    width: int = 80
+    """Image width in pixels."""
+    height: int = 60
+    """Image height in pixels."""
+    pipeline: PipelineConfig = field(
+        default_factory=lambda: PipelineConfig(nerf_seconds=180.0, lens_overrides={"resolution": 32})
     )
-    return loaded, record
+    """Pipeline settings; the outdoor grid uses r_v = 32 (B+ is only 2 m tall on the plane)."""
 
 
 def run_demo(config: DemoConfig) -> PipelineReport:
     """Run the pipeline on a freshly generated toy world."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    world_scene = make_scene(
-        config.world, n_train=config.n_train, n_test=config.n_test, width=config.width, height=config.height,
-        seed=config.seed,
-    )
-    _, scene_record = scene_stage(world_scene, out, config.progress)
-    report = PipelineReport(stages=(scene_record,), out=out)
+    seed = config.pipeline.seed
+    world_scene = make_scene(config.world, n_train=config.n_train, n_test=config.n_test, width=config.width,
+                             height=config.height, seed=seed)
+    scene, scene_record = scene_stage(world_scene, out, config.pipeline.progress)
+    pipeline_config = dataclasses.replace(config.pipeline, lens_preset=config.pipeline.lens_preset or config.world)
+    pipeline = run_pipeline(scene, out, pipeline_config)
+    report = PipelineReport(stages=(scene_record, *pipeline.stages), out=out)
     report.write()
     return report

@@ -123,7 +123,7 @@ def _build_main() -> LensGroup:
         params=list(core.params),
         context_settings=core.context_settings,
         commands={**core.commands, "admin": admin, "serve": serve},
-        lazy_commands={},
+        lazy_commands={"worker": "workers.cli:worker", "trainer": "workers.cli:trainer"},
     )
 
 

@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import click
-
-from lens_core.pipeline import DemoConfig, run_demo
 
 
 @click.command()
@@ -15,11 +14,17 @@ from lens_core.pipeline import DemoConfig, run_demo
 @click.option("--world", type=click.Choice(["outdoor", "indoor"]), default="outdoor", show_default=True,
               help="Toy-world preset.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for the world and every random step.")
-def demo(out: Path, world: str, seed: int) -> None:
+@click.option("--nerf-seconds", type=click.FloatRange(min=1), default=None,
+              help="Wall-time budget for NeRF-W training (default: the demo preset's).")
+def demo(out: Path, world: str, seed: int, nerf_seconds: float | None) -> None:
     """Run the LENS pipeline on a procedural toy world: local files only, no services.
 
     Writes the scene, every stage's outputs and report.md under --out.
     """
-    report = run_demo(DemoConfig(out=out, world=world, seed=seed))
+    from lens_core.pipeline import DemoConfig, run_demo  # torch is imported only when the demo runs
+
+    pipeline = DemoConfig().pipeline
+    pipeline = dataclasses.replace(pipeline, seed=seed, nerf_seconds=nerf_seconds or pipeline.nerf_seconds)
+    report = run_demo(DemoConfig(out=out, world=world, pipeline=pipeline))
     click.echo(report.to_markdown())
     click.echo(f"report: {out / 'report.md'}")

@@ -4,7 +4,12 @@ scenes/{scene_id}/archive.{zip|tar}        the uploaded scene archive
 scenes/{scene_id}/manifest.json            written last, after the archive
 jobs/{job_id}/checkpoint/{name}            NeRF-W checkpoint (safetensors + JSON metadata)
 jobs/{job_id}/poses.json                   virtual camera poses of a `poses` job
+jobs/{job_id}/lens/{name}                  the rest of a `poses` job's plan (volume, summary)
+jobs/{job_id}/render/query.json            the poses a render job renders (intrinsics, appearance resolved)
+jobs/{job_id}/render/chunks/{index:06d}.json  timings of one render chunk
 jobs/{job_id}/views/{index:06d}.png        rendered views
+jobs/{job_id}/transforms.json              the rendered views as a nerfstudio scene (file paths views/...)
+jobs/{job_id}/virtual_poses.txt            the rendered views' poses, Cambridge Landmarks format
 jobs/{job_id}/dataset.json                 dataset manifest (real + synthetic frames)
 jobs/{job_id}/regressor/{name}             CoordiNet weights
 jobs/{job_id}/metrics.json                 regressor metrics
@@ -69,14 +74,44 @@ def checkpoint_key(job_id: str, name: str = "model.safetensors") -> str:
     return f"{job_prefix(job_id)}checkpoint/{_id(name)}"
 
 
+def checkpoint_prefix(job_id: str) -> str:
+    return f"{job_prefix(job_id)}checkpoint/"
+
+
 def poses_key(job_id: str) -> str:
     return f"{job_prefix(job_id)}poses.json"
+
+
+def lens_output_key(job_id: str, name: str) -> str:
+    return f"{job_prefix(job_id)}lens/{_id(name)}"
+
+
+def render_query_key(job_id: str) -> str:
+    return f"{job_prefix(job_id)}render/query.json"
+
+
+def chunk_report_key(job_id: str, index: int) -> str:
+    if index < 0:
+        raise InvalidKey(f"chunk index {index}: must be >= 0")
+    return f"{job_prefix(job_id)}render/chunks/{index:06d}.json"
+
+
+def views_prefix(job_id: str) -> str:
+    return f"{job_prefix(job_id)}views/"
 
 
 def view_key(job_id: str, index: int) -> str:
     if index < 0:
         raise InvalidKey(f"view index {index}: must be >= 0")
-    return f"{job_prefix(job_id)}views/{index:06d}.png"
+    return f"{views_prefix(job_id)}{index:06d}.png"
+
+
+def transforms_key(job_id: str) -> str:
+    return f"{job_prefix(job_id)}transforms.json"
+
+
+def cambridge_poses_key(job_id: str) -> str:
+    return f"{job_prefix(job_id)}virtual_poses.txt"
 
 
 def dataset_manifest_key(job_id: str) -> str:
@@ -104,6 +139,8 @@ _KIND_OF_FOLDER = {
 _KIND_OF_FILE = {
     "poses.json": ArtifactKind.poses,
     "dataset.json": ArtifactKind.dataset_manifest,
+    "transforms.json": ArtifactKind.dataset_manifest,
+    "virtual_poses.txt": ArtifactKind.dataset_manifest,
     "metrics.json": ArtifactKind.metrics,
     "manifest.json": ArtifactKind.manifest,
 }

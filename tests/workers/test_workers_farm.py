@@ -1,0 +1,187 @@
+"""The farm end to end, as real processes: Redis, uvicorn serving the API, two gpu workers, one cpu worker, the
+trainer service and moto's S3 server over HTTP. A `pipeline` job on a micro toy world goes from upload to a
+trained CoordiNet; a render job is cancelled half-way."""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import select
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from farm import Farm, scene_archive  # noqa: E402
+
+from lens_core.cameras import opengl_to_opencv  # noqa: E402
+from lens_core.datasets.cambridge import read_pose_lines  # noqa: E402
+from services.db import RenderChunk  # noqa: E402
+from services.storage.keys import view_key  # noqa: E402
+
+pytestmark = pytest.mark.slow
+
+TRAIN_FRAMES, TEST_FRAMES = 8, 4
+VIRTUAL_VIEWS, CHUNK_SIZE = 16, 4
+PIPELINE_TIMEOUT_S = 150
+
+
+def pipeline_body(scene_id: str) -> dict:
+    """A micro pipeline: 4 NeRF steps, 16 virtual cameras on a coarse density grid, 32x24 views in chunks of 4,
+    one epoch of a MobileNet CoordiNet."""
+    return {
+        "kind": "pipeline",
+        "scene_id": scene_id,
+        "nerf": {"preset": "small", "steps": 4},
+        "poses": {
+            "parameters": {"grid": "2d", "r_v": 8, "t_sigma": 20.0, "d_max_m": 8.0, "d_sigma_m": 1.0,
+                           "e_max_m": 1.0, "theta_deg": 15.0},
+            "n": VIRTUAL_VIEWS,
+            "seed": 0,
+        },
+        "render": {"resolution": {"width": 32, "height": 24}, "chunk_size": CHUNK_SIZE},
+        "regressor": {"backbone": "mobilenet_v3_small", "epochs": 1, "batch_size": 8},
+    }
+
+
+@pytest.fixture(scope="module")
+def farm(tmp_path_factory):
+    farm = Farm(tmp_path_factory.mktemp("farm"))
+    yield farm
+    farm.stop()
+
+
+@pytest.fixture(scope="module")
+def scene_id(farm, tmp_path_factory):
+    from lens_core.datasets.toyworld import make_scene, write_scene
+
+    folder = tmp_path_factory.mktemp("toyworld")
+    write_scene(make_scene("outdoor", n_train=TRAIN_FRAMES, n_test=TEST_FRAMES, width=32, height=24), folder,
+                progress=False)
+    scene_id = farm.upload_scene(scene_archive(folder), "micro-toyworld")
+    scene = farm.wait_scene(scene_id)
+    assert scene["validation"]["status"] == "valid", scene
+    return scene_id
+
+
+@pytest.fixture(scope="module")
+def pipeline_job(farm, scene_id):
+    started = time.monotonic()
+    job_id = farm.submit(pipeline_body(scene_id))
+    job = farm.wait_job(job_id, PIPELINE_TIMEOUT_S)
+    assert job["state"] == "succeeded", f"{job}\n{farm.logs()}"
+    job["wall_s"] = time.monotonic() - started
+    return job
+
+
+def test_scene_validation_fills_the_record(farm, scene_id):
+    scene = farm.client.get(f"/v1/scenes/{scene_id}").json()
+    assert scene["frames"] == TRAIN_FRAMES + TEST_FRAMES
+    assert scene["split_sizes"] == {"train": TRAIN_FRAMES, "test": TEST_FRAMES}
+    assert scene["metric_scale"] == 1.0
+    # The outdoor toy world's cameras walk at eye height, 1.6 m, on the ground plane z = 0.
+    assert scene["bounds"]["min"][2] == pytest.approx(1.6) and scene["bounds"]["max"][2] == pytest.approx(1.6)
+
+
+def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_job):
+    job_id = pipeline_job["id"]
+    assert [stage["state"] for stage in pipeline_job["stages"]] == ["succeeded"] * 4
+    assert pipeline_job["stage"] == "train_regressor" and pipeline_job["error"] is None
+    render_stage = pipeline_job["stages"][2]
+    assert render_stage["progress"]["done"] == render_stage["progress"]["total"] == VIRTUAL_VIEWS
+
+    # Every rendered view is in S3 exactly once, under its deterministic key, and nothing else is under views/.
+    view_keys = farm.s3_keys(f"jobs/{job_id}/views/")
+    assert sorted(view_keys) == [view_key(job_id, i) for i in range(VIRTUAL_VIEWS)]
+
+    # The manifest lists them with the poses the poses stage chose.
+    store = farm.store()
+    pose_query = json.loads(store.get_bytes(f"jobs/{job_id}/poses.json"))
+    planned = np.array([frame["c2w"] for frame in pose_query["frames"]])  # (16, 4, 4)
+    assert planned.shape == (VIRTUAL_VIEWS, 4, 4)
+    dataset = json.loads(store.get_bytes(f"jobs/{job_id}/dataset.json"))
+    synthetic = dataset["metadata"]["synthetic"]
+    assert [frame["key"] for frame in synthetic["frames"]] == [view_key(job_id, i) for i in range(VIRTUAL_VIEWS)]
+    np.testing.assert_allclose(np.array([frame["c2w"] for frame in synthetic["frames"]]), planned, atol=1e-12)
+    listed = {item["key"] for item in dataset["objects"]}
+    assert listed >= set(view_keys) | {f"jobs/{job_id}/transforms.json", f"jobs/{job_id}/virtual_poses.txt"}
+    transforms = json.loads(store.get_bytes(f"jobs/{job_id}/transforms.json"))
+    assert [frame["file_path"] for frame in transforms["frames"]] == [f"views/{i:06d}.png" for i in range(16)]
+    from_json = np.stack([opengl_to_opencv(np.array(frame["transform_matrix"])) for frame in transforms["frames"]])
+    np.testing.assert_allclose(from_json, planned, atol=1e-9)
+    cambridge = farm.workdir / "virtual_poses.txt"
+    cambridge.write_bytes(store.get_bytes(f"jobs/{job_id}/virtual_poses.txt"))
+    np.testing.assert_allclose(np.stack([pose for _, _, pose in read_pose_lines(cambridge)]), planned, atol=1e-6)
+    real = dataset["metadata"]["real"]
+    assert len(real["splits"]["train"]) == TRAIN_FRAMES and len(real["splits"]["test"]) == TEST_FRAMES
+
+    # The trainer stored its metrics, evaluated on the scene's 4 test frames, trained on 8 real + 16 synthetic.
+    metrics = json.loads(store.get_bytes(f"jobs/{job_id}/metrics.json"))
+    assert metrics["frames"] == TEST_FRAMES and metrics["split"] == "test"
+    assert metrics["real_frames"] == TRAIN_FRAMES and metrics["synthetic_frames"] == VIRTUAL_VIEWS
+    assert np.isfinite(metrics["median_translation_m"]) and 0 <= metrics["median_rotation_deg"] <= 180
+    artifacts = {item["name"]: item["kind"] for item in farm.client.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]}
+    assert artifacts["regressor/regress.safetensors"] == "regressor" and artifacts["plots/error_cdf.png"] == "plot"
+    assert artifacts["checkpoint/model.safetensors"] == "checkpoint" and artifacts["manifest.json"] == "manifest"
+
+    # Both gpu workers rendered: 16 views in 4 chunks, each finished on its first attempt.
+    database = farm.database()
+    try:
+        with database.session() as session:
+            chunks = session.scalars(select(RenderChunk).where(RenderChunk.job_id == job_id)).all()
+            rows = [(chunk.state, chunk.attempts, chunk.worker.split("@")[0]) for chunk in chunks]
+    finally:
+        database.dispose()
+    assert len(rows) == VIRTUAL_VIEWS // CHUNK_SIZE
+    assert {(state, attempts) for state, attempts, _ in rows} == {("succeeded", 1)}
+    assert {worker for _, _, worker in rows} == {"gpu1", "gpu2"}, rows
+    print(f"pipeline wall time {pipeline_job['wall_s']:.1f} s; chunks by worker {sorted(w for *_, w in rows)}")
+
+
+def test_cancelled_render_stops_within_one_view_and_keeps_its_views(farm, pipeline_job):
+    # 24 views at 64x48 (about 0.5 s each on these cores) in 2 chunks of 12, one per gpu worker: the 16 virtual
+    # poses of the pipeline, then the first 8 again.
+    planned = json.loads(farm.store().get_bytes(f"jobs/{pipeline_job['id']}/poses.json"))["frames"]
+    poses = [frame["c2w"] for frame in (planned * 2)[:24]]
+    job_id = farm.submit({"kind": "render", "checkpoint": {"job_id": pipeline_job["id"]}, "poses": poses,
+                          "resolution": {"width": 64, "height": 48}, "chunk_size": 12})
+    deadline = time.monotonic() + 90
+    while farm.job(job_id)["progress"]["done"] < 3:
+        assert time.monotonic() < deadline, f"{farm.job(job_id)}\n{farm.logs()}"
+        time.sleep(0.05)
+    cancelled = farm.client.post(f"/v1/jobs/{job_id}/cancel")
+    assert cancelled.status_code == 200 and cancelled.json()["state"] == "cancelled"
+    at_cancel = set(farm.s3_keys(f"jobs/{job_id}/views/"))  # every view stored once the flag was up
+
+    database = farm.database()
+    try:
+        deadline = time.monotonic() + 30
+        while True:  # wait for the running chunks to see the flag
+            with database.session() as session:
+                chunks = session.scalars(select(RenderChunk).where(RenderChunk.job_id == job_id)).all()
+                states = {chunk.index: (chunk.state, chunk.first_pose, chunk.pose_count) for chunk in chunks}
+            if all(state != "running" for state, _, _ in states.values()):
+                break
+            assert time.monotonic() < deadline, states
+            time.sleep(0.1)
+    finally:
+        database.dispose()
+    time.sleep(0.5)
+    final = set(farm.s3_keys(f"jobs/{job_id}/views/"))
+    job = farm.job(job_id)
+    assert job["state"] == "cancelled" and all(stage["state"] == "cancelled" for stage in job["stages"])
+    assert {state for state, _, _ in states.values()} == {"cancelled"}
+    # Views finished before the cancel are kept; each chunk rendered at most the one view it was on.
+    assert at_cancel <= final and len(final) < 24
+    for _, first, count in states.values():
+        in_chunk = {view_key(job_id, i) for i in range(first, first + count)}
+        assert len(final & in_chunk) - len(at_cancel & in_chunk) <= 1
+        # Views land in order: what a chunk kept is a prefix of its poses.
+        assert final & in_chunk == {view_key(job_id, i) for i in range(first, first + len(final & in_chunk))}
+    # The progress counted exactly the views stored.
+    assert job["progress"]["done"] == len(final)
+    listed = {item["key"] for item in farm.client.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]}
+    assert final <= listed

@@ -1,0 +1,87 @@
+"""Job state transitions: each is one conditional UPDATE, so a cancel is never overwritten and a stage finishes
+exactly once; the pipeline entry and a redelivered stage send the right next task."""
+
+from __future__ import annotations
+
+from sqlalchemy import update
+
+from services.contracts import PIPELINE_STAGES, JobKind, JobState, Queue, TaskName
+from services.db import Job, JobStage, RenderChunk, utcnow
+from workers import jobstate
+from workers.render_cache import RenderCache
+
+
+def test_a_stage_finishes_exactly_once(workers):
+    job_id = workers.add_job(JobKind.render.value, {}, ("render",))
+    with workers.db.session() as session:
+        assert jobstate.mark_running(session, job_id, "render", utcnow())
+    outcomes = []
+    for _ in range(2):  # two finalisers, one after the other's commit
+        with workers.db.session() as session:
+            outcomes.append(jobstate.finish_stage(session, job_id, "render", None, utcnow()))
+    assert outcomes == [True, False]
+
+
+def test_a_cancel_is_never_overwritten(workers):
+    job_id = workers.add_job(JobKind.nerf_train.value, {}, ("nerf_train",))
+    with workers.db.session() as session:
+        assert jobstate.mark_running(session, job_id, "nerf_train", utcnow())
+        session.execute(update(Job).where(Job.id == job_id).values(state=JobState.cancelled.value))  # the API
+        session.execute(update(JobStage).where(JobStage.job_id == job_id).values(state=JobState.cancelled.value))
+    with workers.db.session() as session:
+        assert not jobstate.mark_running(session, job_id, "nerf_train", utcnow())
+        assert not jobstate.finish_stage(session, job_id, "nerf_train", None, utcnow())
+        assert not jobstate.succeed_job(session, job_id, utcnow())
+        assert not jobstate.fail_job(session, job_id, "nerf_train", "worker_error", "late", utcnow())
+    job = workers.job(job_id)
+    assert (job.state, job.error_reason, job.attempts) == ("cancelled", None, 1)
+
+
+def test_claiming_a_chunk_counts_attempts(workers):
+    job_id = workers.add_job(JobKind.render.value, {}, ("render",))
+    with workers.db.session() as session:
+        assert jobstate.ensure_chunks(session, job_id, pose_count=10, chunk_size=4) == 3  # 4 + 4 + 2 poses
+    with workers.db.session() as session:
+        assert jobstate.ensure_chunks(session, job_id, pose_count=10, chunk_size=4) == 3  # kept, not doubled
+        first = jobstate.claim_chunk(session, job_id, 2, "w1", utcnow())
+    assert (first.first_pose, first.pose_count, first.attempts, first.last_error) == (8, 2, 1, None)
+    with workers.db.session() as session:  # the worker was lost; the broker hands the chunk to another one
+        again = jobstate.claim_chunk(session, job_id, 2, "w2", utcnow())
+        assert again.attempts == 2
+        assert jobstate.end_chunk(session, job_id, 2, JobState.succeeded, utcnow())
+        assert jobstate.claim_chunk(session, job_id, 2, "w3", utcnow()) is None  # finished chunks stay finished
+        assert jobstate.unfinished_chunks(session, job_id) == 2
+        worker = session.get(RenderChunk, 3).worker
+    assert worker == "w2"
+
+
+def test_the_pipeline_entry_sends_the_first_stage(workers):
+    job_id = workers.add_job(JobKind.pipeline.value, {}, PIPELINE_STAGES)
+    workers.run(TaskName.pipeline.value, job_id=job_id)
+    job = workers.job(job_id)
+    assert (job.state, job.stage, job.attempts) == ("running", "nerf_train", 0)  # nerf_train has not started yet
+    assert workers.sent(Queue.gpu) == [("lens.nerf_train", {"job_id": job_id})]
+
+
+def test_a_redelivered_stage_that_had_finished_sends_the_next_one_again(workers):
+    # The poses stage succeeded but its worker died before sending the render stage: a redelivery sends it.
+    job_id = workers.add_job(JobKind.pipeline.value, {}, PIPELINE_STAGES, state=JobState.running.value)
+    with workers.db.session() as session:
+        session.execute(update(JobStage).where(JobStage.job_id == job_id, JobStage.position < 2)
+                        .values(state=JobState.succeeded.value))
+    workers.run(TaskName.poses.value, job_id=job_id)
+    assert workers.sent(Queue.cpu) == [("lens.plan_render", {"job_id": job_id})]
+    with workers.db.session() as session:  # once render has started, a redelivery sends nothing
+        session.execute(update(JobStage).where(JobStage.job_id == job_id, JobStage.name == "render")
+                        .values(state=JobState.running.value))
+    workers.run(TaskName.poses.value, job_id=job_id)
+    assert workers.sent(Queue.cpu) == []
+
+
+def test_render_cache_drops_the_least_recently_used():
+    loaded = []
+    cache = RenderCache(2, lambda key: loaded.append(key) or key.upper())
+    assert [cache.get(key) for key in ("a", "b", "a", "c", "b")] == ["A", "B", "A", "C", "B"]
+    # a, b loaded; a hit (b is now oldest); c evicts b; b is loaded again and evicts a.
+    assert loaded == ["a", "b", "c", "b"] and "a" not in cache and len(cache) == 2
+    assert (cache.stats.hits, cache.stats.loads, cache.stats.evictions) == (1, 4, 2)

@@ -1,0 +1,394 @@
+"""The base task of every farm task: job state is handled here, once.
+
+A task receives ids only (a `services.contracts` payload). `JobTask.__call__`:
+
+1. validates the payload and loads the job; a job that finished or was cancelled is skipped;
+2. for a task that opens its stage: waits (by retrying) for the jobs it depends on, then marks the job and the
+   stage running and counts one more attempt;
+3. runs the adapter `run(ctx) -> Outcome` (a thin call into lens_core that stores its result);
+4. records what happened: `Outcome.stage_done` finishes the stage with a conditional UPDATE (exactly one task
+   can win it) and sends the next pipeline stage, or writes the job manifest and marks the job succeeded;
+   `Outcome.continues` leaves the stage to later tasks (the render fan-out); `JobCancelled` (the adapter saw
+   the API's cancel flag) stops quietly; `JobFailure` fails the job with its stable reason; transient errors
+   (storage, database, broker) are retried with backoff, then fail the job; anything else fails it as
+   `worker_error` and is re-raised so that the worker logs the traceback.
+
+Adapters talk to the job store only through `JobContext` (progress, cancellation checks, sending tasks).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+
+from celery import Task
+from celery.exceptions import Retry
+from pydantic import BaseModel, ValidationError
+from sqlalchemy.exc import DBAPIError, OperationalError
+from sqlalchemy.orm import Session
+
+from services.contracts import (
+    PIPELINE_STAGES,
+    TASK_QUEUES,
+    TERMINAL_STATES,
+    JobKind,
+    JobPayload,
+    JobState,
+    TaskName,
+    celery_priority,
+)
+from services.db import Scene, utcnow
+from services.storage import ObjectNotFound, ObjectStore, StorageError
+from services.storage.keys import job_manifest_key, job_prefix
+from services.storage.manifest import write_manifest
+from workers import jobstate
+from workers.jobstate import ChunkClaim, JobRecord
+from workers.runtime import WorkerServices, process_name
+from workers.settings import WorkerSettings
+
+log = logging.getLogger("lens.workers")
+
+STAGE_TASKS: dict[str, TaskName] = {
+    "nerf_train": TaskName.nerf_train,
+    "poses": TaskName.poses,
+    "render": TaskName.plan_render,
+    "train_regressor": TaskName.train_regressor,
+}
+"""The task that opens each pipeline stage."""
+
+SENT_AT_HEADER = "lens_sent_at"
+"""Message header: when the task was sent (epoch seconds), to measure queueing."""
+
+
+class Outcome(StrEnum):
+    """What an adapter's run means for its stage."""
+
+    stage_done = "stage_done"
+    """The stage finished: start the next pipeline stage, or finish the job."""
+    continues = "continues"
+    """Other tasks carry the stage on (plan_render fans out chunks; a chunk is one of many)."""
+
+
+class JobFailure(Exception):
+    """The job cannot succeed. `reason` is a stable machine name (shown as error.reason by the API)."""
+
+    def __init__(self, reason: str, message: str) -> None:
+        self.reason = reason
+        self.message = message
+        super().__init__(f"{reason}: {message}")
+
+
+class JobCancelled(Exception):
+    """The job was cancelled (through the API) while this task ran."""
+
+
+class WaitForDependencies(Exception):
+    """A job this one depends on has not finished yet."""
+
+
+TRANSIENT_ERRORS = (StorageError, OperationalError, DBAPIError)
+"""Errors worth a retry: the store, the database or the broker could not be reached."""
+
+
+def error_reason(exc: BaseException) -> str | None:
+    """The stable reason for an error; None for a transient one (retried)."""
+    from kombu.exceptions import OperationalError as BrokerError
+
+    from lens_core.datasets import SceneError
+    from services.archives import ArchiveError
+
+    if isinstance(exc, ObjectNotFound):
+        return "input_missing"
+    if isinstance(exc, TRANSIENT_ERRORS + (BrokerError,)):
+        return None
+    if isinstance(exc, SceneError | ArchiveError):
+        return "scene_invalid"
+    if isinstance(exc, ValueError):  # every lens_core input error is one, and names the field and the problem
+        return "invalid_input"
+    return "worker_error"
+
+
+def _transient_reason(exc: BaseException) -> str:
+    if isinstance(exc, StorageError):
+        return "storage_unavailable"
+    if isinstance(exc, OperationalError | DBAPIError):
+        return "database_unavailable"
+    return "broker_unavailable"
+
+
+@dataclass(frozen=True)
+class SceneRecord:
+    """What a task needs of a scene row."""
+
+    id: str
+    name: str
+    format: str
+    archive_key: str
+    validation_status: str
+    validation_error: str | None
+
+
+@dataclass
+class JobContext:
+    """What an adapter may use: the job, the stores, progress, cancellation and task sending."""
+
+    task: JobTask
+    services: WorkerServices
+    payload: BaseModel
+    stage: str | None
+    job: JobRecord | None = None
+    chunk: ChunkClaim | None = None
+    """The render chunk a `lens.render_chunk` task claimed."""
+    worker: str = ""
+    started_at: float = field(default_factory=time.time)
+    """When the task began (epoch seconds)."""
+    last_cancel_check: float = 0.0
+
+    @property
+    def job_id(self) -> str:
+        return self.payload.job_id
+
+    @property
+    def settings(self) -> WorkerSettings:
+        return self.services.settings
+
+    @property
+    def store(self) -> ObjectStore:
+        return self.services.store
+
+    @contextmanager
+    def session(self) -> Iterator[Session]:
+        with self.services.db.session() as session:
+            yield session
+
+    # ---- progress and cancellation -------------------------------------------------------------------------
+    def progress(self, done: int, total: int) -> None:
+        """Set the stage's (and the job's) progress; raises JobCancelled when the job was cancelled."""
+        with self.session() as session:
+            state = jobstate.set_progress(session, self.job_id, self.stage, done, total)
+        self._raise_if_cancelled(state)
+
+    def advance(self, count: int = 1) -> None:
+        """Count `count` more items done; raises JobCancelled when the job was cancelled (one statement)."""
+        with self.session() as session:
+            state = jobstate.add_progress(session, self.job_id, self.stage, count)
+        self._raise_if_cancelled(state)
+
+    def check_cancelled(self) -> None:
+        """Raise JobCancelled when the job was cancelled."""
+        with self.session() as session:
+            state = jobstate.job_state(session, self.job_id)
+        self._raise_if_cancelled(state)
+
+    def cancel_requested(self) -> bool:
+        """Whether the job was cancelled, asking the job store at most every `cancel_check_interval_s`
+        (a `should_stop` callback for long lens_core loops)."""
+        now = time.monotonic()
+        if now - self.last_cancel_check < self.settings.cancel_check_interval_s:
+            return False
+        self.last_cancel_check = now
+        with self.session() as session:
+            return jobstate.job_state(session, self.job_id) == JobState.cancelled
+
+    def _raise_if_cancelled(self, state: JobState | None) -> None:
+        if state == JobState.cancelled:
+            raise JobCancelled(self.job_id)
+        if state is None or state in TERMINAL_STATES:
+            raise JobFailure("job_finished", f"job {self.job_id} is {state} while a task still ran")
+
+    # ---- inputs ---------------------------------------------------------------------------------------------
+    def scene_record(self, scene_id: str | None) -> SceneRecord:
+        if scene_id is None:
+            raise JobFailure("invalid_input", f"job {self.job_id} has no scene")
+        with self.session() as session:
+            scene = session.get(Scene, scene_id)
+            if scene is None:
+                raise JobFailure("input_missing", f"scene {scene_id} no longer exists")
+            return SceneRecord(scene.id, scene.name, scene.format, scene.archive_key, scene.validation_status,
+                               scene.validation_error)
+
+    def load_scene(self, scene_id: str | None):
+        """The job's scene as a lens_core Scene, read from its extracted archive (cached on this machine)."""
+        from lens_core.datasets import load_scene
+
+        record = self.scene_record(scene_id)
+        if record.validation_status == "invalid":
+            raise JobFailure("scene_invalid", f"scene {record.id} failed validation: {record.validation_error}")
+        root = self.services.files.scene_root(record.id, record.archive_key)
+        return load_scene(root, format=record.format)
+
+    @contextmanager
+    def workdir(self) -> Iterator[Path]:
+        """A scratch folder for lens_core outputs, removed afterwards."""
+        with self.services.files.workdir() as folder:
+            yield Path(folder)
+
+    # ---- dispatch ---------------------------------------------------------------------------------------------
+    def send(self, task: TaskName, payload: BaseModel, task_id: str) -> None:
+        """Send `task` (ids only) to its queue at the job's priority."""
+        priority = self.job.priority if self.job is not None else 5
+        self.task.app.send_task(
+            task.value,
+            kwargs=payload.model_dump(mode="json"),
+            task_id=task_id,
+            queue=TASK_QUEUES[task].value,
+            priority=celery_priority(priority),
+            headers={SENT_AT_HEADER: time.time()},
+        )
+
+    def info(self, message: str) -> None:
+        log.info("job %s %s: %s", self.job_id, self.stage or self.task.name, message)
+
+
+class JobTask(Task):
+    """Base class of the farm's tasks (see the module docstring). Subclasses set the class attributes."""
+
+    typing = False
+    stage: str | None = None
+    """The job stage this task works on (None: the pipeline entry, which starts the first stage)."""
+    opens_stage = True
+    """The task starts its stage: waits for dependencies, marks the job and the stage running."""
+    closes_stage = True
+    """Outcome.stage_done from this task finishes the stage."""
+    payload_model: type[BaseModel] = JobPayload
+    """The pydantic model of the keyword arguments."""
+
+    @property
+    def services(self) -> WorkerServices:
+        return self.app.lens_services
+
+    def __call__(self, **kwargs):
+        try:
+            payload = self.payload_model.model_validate(kwargs)
+        except ValidationError as exc:
+            log.error("%s: dropped a message with bad arguments %r: %s", self.name, kwargs, exc)
+            return None
+        ctx = JobContext(self, self.services, payload, self.stage, worker=process_name(self.request.hostname))
+        try:
+            if not self.begin(ctx):
+                return None
+            self.end(ctx, self.run(ctx))
+        except Retry:
+            raise
+        except WaitForDependencies as exc:
+            ctx.info(f"waiting for {exc}")
+            raise self.retry(countdown=ctx.settings.dependency_poll_s, max_retries=None) from None
+        except JobCancelled:
+            self.cancelled(ctx)
+        except JobFailure as exc:
+            self.failed(ctx, exc)
+        except Exception as exc:
+            self.error(ctx, exc)
+        return None
+
+    # ---- hooks ----------------------------------------------------------------------------------------------------
+    def begin(self, ctx: JobContext) -> bool:
+        """Load the job and mark it running; False skips the task."""
+        with ctx.session() as session:
+            ctx.job = jobstate.load_job(session, ctx.job_id)
+        job = ctx.job
+        if job is None:
+            log.warning("%s: job %s does not exist; message dropped", self.name, ctx.job_id)
+            return False
+        if job.state in TERMINAL_STATES:
+            ctx.info(f"skipped: the job is {job.state}")
+            return False
+        stage_state = job.stages.get(self.stage) if self.stage is not None else None
+        if stage_state in TERMINAL_STATES:
+            ctx.info(f"skipped: stage {self.stage} is {stage_state}")
+            if stage_state == JobState.succeeded:
+                self.resend_next_stage(ctx)
+            return False
+        if not self.opens_stage:
+            return job.state == JobState.running
+        self.check_dependencies(ctx)
+        with ctx.session() as session:
+            return jobstate.mark_running(session, job.id, self.stage, utcnow())
+
+    def check_dependencies(self, ctx: JobContext) -> None:
+        """Raise WaitForDependencies while a job this one depends on runs, JobFailure when one failed."""
+        if not ctx.job.depends_on:
+            return
+        with ctx.session() as session:
+            states = jobstate.job_states(session, ctx.job.depends_on)
+        for job_id in ctx.job.depends_on:
+            state = states.get(job_id)
+            if state is None or state in (JobState.failed, JobState.cancelled):
+                raise JobFailure("dependency_failed", f"job {job_id} this job depends on is {state or 'deleted'}")
+        waiting = [job_id for job_id in ctx.job.depends_on if states[job_id] != JobState.succeeded]
+        if waiting:
+            raise WaitForDependencies(", ".join(waiting))
+
+    def next_stage(self, job: JobRecord) -> str | None:
+        """The pipeline stage after this task's, or None when this stage ends the job."""
+        if job.kind != JobKind.pipeline:
+            return None
+        if self.stage is None:
+            return PIPELINE_STAGES[0]
+        position = PIPELINE_STAGES.index(self.stage)
+        return PIPELINE_STAGES[position + 1] if position + 1 < len(PIPELINE_STAGES) else None
+
+    def end(self, ctx: JobContext, outcome: Outcome | None) -> None:
+        """Record the adapter's outcome (see Outcome)."""
+        if outcome != Outcome.stage_done or not self.closes_stage:
+            return
+        next_stage = self.next_stage(ctx.job)
+        if next_stage is None:
+            write_job_manifest(ctx.store, ctx.job)
+            with ctx.session() as session:
+                won = jobstate.finish_stage(session, ctx.job_id, self.stage, None, utcnow())
+                if won:
+                    jobstate.succeed_job(session, ctx.job_id, utcnow())
+            ctx.info("job succeeded" if won else "stage already finished by another task")
+            return
+        with ctx.session() as session:
+            won = jobstate.finish_stage(session, ctx.job_id, self.stage, next_stage, utcnow())
+        if won:
+            self.send_stage(ctx, next_stage)
+
+    def send_stage(self, ctx: JobContext, stage: str) -> None:
+        ctx.info(f"next stage {stage}")
+        ctx.send(STAGE_TASKS[stage], JobPayload(job_id=ctx.job_id), f"{ctx.job_id}-{stage}")
+
+    def resend_next_stage(self, ctx: JobContext) -> None:
+        """A redelivered task whose stage already succeeded: send the next stage again if it never started (the
+        previous delivery may have stopped between finishing the stage and sending the next one)."""
+        next_stage = self.next_stage(ctx.job)
+        if next_stage is not None and ctx.job.stages.get(next_stage) == JobState.queued:
+            self.send_stage(ctx, next_stage)
+
+    def cancelled(self, ctx: JobContext) -> None:
+        ctx.info("stopped: the job was cancelled")
+
+    def failed(self, ctx: JobContext, failure: JobFailure) -> None:
+        with ctx.session() as session:
+            recorded = jobstate.fail_job(session, ctx.job_id, self.stage, failure.reason, failure.message, utcnow())
+        log.error("job %s %s failed (%s): %s%s", ctx.job_id, self.stage or self.name, failure.reason,
+                  failure.message, "" if recorded else " (the job had already finished)")
+
+    def error(self, ctx: JobContext, exc: Exception) -> None:
+        """An exception from the adapter: retry a transient one, else fail the job (re-raising a bug)."""
+        reason = error_reason(exc)
+        message = f"{type(exc).__name__}: {exc}"
+        if reason is None:
+            retries = self.request.retries
+            if retries < ctx.settings.task_max_retries:
+                delay = ctx.settings.retry_delay_s * 2**retries
+                log.warning("job %s %s: %s; retry %d in %.1f s", ctx.job_id, self.name, message, retries + 1, delay)
+                raise self.retry(countdown=delay, max_retries=ctx.settings.task_max_retries) from exc
+            reason = _transient_reason(exc)
+        self.failed(ctx, JobFailure(reason, message))
+        if reason == "worker_error":
+            raise exc
+
+
+def write_job_manifest(store: ObjectStore, job: JobRecord) -> None:
+    """`jobs/{id}/manifest.json`: every artifact of the job, written after all of them."""
+    key = job_manifest_key(job.id)
+    objects = [info for info in store.list(job_prefix(job.id)) if info.key != key]
+    write_manifest(store, key, objects, {"job_id": job.id, "kind": job.kind.value, "scene_id": job.scene_id})

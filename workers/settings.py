@@ -1,0 +1,63 @@
+"""Worker settings: the farm's `LENS_*` settings plus the knobs only workers read. Bad values fail at start.
+
+`WorkerSettings` extends `services.settings.Settings`, so the database, storage and broker come from the same
+variables the API reads (`LENS_DATABASE_URL`, `LENS_STORAGE_URL`, `LENS_BROKER_URL`, `LENS_BROKER_KEY_PREFIX`, ...).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+
+from services.archives import ArchiveLimits
+from services.settings import Settings
+
+
+class WorkerSettings(Settings):
+    """Every knob of a worker process. Each field is the environment variable `LENS_<NAME>`."""
+
+    visibility_timeout_s: int = Field(6 * 3600, ge=60)
+    """Seconds before Redis hands an unacknowledged task to another worker; well above the longest chunk."""
+    chunk_max_attempts: int = Field(3, ge=1, le=100)
+    """A render chunk started this many times without finishing fails its job, naming the chunk."""
+    task_max_retries: int = Field(3, ge=0, le=100)
+    """Retries of a task after a transient error (storage or database unreachable) before its job fails."""
+    retry_delay_s: float = Field(2.0, ge=0)
+    """Delay before such a retry, seconds (doubled on each retry)."""
+    dependency_poll_s: float = Field(5.0, gt=0)
+    """How often a job waiting for the jobs it depends on checks them again, seconds."""
+    checkpoint_cache_size: int = Field(2, ge=1, le=64)
+    """NeRF checkpoints each worker process keeps loaded (least recently used dropped first)."""
+    cache_dir: Path | None = None
+    """Folder for downloaded scenes, checkpoints and datasets; None means `<data_dir>/worker-cache`."""
+    torch_threads: int = Field(1, ge=1, le=256)
+    """torch threads per worker process (concurrent torch processes each use one; DESIGN.md)."""
+    heartbeat_interval_s: float = Field(5.0, gt=0)
+    """How often the heartbeat file is touched, seconds."""
+    heartbeat_max_age_s: float = Field(60.0, gt=0)
+    """`lens worker --healthcheck` fails when the heartbeat file is older than this, seconds."""
+    cancel_check_interval_s: float = Field(1.0, ge=0)
+    """Least time between two cancellation checks of a long step (CoordiNet training), seconds."""
+    render_chunk_rays: int = Field(8192, ge=64)
+    """Rays per forward pass when rendering (bounds GPU memory)."""
+
+    @property
+    def resolved_cache_dir(self) -> Path:
+        """The local cache folder, the default filled in."""
+        return (self.cache_dir or self.data_dir / "worker-cache").resolve()
+
+    @property
+    def archive_limits(self) -> ArchiveLimits:
+        """Limits applied again while a worker extracts a scene archive."""
+        return ArchiveLimits(
+            max_members=self.max_archive_members,
+            max_uncompressed_bytes=self.max_archive_uncompressed_bytes,
+            max_compression_ratio=self.max_compression_ratio,
+            max_image_pixels=self.max_image_pixels,
+        )
+
+
+def load_worker_settings() -> WorkerSettings:
+    """Read the worker settings from the environment; a bad value raises pydantic's ValidationError naming it."""
+    return WorkerSettings()

@@ -1,0 +1,327 @@
+"""Rendering: plan the chunks, render each chunk of views, finalise the dataset. The render ledger is the
+`render_chunks` table: one row per chunk with its state, attempts and worker.
+
+- `lens.plan_render` (cpu) resolves the views to render (poses, intrinsics at the requested resolution,
+  appearances) into `jobs/{id}/render/query.json`, writes the ledger and sends one `lens.render_chunk` per chunk.
+- `lens.render_chunk` (gpu) renders its views to `jobs/{id}/views/{index:06d}.png`. It is idempotent: a view
+  already stored is skipped, and a view rendered again gives the same bytes. Progress counts every view; the
+  cancel flag is read with each count, so a cancelled job stops within one view and keeps the views it stored.
+  A chunk started more than `LENS_CHUNK_MAX_ATTEMPTS` times fails its job, naming the chunk. The task that
+  finishes the last chunk sends `lens.finalize_render`.
+- `lens.finalize_render` (cpu) writes the synthetic dataset (nerfstudio `transforms.json`, Cambridge
+  `virtual_poses.txt`) and the dataset manifest `jobs/{id}/dataset.json`; finishing the stage is one
+  conditional UPDATE, so when several finalisers race exactly one moves the job on (for a pipeline: to CoordiNet
+  training).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+
+import numpy as np
+from celery import shared_task
+
+from services.api.schemas.jobs import AppearancePlan, Pose
+from services.contracts import JobPayload, JobState, RenderChunkPayload, TaskName
+from services.db import utcnow
+from services.storage.keys import (
+    cambridge_poses_key,
+    chunk_report_key,
+    dataset_manifest_key,
+    job_prefix,
+    render_query_key,
+    transforms_key,
+    view_key,
+    views_prefix,
+)
+from services.storage.manifest import write_manifest
+from workers import jobstate
+from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason
+from workers.job_requests import checkpoint_location, poses_location, render_settings
+
+RENDER_STAGE = "render"
+DEFAULT_FOV_X_DEG = 60.0
+"""Horizontal field of view of explicit poses when the job has no scene to copy a camera from."""
+DATASET_FORMAT = "lens-dataset"
+DATASET_VERSION = 1
+VIRTUAL_NAME = "virtual/{index:06d}.png"
+
+
+# ---- the views to render -----------------------------------------------------------------------------------------
+
+
+def pose_matrix(pose: Pose) -> np.ndarray:
+    """(4, 4) camera-to-world of an API pose (a matrix, or a position and a w-first quaternion)."""
+    from lens_core.cameras import make_pose, quaternion_to_matrix
+
+    if pose.matrix is not None:
+        return np.asarray(pose.matrix, dtype=np.float64)
+    return make_pose(quaternion_to_matrix(np.asarray(pose.quaternion)), np.asarray(pose.position))
+
+
+def appearances(plan: AppearancePlan, train_ids, count: int) -> tuple:
+    """One AppearanceSpec per view: LENS's random interpolation of two training embeddings (sec. 3.4), one
+    fixed training appearance, or the mean of all (equal weights)."""
+    from lens_core.lens.pose_query import AppearanceSpec, PoseQueryError, appearance_plan
+
+    ids = sorted({int(i) for i in train_ids})
+    if plan.mode == "mean":
+        return tuple(AppearanceSpec(tuple(ids), tuple([1.0 / len(ids)] * len(ids))) for _ in range(count))
+    try:
+        return appearance_plan(ids, count, np.random.default_rng(plan.seed),
+                               plan.embedding if plan.mode == "fixed" else None)
+    except PoseQueryError as exc:
+        raise JobFailure("invalid_input", f"appearance: {exc}") from None
+
+
+def render_query(ctx: JobContext, train_ids):
+    """The job's views as a PoseQuery: poses and cameras resized to the requested resolution, appearances drawn."""
+    from lens_core.cameras import Intrinsics
+    from lens_core.lens.pose_query import PoseQuery
+
+    settings = render_settings(ctx.job)
+    width, height = settings.resolution.width, settings.resolution.height
+    source = poses_location(ctx.job)
+    if source is not None:
+        base = PoseQuery.from_dict(json.loads(ctx.store.get_bytes(source)))
+        names, poses, metric_scale, scene_name = base.names, base.poses, base.metric_scale, base.scene_name
+        cameras = tuple(camera.resized(width, height) for camera in base.intrinsics)
+    else:
+        explicit = [pose_matrix(pose) for pose in _explicit_poses(ctx)]
+        names = tuple(VIRTUAL_NAME.format(index=i) for i in range(len(explicit)))
+        poses = np.stack(explicit)
+        if ctx.job.scene_id is not None:
+            scene = ctx.load_scene(ctx.job.scene_id)
+            camera = scene.intrinsics[int(scene.indices("train")[0])].resized(width, height)
+            metric_scale, scene_name = scene.metric_scale, scene.name
+        else:
+            camera = Intrinsics.from_fov(width, height, DEFAULT_FOV_X_DEG)
+            metric_scale, scene_name = None, ""
+        cameras = (camera,) * len(explicit)
+    return PoseQuery(scene_name=scene_name, names=names, poses=poses, intrinsics=cameras,
+                     appearance=appearances(settings.appearance, train_ids, len(names)),
+                     metric_scale=metric_scale, seed=settings.appearance.seed)
+
+
+def _explicit_poses(ctx: JobContext) -> list[Pose]:
+    from services.api.schemas.jobs import RenderJobCreate
+
+    return RenderJobCreate.model_validate(ctx.job.request).poses or []
+
+
+@shared_task(base=JobTask, name=TaskName.plan_render.value, stage=RENDER_STAGE, closes_stage=False)
+def plan_render(ctx: JobContext) -> Outcome:
+    """Store the render query, write the ledger, send a render_chunk task per chunk still queued."""
+    from lens_core.nerf.checkpoint import read_metadata
+
+    prefix = checkpoint_location(ctx.job, ctx.store)
+    train_ids = read_metadata(ctx.services.files.fetch(prefix + "checkpoint.json"))["appearance_ids"]
+    query = render_query(ctx, train_ids)
+    ctx.store.put_bytes(render_query_key(ctx.job_id), json.dumps(query.to_dict()).encode(), "application/json")
+    chunk_size = render_settings(ctx.job).chunk_size
+    with ctx.session() as session:
+        chunks = jobstate.ensure_chunks(session, ctx.job_id, len(query), chunk_size)
+        jobstate.set_total(session, ctx.job_id, RENDER_STAGE, len(query))
+    with ctx.session() as session:
+        queued = jobstate.chunks_in(session, ctx.job_id, [JobState.queued.value])
+        unfinished = jobstate.unfinished_chunks(session, ctx.job_id)
+    ctx.info(f"{len(query)} views in {chunks} chunks of {chunk_size}; sending {len(queued)}")
+    for index in queued:
+        ctx.send(TaskName.render_chunk, RenderChunkPayload(job_id=ctx.job_id, chunk_index=index),
+                 f"{ctx.job_id}-chunk-{index:06d}")
+    if unfinished == 0:
+        send_finalize(ctx)
+    return Outcome.continues
+
+
+def send_finalize(ctx: JobContext) -> None:
+    ctx.send(TaskName.finalize_render, JobPayload(job_id=ctx.job_id), f"{ctx.job_id}-finalize")
+
+
+# ---- one chunk -------------------------------------------------------------------------------------------------
+
+
+def png_bytes(rgb: np.ndarray) -> bytes:
+    """8-bit PNG of an (H, W, 3) image in [0, 1] (the same rounding as `lens nerf render`)."""
+    from PIL import Image
+
+    pixels = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)  # (H, W, 3)
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+class ChunkTask(JobTask):
+    """A render chunk: the ledger row, not the stage, is claimed and finished (see the module docstring)."""
+
+    stage = RENDER_STAGE
+    opens_stage = False
+    closes_stage = False
+    payload_model = RenderChunkPayload
+
+    def begin(self, ctx: JobContext) -> bool:
+        index = ctx.payload.chunk_index
+        with ctx.session() as session:
+            ctx.job = jobstate.load_job(session, ctx.job_id)
+            if ctx.job is None or ctx.job.state != JobState.running:
+                if ctx.job is not None and ctx.job.state == JobState.cancelled:
+                    jobstate.end_chunk(session, ctx.job_id, index, JobState.cancelled, utcnow())
+                return False
+            ctx.chunk = jobstate.claim_chunk(session, ctx.job_id, index, ctx.worker, utcnow())
+            state = None if ctx.chunk is not None else jobstate.chunk_state(session, ctx.job_id, index)
+        if ctx.chunk is None:
+            ctx.info(f"chunk {index} skipped: it is {state}")
+            if state == JobState.succeeded:
+                self.finalize_if_last(ctx)  # redelivered after it finished: the finaliser may not have been sent
+            return False
+        cap = ctx.settings.chunk_max_attempts
+        if ctx.chunk.attempts > cap:
+            reason = ctx.chunk.last_error or "its worker was lost (killed or disconnected) while rendering"
+            raise JobFailure("chunk_failed", f"{self.describe(ctx)} was started {cap} times without finishing; "
+                                             f"last attempt: {reason}")
+        return True
+
+    def describe(self, ctx: JobContext) -> str:
+        chunk = ctx.chunk
+        return (f"render chunk {chunk.index} (poses {chunk.first_pose}..{chunk.first_pose + chunk.pose_count - 1})"
+                if chunk is not None else f"render chunk {ctx.payload.chunk_index}")
+
+    def end(self, ctx: JobContext, outcome: Outcome | None) -> None:
+        with ctx.session() as session:
+            jobstate.end_chunk(session, ctx.job_id, ctx.chunk.index, JobState.succeeded, utcnow())
+        self.finalize_if_last(ctx)
+
+    def finalize_if_last(self, ctx: JobContext) -> None:
+        with ctx.session() as session:
+            unfinished = jobstate.unfinished_chunks(session, ctx.job_id)
+        if unfinished == 0:
+            send_finalize(ctx)
+
+    def cancelled(self, ctx: JobContext) -> None:
+        with ctx.session() as session:
+            jobstate.end_chunk(session, ctx.job_id, ctx.payload.chunk_index, JobState.cancelled, utcnow())
+        ctx.info(f"{self.describe(ctx)} stopped: the job was cancelled")
+
+    def failed(self, ctx: JobContext, failure: JobFailure) -> None:
+        with ctx.session() as session:
+            jobstate.end_chunk(session, ctx.job_id, ctx.payload.chunk_index, JobState.failed, utcnow(),
+                               failure.message)
+        super().failed(ctx, failure)
+
+    def error(self, ctx: JobContext, exc: Exception) -> None:
+        """Retry the chunk while it has attempts left (transient errors and bugs alike), then fail the job."""
+        if ctx.chunk is None:  # before the claim (the job store was unreachable): the generic retry
+            super().error(ctx, exc)
+            return
+        reason = error_reason(exc)
+        message = f"{type(exc).__name__}: {exc}"
+        if reason in (None, "worker_error") and ctx.chunk.attempts < ctx.settings.chunk_max_attempts:
+            with ctx.session() as session:
+                jobstate.end_chunk(session, ctx.job_id, ctx.chunk.index, JobState.queued, utcnow(), message)
+            delay = ctx.settings.retry_delay_s * 2 ** (ctx.chunk.attempts - 1)
+            ctx.info(f"{self.describe(ctx)} attempt {ctx.chunk.attempts} failed ({message}); retry in {delay:.1f} s")
+            raise self.retry(countdown=delay, max_retries=None) from exc
+        self.failed(ctx, JobFailure(reason if reason not in (None, "worker_error") else "chunk_failed",
+                                    f"{self.describe(ctx)} attempt {ctx.chunk.attempts}: {message}"))
+
+
+@shared_task(base=ChunkTask, name=TaskName.render_chunk.value)
+def render_chunk(ctx: JobContext) -> Outcome:
+    """Render the chunk's views that are not stored yet, counting each one (and seeing a cancel) as it lands."""
+    began = time.time()
+    chunk, store = ctx.chunk, ctx.store
+    timer = time.perf_counter()
+    query = ctx.services.queries.get(render_query_key(ctx.job_id))
+    renderer = ctx.services.renderers.get(checkpoint_location(ctx.job, store))
+    load_s = time.perf_counter() - timer
+    keys = [view_key(ctx.job_id, i) for i in range(chunk.first_pose, chunk.first_pose + chunk.pose_count)]
+    after = view_key(ctx.job_id, chunk.first_pose - 1) if chunk.first_pose > 0 else None
+    present = {info.key for info in store.list(views_prefix(ctx.job_id), start_after=after, limit=len(keys))}
+    render_s = store_s = bookkeeping_s = 0.0
+    rendered = 0
+    for index, key in enumerate(keys, start=chunk.first_pose):
+        if key in present:
+            continue
+        timer = time.perf_counter()
+        view = renderer.render_view(query.poses[index], query.intrinsics[index], query.appearance[index],
+                                    where=f"view[{index}]")
+        render_s += time.perf_counter() - timer
+        timer = time.perf_counter()
+        store.put_bytes(key, png_bytes(view.rgb), "image/png")
+        store_s += time.perf_counter() - timer
+        timer = time.perf_counter()
+        rendered += 1
+        ctx.advance()  # progress + the cancel flag, one transaction
+        bookkeeping_s += time.perf_counter() - timer
+    sent_at = ctx.task.request.get(SENT_AT_HEADER)
+    report = {
+        "job_id": ctx.job_id, "index": chunk.index, "worker": ctx.worker, "attempt": chunk.attempts,
+        "first_pose": chunk.first_pose, "pose_count": chunk.pose_count, "rendered": rendered,
+        "skipped": len(keys) - rendered, "sent_at": sent_at, "task_started_at": ctx.started_at, "began_at": began,
+        "views_done_at": time.time(), "load_s": load_s, "render_s": render_s, "store_s": store_s,
+        "bookkeeping_s": bookkeeping_s,
+    }
+    store.put_bytes(chunk_report_key(ctx.job_id, chunk.index), json.dumps(report).encode(), "application/json")
+    ctx.info(f"{ctx.task.describe(ctx)}: {rendered} rendered, {len(keys) - rendered} already stored, "
+             f"{render_s:.2f} s rendering")
+    return Outcome.continues
+
+
+# ---- the dataset -----------------------------------------------------------------------------------------------
+
+
+def real_split(ctx: JobContext) -> dict | None:
+    """The real scene's frames per split (name and pose), for the dataset manifest."""
+    if ctx.job.scene_id is None:
+        return None
+    record = ctx.scene_record(ctx.job.scene_id)
+    scene = ctx.load_scene(record.id)
+    splits = {
+        split: [{"name": scene.image_names[i], "c2w": scene.poses[i].tolist()} for i in scene.indices(split)]
+        for split in ("train", "val", "test")
+    }
+    return {"scene_id": record.id, "archive_key": record.archive_key, "format": record.format,
+            "metric_scale": scene.metric_scale, "splits": splits}
+
+
+@shared_task(base=JobTask, name=TaskName.finalize_render.value, stage=RENDER_STAGE, opens_stage=False)
+def finalize_render(ctx: JobContext) -> Outcome | None:
+    """Write transforms.json, virtual_poses.txt and dataset.json once every chunk has succeeded."""
+    from lens_core.datasets.cambridge import write_cambridge_txt
+    from lens_core.datasets.nerfstudio import write_transforms_json
+    from lens_core.lens.pose_query import PoseQuery
+
+    with ctx.session() as session:
+        if jobstate.unfinished_chunks(session, ctx.job_id):
+            ctx.info("not finalised: some chunks have not succeeded")
+            return None
+    store, prefix = ctx.store, job_prefix(ctx.job_id)
+    query = PoseQuery.from_dict(json.loads(store.get_bytes(render_query_key(ctx.job_id))))
+    keys = [view_key(ctx.job_id, i) for i in range(len(query))]
+    stored = {info.key: info for info in store.list(views_prefix(ctx.job_id))}
+    missing = [key for key in keys if key not in stored]
+    if missing:
+        raise JobFailure("views_missing", f"{len(missing)} rendered views are not in the store, e.g. {missing[0]}")
+    relative = [key[len(prefix):] for key in keys]  # views/000000.png, beside transforms.json
+    with ctx.workdir() as work:
+        transforms = write_transforms_json(work / "transforms.json", relative, query.poses, query.intrinsics,
+                                           metric_scale=query.metric_scale)
+        cambridge = write_cambridge_txt(work / "virtual_poses.txt", relative, query.poses)
+        written = []
+        for path, key in ((transforms, transforms_key(ctx.job_id)), (cambridge, cambridge_poses_key(ctx.job_id))):
+            with path.open("rb") as data:
+                written.append(store.put_file(key, data))
+    frames = [{"key": key, "name": name, "c2w": pose.tolist()}
+              for key, name, pose in zip(keys, query.names, query.poses, strict=True)]
+    metadata = {
+        "format": DATASET_FORMAT, "version": DATASET_VERSION, "job_id": ctx.job_id, "scene_name": query.scene_name,
+        "metric_scale": query.metric_scale,
+        "synthetic": {"count": len(keys), "transforms_key": written[0].key, "cambridge_key": written[1].key,
+                      "render_query_key": render_query_key(ctx.job_id), "frames": frames},
+        "real": real_split(ctx),
+    }
+    write_manifest(store, dataset_manifest_key(ctx.job_id), [stored[key] for key in keys] + written, metadata)
+    ctx.info(f"dataset of {len(keys)} synthetic views written")
+    return Outcome.stage_done

@@ -1,0 +1,50 @@
+"""`lens.validate_scene`: extract an uploaded scene archive, read it with lens_core and record its summary."""
+
+from __future__ import annotations
+
+from celery import shared_task
+
+from services.contracts import TaskName, ValidateScenePayload, ValidationStatus
+from services.db import Scene, utcnow
+from workers.base import JobContext, JobFailure, JobTask, Outcome
+
+
+def _record(ctx: JobContext, scene_id: str, **values) -> None:
+    with ctx.session() as session:
+        scene = session.get(Scene, scene_id)
+        if scene is None:
+            raise JobFailure("input_missing", f"scene {scene_id} was deleted during its validation")
+        for name, value in values.items():
+            setattr(scene, name, value)
+        scene.validated_at = utcnow()
+
+
+@shared_task(base=JobTask, name=TaskName.validate_scene.value, stage="validate_scene",
+             payload_model=ValidateScenePayload)
+def validate_scene(ctx: JobContext) -> Outcome:
+    """Fill the scene record: frames, split sizes, bounds of the training camera centres, metric scale."""
+    from lens_core.datasets import SceneError
+    from services.archives import ArchiveError
+
+    scene_id = ctx.payload.scene_id
+    ctx.progress(0, 1)
+    try:
+        scene = ctx.load_scene(scene_id)
+        summary = scene.summary()
+    except (SceneError, ArchiveError) as exc:
+        _record(ctx, scene_id, validation_status=ValidationStatus.invalid.value, validation_error=str(exc))
+        raise JobFailure("scene_invalid", str(exc)) from None
+    train = scene.indices("train")
+    centres = scene.camera_centres[train if len(train) else slice(None)]
+    _record(
+        ctx,
+        scene_id,
+        validation_status=ValidationStatus.valid.value,
+        validation_error=None,
+        frames=summary["frames"],
+        split_sizes=summary["splits"],
+        bounds={"min": centres.min(axis=0).tolist(), "max": centres.max(axis=0).tolist()},
+        metric_scale=scene.metric_scale,
+    )
+    ctx.progress(1, 1)
+    return Outcome.stage_done

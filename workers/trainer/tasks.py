@@ -1,0 +1,89 @@
+"""`lens.train_regressor` (queue `train`): fit CoordiNet on real + synthetic views (LENS sec. 3.5), evaluate it
+on the real scene's test split, and store the model (`jobs/{id}/regressor/`), the metrics
+(`jobs/{id}/metrics.json`) and the error CDF plot (`jobs/{id}/plots/`). Progress is reported per epoch; a
+cancel stops training before the next step."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+from celery import shared_task
+
+from services.api.schemas.jobs import RegressorParams
+from services.contracts import TaskName
+from services.storage.keys import metrics_key, plot_key, regressor_key
+from workers.base import JobCancelled, JobContext, JobTask, Outcome
+from workers.job_requests import regressor_params, synthetic_manifests
+from workers.trainer.datasets import synthetic_scene
+
+METADATA_FILE = "regress.json"
+PLOT_SUFFIX = ".png"
+
+
+def regress_config(params: RegressorParams, synthetic_frames: int):
+    """The lens_core RegressConfig of a request: the "paper" preset on CUDA, else "cpu", with the request's
+    backbone, epochs, batch size, seed and real / synthetic mix."""
+    import torch
+
+    from lens_core.regress import regress_preset
+
+    base = regress_preset("paper" if torch.cuda.is_available() else "cpu")
+    real_probability = 1.0 - params.synthetic_fraction if synthetic_frames else None
+    return base.replace(
+        model={"backbone": params.backbone},
+        train={"epochs": params.epochs, "batch_size": params.batch_size, "seed": params.seed,
+               "real_probability": real_probability},
+    )
+
+
+def metrics_document(ctx: JobContext, result, real, synthetic_keys: list[str], synthetic_frames: int) -> dict:
+    """metrics.json: test-split errors (metres, degrees), the data used and the per-epoch history."""
+    errors = result.test_errors
+    config = result.config
+    document = {
+        "job_id": ctx.job_id, "scene_id": ctx.job.scene_id, "split": config.train.eval_split,
+        "metric": real.metric_scale is not None, "real_frames": len(real.indices("train")),
+        "synthetic_frames": synthetic_frames, "synthetic_datasets": synthetic_keys,
+        "backbone": config.model.backbone, "image_size": list(config.model.image_size), "epochs": result.epoch,
+        "train_seconds": sum(record.seconds for record in result.history),
+        "history": [dataclasses.asdict(record) for record in result.history],
+        "frames": 0, "median_translation_m": None, "median_rotation_deg": None,
+    }
+    if errors is not None:
+        document.update(
+            frames=int(errors.translation_m.size), median_translation_m=errors.median_translation_m,
+            median_rotation_deg=errors.median_rotation_deg, translation_m=errors.translation_m.tolist(),
+            rotation_deg=errors.rotation_deg.tolist(),
+        )
+    return document
+
+
+@shared_task(base=JobTask, name=TaskName.train_regressor.value, stage="train_regressor")
+def train_regressor(ctx: JobContext) -> Outcome:
+    from lens_core.regress import train_regressor as fit
+
+    params = regressor_params(ctx.job)
+    real = ctx.load_scene(ctx.job.scene_id)
+    keys = synthetic_manifests(ctx.job, ctx.store)
+    synthetic = [synthetic_scene(ctx.services.files, ctx.store, key) for key in keys]
+    frames = sum(len(scene) for scene in synthetic)
+    config = regress_config(params, frames)
+    ctx.progress(0, config.train.epochs)
+    with ctx.workdir() as work:
+        result = fit(real, synthetic, config, work / "regressor", progress=False, log=ctx.info,
+                     on_epoch=lambda record: ctx.progress(record.epoch, config.train.epochs),
+                     should_stop=ctx.cancel_requested)
+        if result.stopped:
+            raise JobCancelled(ctx.job_id)
+        files = sorted(result.folder.iterdir(), key=lambda path: (path.name == METADATA_FILE, path.name))
+        for path in files:
+            is_plot = path.suffix == PLOT_SUFFIX
+            key = plot_key(ctx.job_id, path.name) if is_plot else regressor_key(ctx.job_id, path.name)
+            with path.open("rb") as data:
+                ctx.store.put_file(key, data)
+    document = metrics_document(ctx, result, real, keys, frames)
+    ctx.store.put_bytes(metrics_key(ctx.job_id), json.dumps(document, indent=2).encode(), "application/json")
+    ctx.info(f"median {document['median_translation_m']} m, {document['median_rotation_deg']} deg on "
+             f"{document['frames']} {document['split']} frames")
+    return Outcome.stage_done
