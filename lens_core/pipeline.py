@@ -1,8 +1,9 @@
 """The LENS pipeline, embedded and in one process (`lens demo`, `lens pipeline`).
 
 Stages, in order (paper sec. 3): scene -> NeRF-W -> density volume + virtual cameras ->
-renders of the virtual views. Each stage writes under `out/` and returns a StageRecord;
-the report lists them as markdown and JSON.
+renders of the virtual views -> CoordiNet trained on real only and on real + LENS views,
+with the same step budget, evaluated on the test split. Each stage writes under `out/`
+and returns a StageRecord; the report lists them as markdown and JSON.
 """
 
 from __future__ import annotations
@@ -26,6 +27,9 @@ from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
 from lens_core.nerf.renderer import NerfRenderer, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
+from lens_core.regress.config import regress_preset
+from lens_core.regress.evaluate import plot_error_cdf
+from lens_core.regress.train import train_regressor
 
 SYNTHETIC_FOLDER = "lens_views"
 
@@ -46,6 +50,14 @@ class PipelineConfig:
     """Any LENS parameter by name (e.g. {"resolution": 32, "views_per_image": 2})."""
     render_chunk: int = 8192
     """Rays per rendering chunk (bounds memory)."""
+    regress_preset: str = "cpu"
+    """CoordiNet preset ("cpu": 60x80 input, "paper": EfficientNet-b3 at 240x320)."""
+    regress_backbone: str | None = "mobilenet_v3_small"
+    """Backbone override; None keeps the preset's EfficientNet."""
+    regress_epochs: int = 20
+    """CoordiNet epochs, the same for real only and real + LENS."""
+    regress_steps_per_epoch: int = 30
+    """Mini-batches per epoch (fixed, so both regressors see as many images)."""
     seed: int = 0
     """Seed for every random step."""
     progress: bool | None = None
@@ -166,14 +178,46 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
     return _timed("render", run)
 
 
+def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: PipelineConfig) -> tuple[dict, StageRecord]:
+    """CoordiNet on real only, then on real + LENS views (LENS sec. 3.5), with equal budgets."""
+
+    def run():
+        base = regress_preset(config.regress_preset)
+        model = {} if config.regress_backbone is None else {"backbone": config.regress_backbone}
+        train = {"epochs": config.regress_epochs, "steps_per_epoch": config.regress_steps_per_epoch,
+                 "seed": config.seed}
+        regress_config = base.replace(model=model, train=train)
+        synthetic = load_scene(synthetic_dataset)
+        errors = {}
+        for label, folder, extra in (("real", "regress_real", ()), ("real + LENS", "regress_lens", (synthetic,))):
+            trained = train_regressor(scene, extra, regress_config, out / folder, device=config.device,
+                                      progress=config.progress)
+            errors[label] = trained.test_errors
+        cdf = out / "error_cdf.png"
+        plot_error_cdf(errors, path=cdf, title=f"{scene.name}: CoordiNet test errors")
+        real, lens = errors["real"], errors["real + LENS"]
+        numbers = {
+            "real_median_m": round(real.median_translation_m, 3),
+            "real_median_deg": round(real.median_rotation_deg, 2),
+            "lens_median_m": round(lens.median_translation_m, 3),
+            "lens_median_deg": round(lens.median_rotation_deg, 2),
+            "translation_error_reduction": round(1 - lens.median_translation_m / real.median_translation_m, 3),
+        }
+        outputs = {"real": str(out / "regress_real"), "lens": str(out / "regress_lens"), "error_cdf": str(cdf)}
+        return errors, outputs, numbers
+
+    return _timed("regress", run)
+
+
 def run_pipeline(scene: Scene, out: Path, config: PipelineConfig) -> PipelineReport:
-    """NeRF-W, virtual cameras and their renders for `scene`; returns the written report."""
+    """NeRF-W, virtual cameras, their renders and CoordiNet for `scene`; returns the written report."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     trainer, nerf_record = nerf_stage(scene, out, config)
     plan, lens_record = lens_stage(scene, trainer, out, config)
-    _, render_record = render_stage(plan, trainer, out, config)
-    report = PipelineReport(stages=(nerf_record, lens_record, render_record), out=out)
+    dataset, render_record = render_stage(plan, trainer, out, config)
+    _, regress_record = regress_stage(scene, dataset.parent, out, config)
+    report = PipelineReport(stages=(nerf_record, lens_record, render_record, regress_record), out=out)
     report.write()
     return report
 
@@ -199,9 +243,10 @@ class DemoConfig:
     height: int = 60
     """Image height in pixels."""
     pipeline: PipelineConfig = field(
-        default_factory=lambda: PipelineConfig(nerf_seconds=180.0, lens_overrides={"resolution": 32})
+        default_factory=lambda: PipelineConfig(nerf_seconds=180.0, lens_overrides={"resolution": 16})
     )
-    """Pipeline settings; the outdoor grid uses r_v = 32 (B+ is only 2 m tall on the plane)."""
+    """Pipeline settings; the density grid uses r_v = 16, since on the outdoor plane B+ is only
+    2 m tall and the paper's r_v = 128 would query 270 M points."""
 
 
 def run_demo(config: DemoConfig) -> PipelineReport:
