@@ -234,7 +234,7 @@ class DemoConfig:
     """Folder for every output."""
     world: str = "outdoor"
     """Toy-world preset: "outdoor" (2D plane) or "indoor" (3D)."""
-    n_train: int = 60
+    n_train: int = 40
     """Training frames (the biased video trajectory)."""
     n_test: int = 20
     """Test frames (a different path)."""
@@ -243,10 +243,13 @@ class DemoConfig:
     height: int = 60
     """Image height in pixels."""
     pipeline: PipelineConfig = field(
-        default_factory=lambda: PipelineConfig(nerf_seconds=180.0, lens_overrides={"resolution": 16})
+        default_factory=lambda: PipelineConfig(
+            nerf_seconds=240.0, lens_overrides={"resolution": 16, "views_per_image": 2.0}
+        )
     )
-    """Pipeline settings; the density grid uses r_v = 16, since on the outdoor plane B+ is only
-    2 m tall and the paper's r_v = 128 would query 270 M points."""
+    """Pipeline settings sized for 15 minutes on 2 CPU cores: 2 virtual views per real image
+    (the paper uses 5 outdoors), and a density grid of r_v = 16, since on the outdoor plane B+
+    is only 2 m tall and the paper's r_v = 128 would query 270 M points."""
 
 
 def run_demo(config: DemoConfig) -> PipelineReport:

@@ -26,7 +26,8 @@ import numpy as np
 from lens_core.cameras import Intrinsics, opengl_to_opencv
 from lens_core.cameras.rotations import is_rotation
 from lens_core.datasets.errors import SceneFormatError
-from lens_core.datasets.images import ImageFiles, image_size
+from lens_core.datasets.images import ImageFiles
+from lens_core.datasets.reading import checked_image_size
 from lens_core.datasets.scene import SPLITS, Scene
 
 FORMAT = "blender"
@@ -95,7 +96,7 @@ def read_transforms(json_path: Path, root: Path) -> tuple[list[str], list[np.nda
         name, pose = _read_frame(json_path, text, root, index, frame)
         names.append(name)
         poses.append(pose)
-    width, height = _image_size(root / names[0])
+    width, height = checked_image_size(root / names[0])
     focal = 0.5 * width / math.tan(0.5 * angle)
     return names, poses, Intrinsics(width, height, fx=focal, fy=focal, cx=width / 2, cy=height / 2)
 
@@ -155,10 +156,3 @@ def _read_text(path: Path) -> str:
         return path.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SceneFormatError(path, f"cannot read text file: {exc}") from None
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    try:
-        return image_size(path)
-    except OSError as exc:
-        raise SceneFormatError(path, f"cannot read image header: {exc}") from None

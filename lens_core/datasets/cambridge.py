@@ -20,7 +20,6 @@ image; all frames of a scene share it. Frames keep their file order, train first
 from __future__ import annotations
 
 import json
-import math
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,7 +27,8 @@ import numpy as np
 
 from lens_core.cameras import Intrinsics, check_poses, matrix_to_quaternion, quaternion_to_matrix
 from lens_core.datasets.errors import SceneFormatError
-from lens_core.datasets.images import ImageFiles, image_size
+from lens_core.datasets.images import ImageFiles
+from lens_core.datasets.reading import checked_image_size, parse_number, read_lines
 from lens_core.datasets.scene import SPLITS, Scene
 
 FORMAT = "cambridge"
@@ -91,7 +91,7 @@ def read(path: Path) -> Scene:
 
 def read_pose_lines(path: Path) -> list[tuple[int, str, np.ndarray]]:
     """(line number, image name, 4x4 OpenCV camera-to-world) for each frame line of a pose file."""
-    lines = _read_lines(path)
+    lines = read_lines(path)
     for line_no, line in enumerate(lines[: len(HEADER_LINES)], start=1):
         if _looks_like_frame(line):
             raise SceneFormatError(
@@ -104,7 +104,7 @@ def read_pose_lines(path: Path) -> list[tuple[int, str, np.ndarray]]:
             continue
         if len(fields) != 8:
             raise SceneFormatError(path, f"expected 8 fields (ImageFile X Y Z W P Q R), got {len(fields)}", line_no)
-        numbers = [_parse_number(token, path, line_no) for token in fields[1:]]
+        numbers = [parse_number(token, path, line_no, "pose") for token in fields[1:]]
         centre, quaternion = np.array(numbers[:3]), np.array(numbers[3:])
         if np.linalg.norm(quaternion) < 1e-6:
             raise SceneFormatError(path, f"zero quaternion {quaternion.tolist()}", line_no)
@@ -128,12 +128,12 @@ def pose_to_cambridge(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def read_intrinsics(root: Path, first_image: Path) -> Intrinsics:
     """The scene's camera at the size of its first image (see the module docstring)."""
-    width, height = _image_size(first_image)
+    width, height = checked_image_size(first_image)
     json_path = root / INTRINSICS_FILE
     if not json_path.is_file():
         focal = DEFAULT_FOCAL_PX * width / DEFAULT_FOCAL_WIDTH
         return Intrinsics(width, height, fx=focal, fy=focal, cx=width / 2, cy=height / 2)
-    text = "\n".join(_read_lines(json_path))
+    text = "\n".join(read_lines(json_path))
     try:
         data = json.loads(text)
     except json.JSONDecodeError as exc:
@@ -206,29 +206,3 @@ def _looks_like_frame(line: str) -> bool:
     except ValueError:
         return False
     return True
-
-
-def _parse_number(token: str, path: Path, line_no: int) -> float:
-    try:
-        value = float(token)
-    except ValueError:
-        raise SceneFormatError(path, f"invalid number {token!r}", line_no) from None
-    if not math.isfinite(value):
-        raise SceneFormatError(path, f"{'NaN' if math.isnan(value) else 'infinite value'} in pose", line_no)
-    return value
-
-
-def _read_lines(path: Path) -> list[str]:
-    try:
-        return path.read_text(encoding="utf-8-sig").splitlines()
-    except FileNotFoundError:
-        raise SceneFormatError(path, "file missing") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneFormatError(path, f"cannot read text file: {exc}") from None
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    try:
-        return image_size(path)
-    except OSError as exc:
-        raise SceneFormatError(path, f"cannot read image header: {exc}") from None

@@ -17,7 +17,6 @@ frames in ascending frame number. A missing split file means an empty split.
 
 from __future__ import annotations
 
-import math
 import re
 from pathlib import Path
 
@@ -26,7 +25,8 @@ import numpy as np
 from lens_core.cameras import Intrinsics
 from lens_core.cameras.rotations import is_rotation
 from lens_core.datasets.errors import SceneFormatError
-from lens_core.datasets.images import ImageFiles, image_size
+from lens_core.datasets.images import ImageFiles
+from lens_core.datasets.reading import checked_image_size, parse_number, read_lines
 from lens_core.datasets.scene import Scene
 
 FORMAT = "7scenes"
@@ -90,7 +90,7 @@ def read_split_files(root: Path) -> list[tuple[str, Path]]:
         if not split_path.is_file():
             continue
         numbers: list[int] = []
-        for line_no, line in enumerate(_read_lines(split_path), start=1):
+        for line_no, line in enumerate(read_lines(split_path), start=1):
             token = line.strip()
             if not token:
                 continue
@@ -140,7 +140,7 @@ def read_pose_file(path: Path) -> np.ndarray:
 
 def read_intrinsics(root: Path, first_image: Path) -> Intrinsics:
     """The scene's camera at the size of its first image."""
-    width, height = _image_size(first_image)
+    width, height = checked_image_size(first_image)
     k_path = root / INTRINSICS_FILE
     if not k_path.is_file():
         return DEFAULT_INTRINSICS.resized(width, height)
@@ -159,7 +159,7 @@ def read_matrix_txt(path: Path, rows: int, cols: int, what: str) -> tuple[np.nda
     """A rows x cols matrix written one row per non-blank line; returns it and each row's line number."""
     values: list[list[float]] = []
     line_numbers: list[int] = []
-    for line_no, line in enumerate(_read_lines(path), start=1):
+    for line_no, line in enumerate(read_lines(path), start=1):
         tokens = line.split()
         if not tokens:
             continue
@@ -169,36 +169,8 @@ def read_matrix_txt(path: Path, rows: int, cols: int, what: str) -> tuple[np.nda
             raise SceneFormatError(
                 path, f"expected {rows}x{cols} matrix, got {len(tokens)} values in row {len(values) + 1}", line_no
             )
-        values.append([_parse_number(token, path, line_no, what) for token in tokens])
+        values.append([parse_number(token, path, line_no, what) for token in tokens])
         line_numbers.append(line_no)
     if len(values) < rows:
         raise SceneFormatError(path, f"expected {rows}x{cols} matrix, got {len(values)} rows")
     return np.array(values, dtype=np.float64), line_numbers
-
-
-def _parse_number(token: str, path: Path, line_no: int, what: str) -> float:
-    try:
-        value = float(token)
-    except ValueError:
-        raise SceneFormatError(path, f"invalid number {token!r} in {what}", line_no) from None
-    if not math.isfinite(value):
-        raise SceneFormatError(path, f"{'NaN' if math.isnan(value) else 'infinite value'} in {what}", line_no)
-    return value
-
-
-def _read_lines(path: Path) -> list[str]:
-    try:
-        return path.read_text(encoding="utf-8-sig").splitlines()
-    except FileNotFoundError:
-        raise SceneFormatError(path, "file missing") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SceneFormatError(path, f"cannot read text file: {exc}") from None
-
-
-def _image_size(path: Path) -> tuple[int, int]:
-    try:
-        return image_size(path)
-    except FileNotFoundError:
-        raise SceneFormatError(path, "image file missing") from None
-    except OSError as exc:
-        raise SceneFormatError(path, f"cannot read image header: {exc}") from None

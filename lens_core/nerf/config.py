@@ -16,6 +16,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from lens_core.config_checks import require_non_negative, require_positive
+
 PRESETS = ("paper", "fast", "cpu")
 
 SamplingStrategy = Literal["hierarchical", "marching"]
@@ -62,9 +64,9 @@ class FieldConfig:
     """Minimum uncertainty, added to the composited beta (NeRF-W eq. 11, nerf_pl)."""
 
     def __post_init__(self) -> None:
-        _require_positive(self, "depth", "width", "colour_width", "transient_depth", "transient_width")
-        _require_non_negative(self, "position_frequencies", "direction_frequencies", "appearance_dim", "transient_dim")
-        _require_positive(self, "hash_levels", "hash_features", "hash_log2_table", "hash_base_resolution",
+        require_positive(self, "depth", "width", "colour_width", "transient_depth", "transient_width")
+        require_non_negative(self, "position_frequencies", "direction_frequencies", "appearance_dim", "transient_dim")
+        require_positive(self, "hash_levels", "hash_features", "hash_log2_table", "hash_base_resolution",
                           "hash_max_resolution")
         if self.position_encoding not in ("frequency", "hash"):
             raise ValueError(f"field.position_encoding: expected 'frequency' or 'hash', got {self.position_encoding!r}")
@@ -101,8 +103,8 @@ class SamplingConfig:
     def __post_init__(self) -> None:
         if self.strategy not in ("hierarchical", "marching"):
             raise ValueError(f"sampling.strategy: expected 'hierarchical' or 'marching', got {self.strategy!r}")
-        _require_positive(self, "coarse_samples", "march_steps", "march_block", "last_delta")
-        _require_non_negative(self, "fine_samples")
+        require_positive(self, "coarse_samples", "march_steps", "march_block", "last_delta")
+        require_non_negative(self, "fine_samples")
         if self.strategy == "hierarchical" and self.coarse_samples < 3 and self.fine_samples > 0:
             raise ValueError("sampling.coarse_samples: importance sampling needs at least 3 coarse samples")
         if not 0 <= self.early_stop_transmittance < 1:
@@ -130,8 +132,8 @@ class OccupancyConfig:
     """The first updates query every cell; later ones a random quarter plus the occupied cells."""
 
     def __post_init__(self) -> None:
-        _require_positive(self, "resolution", "update_every")
-        _require_non_negative(self, "warmup_updates")
+        require_positive(self, "resolution", "update_every")
+        require_non_negative(self, "warmup_updates")
         if not 0 < self.threshold < 1:
             raise ValueError(f"occupancy.threshold: must be in (0, 1), got {self.threshold}")
         if not 0 <= self.ema_decay < 1:
@@ -175,8 +177,8 @@ class TrainConfig:
     """Rays per forward pass while evaluating."""
 
     def __post_init__(self) -> None:
-        _require_positive(self, "iterations", "batch_rays", "lr", "lr_final", "downscale", "chunk_rays")
-        _require_non_negative(self, "lambda_u", "checkpoint_every", "eval_every", "eval_views")
+        require_positive(self, "iterations", "batch_rays", "lr", "lr_final", "downscale", "chunk_rays")
+        require_non_negative(self, "lambda_u", "checkpoint_every", "eval_every", "eval_views")
         if self.near is not None and self.far is not None and not 0 <= self.near < self.far:
             raise ValueError(f"train.near/far: need 0 <= near < far, got {self.near}, {self.far}")
         if self.max_seconds is not None and self.max_seconds <= 0:
@@ -255,15 +257,3 @@ def _build(kind: type, values: Any, where: str) -> Any:
         raise ValueError(f"config.{where}: unknown key(s) {unknown}")
     values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
     return kind(**values)
-
-
-def _require_positive(obj: Any, *names: str) -> None:
-    for name in names:
-        if not getattr(obj, name) > 0:
-            raise ValueError(f"{type(obj).__name__}.{name}: must be positive, got {getattr(obj, name)}")
-
-
-def _require_non_negative(obj: Any, *names: str) -> None:
-    for name in names:
-        if getattr(obj, name) < 0:
-            raise ValueError(f"{type(obj).__name__}.{name}: must be >= 0, got {getattr(obj, name)}")

@@ -15,6 +15,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from lens_core.config_checks import require_non_negative, require_positive
+
 BACKBONES = (
     "efficientnet_b0",
     "efficientnet_b1",
@@ -57,7 +59,7 @@ class CoordiNetConfig:
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
             raise ValueError(f"model.backbone: unknown backbone {self.backbone!r}, expected one of {BACKBONES}")
-        _require_positive(self, "image_height", "image_width")
+        require_positive(self, "image_height", "image_width")
         object.__setattr__(self, "head_channels", tuple(int(c) for c in self.head_channels))
         if not self.head_channels or min(self.head_channels) <= 0:
             raise ValueError(f"model.head_channels: need at least one positive width, got {self.head_channels}")
@@ -68,7 +70,7 @@ class CoordiNetConfig:
                 raise ValueError(f"model.{name}: must exceed min_log_variance = {self.min_log_variance}")
         if self.translation_radius is not None and not self.translation_radius > 0:
             raise ValueError(f"model.translation_radius: must be positive or None, got {self.translation_radius}")
-        _require_non_negative(self, "translation_weight", "rotation_weight")
+        require_non_negative(self, "translation_weight", "rotation_weight")
 
     @property
     def image_size(self) -> tuple[int, int]:
@@ -97,7 +99,7 @@ class AugmentConfig:
     def __post_init__(self) -> None:
         object.__setattr__(self, "crop_scale", tuple(float(v) for v in self.crop_scale))
         object.__setattr__(self, "crop_aspect", tuple(float(v) for v in self.crop_aspect))
-        _require_non_negative(self, "brightness", "contrast", "saturation", "hue")
+        require_non_negative(self, "brightness", "contrast", "saturation", "hue")
         if self.hue > 0.5:
             raise ValueError(f"augment.hue: must be at most 0.5, got {self.hue}")
         for name in ("brightness", "contrast", "saturation"):
@@ -160,8 +162,8 @@ class TrainConfig:
     """DataLoader worker processes (0: load images in the training process)."""
 
     def __post_init__(self) -> None:
-        _require_positive(self, "epochs", "batch_size", "lr", "lr_final")
-        _require_non_negative(self, "weight_decay", "checkpoint_every", "eval_every", "workers", "batchnorm_images")
+        require_positive(self, "epochs", "batch_size", "lr", "lr_final")
+        require_non_negative(self, "weight_decay", "checkpoint_every", "eval_every", "workers", "batchnorm_images")
         if self.steps_per_epoch is not None and self.steps_per_epoch <= 0:
             raise ValueError(f"train.steps_per_epoch: must be positive or None, got {self.steps_per_epoch}")
         if self.max_seconds is not None and not self.max_seconds > 0:
@@ -257,15 +259,3 @@ def _pair(obj: Any, name: str) -> tuple[float, float]:
     if len(value) != 2 or not all(math.isfinite(v) for v in value):
         raise ValueError(f"{type(obj).__name__}.{name}: expected two finite numbers, got {value}")
     return value
-
-
-def _require_positive(obj: Any, *names: str) -> None:
-    for name in names:
-        if not getattr(obj, name) > 0:
-            raise ValueError(f"{type(obj).__name__}.{name}: must be positive, got {getattr(obj, name)}")
-
-
-def _require_non_negative(obj: Any, *names: str) -> None:
-    for name in names:
-        if getattr(obj, name) < 0:
-            raise ValueError(f"{type(obj).__name__}.{name}: must be >= 0, got {getattr(obj, name)}")
