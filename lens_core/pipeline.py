@@ -50,6 +50,8 @@ class PipelineConfig:
     """Any LENS parameter by name (e.g. {"resolution": 32, "views_per_image": 2})."""
     render_chunk: int = 8192
     """Rays per rendering chunk (bounds memory)."""
+    render_scale: float = 1.0
+    """Render the virtual views at this fraction of the training images' width and height."""
     regress_preset: str = "cpu"
     """CoordiNet preset ("cpu": 60x80 input, "paper": EfficientNet-b3 at 240x320)."""
     regress_backbone: str | None = "mobilenet_v3_small"
@@ -163,13 +165,18 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
     def run():
         folder = out / SYNTHETIC_FOLDER
         renderer = NerfRenderer(trainer.model, trainer.bounds, chunk=config.render_chunk, device=config.device)
+        query = plan.query
+        if config.render_scale != 1.0:
+            sizes = [(max(1, round(k.width * config.render_scale)), max(1, round(k.height * config.render_scale)))
+                     for k in query.intrinsics]
+            query = dataclasses.replace(query, intrinsics=tuple(k.resized(w, h) for k, (w, h) in
+                                                                zip(query.intrinsics, sizes, strict=True)))
         thumbnails = []
         with torch.no_grad():
-            for k, (name, view) in enumerate(iter_pose_query(renderer, plan.query, progress=bool(config.progress))):
+            for k, (name, view) in enumerate(iter_pose_query(renderer, query, progress=bool(config.progress))):
                 save_png(view.rgb, folder / name)
                 if k < 16:
                     thumbnails.append(view.rgb)
-        query = plan.query
         manifest = write_transforms_json(folder / "transforms.json", query.names, query.poses, query.intrinsics,
                                          metric_scale=query.metric_scale)
         sheet = save_png(contact_sheet(thumbnails, columns=4), out / "lens_views_preview.png")
@@ -244,12 +251,13 @@ class DemoConfig:
     """Image height in pixels."""
     pipeline: PipelineConfig = field(
         default_factory=lambda: PipelineConfig(
-            nerf_seconds=240.0, lens_overrides={"resolution": 16, "views_per_image": 2.0}
+            nerf_seconds=240.0, lens_overrides={"resolution": 16, "views_per_image": 2.0}, render_scale=0.5
         )
     )
     """Pipeline settings sized for 15 minutes on 2 CPU cores: 2 virtual views per real image
-    (the paper uses 5 outdoors), and a density grid of r_v = 16, since on the outdoor plane B+
-    is only 2 m tall and the paper's r_v = 128 would query 270 M points."""
+    (the paper uses 5 outdoors) rendered at half size (a CPU NeRF marches the outdoor sky's
+    empty rays to the far bound), and a density grid of r_v = 16, since on the outdoor plane
+    B+ is only 2 m tall and the paper's r_v = 128 would query 270 M points."""
 
 
 def run_demo(config: DemoConfig) -> PipelineReport:

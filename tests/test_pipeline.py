@@ -20,7 +20,7 @@ def test_micro_pipeline_hands_over_valid_data(tmp_path):
     assert scene_record.numbers == {"train_frames": 8, "test_frames": 4}
     config = PipelineConfig(
         nerf_seconds=4.0, lens_preset="indoor", lens_overrides={"resolution": 8, "views_per_image": 2.0},
-        regress_epochs=1, regress_steps_per_epoch=2, progress=False,
+        regress_epochs=1, regress_steps_per_epoch=2, render_scale=0.5, progress=False,
     )
     report = run_pipeline(scene, tmp_path, config)
     assert [s.name for s in report.stages] == ["nerf", "lens", "render", "regress"]
@@ -34,7 +34,8 @@ def test_micro_pipeline_hands_over_valid_data(tmp_path):
     synthetic = load_scene(tmp_path / "lens_views")
     assert len(synthetic) == 16
     np.testing.assert_allclose(synthetic.poses, query.poses, atol=1e-6)
-    assert synthetic.image(0).shape == (24, 32, 3)
+    # render_scale 0.5: the 32x24 training size renders at 16x12.
+    assert synthetic.image(0).shape == (12, 16, 3) and synthetic.intrinsics[0].width == 16
     # render -> regress: both regressors were evaluated on the 4 test frames.
     numbers = report.stages[-1].numbers
     assert all(math.isfinite(numbers[k]) for k in ("real_median_m", "lens_median_m", "lens_median_deg"))
