@@ -232,12 +232,12 @@ def main() -> None:
         bench.close()
         shutil.rmtree(workdir, ignore_errors=True)
     info["load_average_1m_after"] = round(os.getloadavg()[0], 2)
-    info["note"] = ("2 shared cores; other processes were loading the CPU during the run" if info["cpus"] <= 2
-                    else "")
+    info["note"] = ("2 cores shared by the API, Redis, the cpu worker, the bench and the render workers"
+                    if info["cpus"] <= 2 else "")
     ratio = rows[1].views_per_s / rows[0].views_per_s
     result = {
         "machine": info,
-        "command": "python bench/farm_scaling.py" + (" --short" if args.short else ""),
+        "command": " ".join(["python", "bench/farm_scaling.py", *sys.argv[1:]]),
         "mode": "short" if args.short else "full",
         "rows": [asdict(row) for row in rows],
         "scaling_ratio": round(ratio, 3),
