@@ -22,6 +22,7 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from lens_core.checkpoint_metadata import read_metadata_json
 from lens_core.nerf.bounds import SceneBounds
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.model import NerfW
@@ -119,19 +120,8 @@ def checkpoint_folder(path: str | Path) -> Path:
 def read_metadata(path: str | Path) -> dict[str, Any]:
     """The validated checkpoint.json of a checkpoint folder."""
     folder = checkpoint_folder(path)
-    meta_path = folder / METADATA_FILE
-    try:
-        metadata = json.loads(meta_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise NerfCheckpointError(meta_path, f"not valid JSON: {exc}") from None
-    if not isinstance(metadata, dict) or metadata.get("format") != FORMAT:
-        raise NerfCheckpointError(meta_path, f"format: expected {FORMAT!r}")
-    if metadata.get("version") != FORMAT_VERSION:
-        raise NerfCheckpointError(meta_path, f"version: expected {FORMAT_VERSION}, got {metadata.get('version')!r}")
-    for key in ("config", "bounds", "appearance_ids"):
-        if key not in metadata:
-            raise NerfCheckpointError(meta_path, f"missing key {key!r}")
-    return metadata
+    return read_metadata_json(folder / METADATA_FILE, FORMAT, FORMAT_VERSION, ("config", "bounds", "appearance_ids"),
+                              NerfCheckpointError)
 
 
 def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> LoadedCheckpoint:

@@ -22,6 +22,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from lens_core.cameras import SceneNormalization
+from lens_core.checkpoint_metadata import read_metadata_json
 from lens_core.regress.config import RegressConfig
 from lens_core.regress.errors import RegressError
 from lens_core.regress.evaluate import PoseRegressor
@@ -114,17 +115,7 @@ def read_checkpoint(path: str | Path) -> RegressCheckpoint:
     """The validated metadata of the checkpoint at `path`."""
     folder = checkpoint_folder(path)
     meta_path = folder / METADATA_FILE
-    try:
-        data = json.loads(meta_path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise RegressError(meta_path, f"not valid JSON: {exc}") from None
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise RegressError(meta_path, f"format: expected {FORMAT!r}")
-    if data.get("version") != FORMAT_VERSION:
-        raise RegressError(meta_path, f"version: expected {FORMAT_VERSION}, got {data.get('version')!r}")
-    for key in ("config", "normalization", "epoch"):
-        if key not in data:
-            raise RegressError(meta_path, f"missing key {key!r}")
+    data = read_metadata_json(meta_path, FORMAT, FORMAT_VERSION, ("config", "normalization", "epoch"), RegressError)
     try:
         return RegressCheckpoint(
             folder=folder,
