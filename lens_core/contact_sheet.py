@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -46,3 +47,21 @@ def save_png(image: np.ndarray, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     Image.fromarray(to_uint8(image)).save(path)
     return path
+
+
+def png_contact_sheet(pngs: Sequence[bytes], columns: int = 4, tile_width: int = 160, gap: int = 2) -> bytes:
+    """A contact sheet of encoded images (PNG or JPEG bytes) as PNG bytes, each tile scaled to `tile_width`
+    pixels wide (aspect kept), so a sheet of large renders stays small."""
+    if not pngs:
+        raise ValueError("pngs: at least one image is needed")
+    if tile_width < 1:
+        raise ValueError(f"tile_width: must be at least 1, got {tile_width}")
+    tiles = []
+    for data in pngs:
+        with Image.open(io.BytesIO(data)) as image:
+            rgb = image.convert("RGB")
+        height = max(1, round(rgb.height * tile_width / rgb.width))
+        tiles.append(np.asarray(rgb.resize((tile_width, height), Image.BILINEAR)))  # (h, tile_width, 3) uint8
+    buffer = io.BytesIO()
+    Image.fromarray(contact_sheet(tiles, columns=columns, gap=gap)).save(buffer, format="PNG")
+    return buffer.getvalue()

@@ -123,7 +123,11 @@ def _build_main() -> LensGroup:
         params=list(core.params),
         context_settings=core.context_settings,
         commands={**core.commands, "admin": admin, "serve": serve},
-        lazy_commands={"worker": "workers.cli:worker", "trainer": "workers.cli:trainer"},
+        lazy_commands={
+            "worker": "workers.cli:worker",
+            "trainer": "workers.cli:trainer",
+            "farm": "services.cli_farm:farm",
+        },
     )
 
 

@@ -16,7 +16,7 @@ from services.api.deps import AppServices
 from services.api.errors import install_error_handlers
 from services.api.limits import BodyLimitMiddleware, RouteLimit
 from services.api.metrics import MetricsMiddleware
-from services.api.routes import artifacts, health, jobs, scenes
+from services.api.routes import artifacts, dashboard, health, jobs, scenes
 from services.api.schemas.scenes import SceneFromUri
 from services.settings import Settings, load_settings
 
@@ -40,7 +40,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="LENS farm API",
         version=__version__,
         description="Scenes and jobs of the LENS rendering farm. Every route but the health probes needs "
-        "`Authorization: Bearer <api key>` (create one with `lens admin create-key`).",
+        "`Authorization: Bearer <api key>` (create one with `lens admin create-key`). The dashboard is at `/`.",
         lifespan=lifespan,
     )
     app.state.services = services
@@ -55,6 +55,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(scenes.router)
     app.include_router(jobs.router)
     app.include_router(artifacts.router)
+    app.include_router(dashboard.router)
     _document_schemas(app, (SceneFromUri,))
     return app
 

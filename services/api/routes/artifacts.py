@@ -3,18 +3,21 @@
 from __future__ import annotations
 
 import mimetypes
-from datetime import timedelta
+import re
+from collections.abc import Iterator
+from datetime import UTC, timedelta
+from email.utils import format_datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
-from services.api.errors import ERROR_RESPONSES, ApiError, FieldError, not_found
+from services.api.errors import ERROR_RESPONSES, ApiError, ErrorResponse, FieldError, not_found
 from services.api.schemas.artifacts import ArtifactList, ArtifactPublic
 from services.api.schemas.common import IdPath
 from services.db import Job, utcnow
-from services.storage import InvalidKey, ObjectNotFound, StorageError, validate_key
+from services.storage import InvalidKey, ObjectInfo, ObjectNotFound, StorageError, validate_key
 from services.storage.keys import JOBS, artifact_kind, job_prefix
 
 router = APIRouter(prefix="/v1", tags=["artifacts"], responses={401: ERROR_RESPONSES[401]})
@@ -67,10 +70,27 @@ def list_artifacts(
 @router.get(
     "/artifacts/{key:path}",
     response_class=StreamingResponse,
-    responses={**ERROR_RESPONSES, 200: {"content": {"application/octet-stream": {}}}},
+    responses={
+        **ERROR_RESPONSES,
+        200: {"content": {"application/octet-stream": {}}},
+        206: {"description": "The byte range asked for (`Range: bytes=start-end`).",
+              "content": {"application/octet-stream": {}}},
+        416: {"model": ErrorResponse, "description": "The range starts past the end; `Content-Range: bytes */size`."},
+    },
 )
-def download_artifact(key: str, services: ServicesDep, api_key: ApiKeyDep) -> StreamingResponse:
-    """Stream one artifact from the store. Only keys under `jobs/` that the server built are served."""
+def download_artifact(
+    key: str,
+    services: ServicesDep,
+    api_key: ApiKeyDep,
+    range_header: Annotated[str | None, Header(alias="range", description="`bytes=start-end`, one range.")] = None,
+    if_range: Annotated[str | None, Header(description="Serve the range only if the ETag still matches.")] = None,
+) -> StreamingResponse:
+    """Stream one artifact from the store. Only keys under `jobs/` that the server built are served.
+
+    A single `Range: bytes=...` (start-end, start-, or -suffix) is answered 206 with `Content-Range`, so
+    interrupted downloads resume; with `If-Range` the range is served only while the object's ETag (or
+    Last-Modified) is unchanged, else the whole object comes back with 200. Other Range forms are ignored.
+    """
     try:
         validate_key(key)
     except InvalidKey as exc:
@@ -79,12 +99,93 @@ def download_artifact(key: str, services: ServicesDep, api_key: ApiKeyDep) -> St
         raise ApiError(404, "not_found", f"no artifact {key!r}")
     try:
         info = services.store.stat(key)
+    except ObjectNotFound:
+        raise ApiError(404, "not_found", f"no artifact {key!r}") from None
+    except StorageError as exc:
+        raise ApiError(503, "storage_unavailable", str(exc)) from None
+    validators = object_validators(info)
+    wanted = parse_range(range_header, info.size)
+    if wanted is not None and if_range is not None and if_range.strip() not in validators.values():
+        wanted = None  # the object changed since the client's partial copy: send all of it
+    headers = {
+        "Accept-Ranges": "bytes",
+        "Content-Disposition": f'attachment; filename="{key.rsplit("/", 1)[-1]}"',
+        **validators,
+    }
+    if wanted is UNSATISFIABLE:
+        raise ApiError(416, "range_not_satisfiable", f"range {range_header!r}: the artifact has {info.size} bytes",
+                       "range", headers={"Content-Range": f"bytes */{info.size}"})
+    try:
         chunks = services.store.iter_chunks(key)
     except ObjectNotFound:
         raise ApiError(404, "not_found", f"no artifact {key!r}") from None
     except StorageError as exc:
         raise ApiError(503, "storage_unavailable", str(exc)) from None
     media_type = mimetypes.guess_type(key)[0] or "application/octet-stream"
-    filename = key.rsplit("/", 1)[-1]
-    headers = {"Content-Length": str(info.size), "Content-Disposition": f'attachment; filename="{filename}"'}
-    return StreamingResponse(chunks, media_type=media_type, headers=headers)
+    if wanted is None:
+        headers["Content-Length"] = str(info.size)
+        return StreamingResponse(chunks, media_type=media_type, headers=headers)
+    start, end = wanted
+    headers["Content-Length"] = str(end - start + 1)
+    headers["Content-Range"] = f"bytes {start}-{end}/{info.size}"
+    return StreamingResponse(byte_range(chunks, start, end - start + 1), status_code=206, media_type=media_type,
+                             headers=headers)
+
+
+UNSATISFIABLE = (-1, -1)
+"""`parse_range`'s answer for a range that starts at or past the end of the object."""
+_BYTE_RANGE = re.compile(r"bytes=(\d*)-(\d*)")
+
+
+def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
+    """The inclusive byte span (start, end) of a single-range `Range` header, UNSATISFIABLE, or None to send
+    the whole object (no header, a malformed one, or several ranges, which RFC 9110 lets a server ignore)."""
+    if header is None:
+        return None
+    match = _BYTE_RANGE.fullmatch(header.strip().replace(" ", ""))
+    if match is None or (not match.group(1) and not match.group(2)):
+        return None
+    first, last = match.group(1), match.group(2)
+    if not first:  # bytes=-N: the last N bytes
+        suffix = int(last)
+        if suffix == 0:
+            return UNSATISFIABLE
+        return (max(0, size - suffix), size - 1) if size else UNSATISFIABLE
+    start = int(first)
+    end = min(int(last), size - 1) if last else size - 1
+    if last and int(last) < start:
+        return None  # an invalid range is ignored
+    if start >= size:
+        return UNSATISFIABLE
+    return start, end
+
+
+def object_validators(info: ObjectInfo) -> dict[str, str]:
+    """ETag (size and modification time, which change whenever the object is rewritten) and Last-Modified."""
+    if info.modified is None:
+        return {}
+    stamp = info.modified.astimezone(UTC)
+    micros = int(stamp.timestamp() * 1_000_000)
+    return {"ETag": f'"{info.size:x}-{micros:x}"', "Last-Modified": format_datetime(stamp, usegmt=True)}
+
+
+def byte_range(chunks: Iterator[bytes], start: int, length: int) -> Iterator[bytes]:
+    """Bytes [start, start + length) of a chunk stream: the chunks before `start` are read and dropped (the
+    store interface streams from the beginning), then the stream is closed as soon as `length` bytes went out."""
+    position = 0
+    try:
+        for chunk in chunks:
+            chunk_start, position = position, position + len(chunk)
+            if position <= start:
+                continue
+            piece = chunk[max(0, start - chunk_start):]
+            if len(piece) >= length:
+                yield piece[:length]
+                return
+            length -= len(piece)
+            start = position
+            yield piece
+    finally:
+        close = getattr(chunks, "close", None)
+        if close is not None:
+            close()
