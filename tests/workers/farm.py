@@ -18,6 +18,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "api"))
 
 from farm_servers import BIN, REPO_ROOT, ApiServer, MotoServer, _stop, _wait, free_port  # noqa: E402
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from compose_launcher import ComposeLauncher, LocalEndpoints  # noqa: E402
+from farm_servers import ScratchPostgres  # noqa: E402
+
 BUCKET = "lens-farm"
 PREFIX = "farm"
 
@@ -164,6 +169,56 @@ class Farm:
         from services.db import Database
 
         return Database(self.database_url)
+
+
+class ComposeFarm(Farm):
+    """The same farm with its application processes started from docker-compose.yml (tests/compose_launcher.py):
+    the one-shot create-bucket job, the api, gpu-worker-0 and gpu-worker-1 (profile multi-gpu), cpu-worker and
+    trainer, each with its compose command and environment, on a test-owned Redis, a scratch PostgreSQL database
+    (the compose file's postgres) and moto (its seaweedfs). `worker_env` adds test-speed knobs to every service."""
+
+    GPU_WORKERS = ("gpu-worker-0", "gpu-worker-1")
+    SERVICES = ("create-bucket", "api", *GPU_WORKERS, "cpu-worker", "trainer")
+
+    def __init__(self, workdir: Path, worker_env: dict[str, str] | None = None) -> None:
+        self.workdir = workdir
+        self.cleanups = []
+        try:
+            self.redis = RedisServer(workdir)
+            self.cleanups.append(self.redis.stop)
+            self.moto = MotoServer(workdir)
+            self.cleanups.append(self.moto.stop)
+            self.postgres = ScratchPostgres()
+            self.cleanups.append(self.postgres.drop)
+            self.database_url = self.postgres.url
+            overrides = {"LENS_RETRY_DELAY_S": "0.2", "LENS_DEPENDENCY_POLL_S": "0.5",
+                         "LENS_HEARTBEAT_INTERVAL_S": "1", **(worker_env or {})}
+            self.launcher = ComposeLauncher(
+                workdir, LocalEndpoints(self.redis.url, self.database_url, self.moto.endpoint_url),
+                overrides=overrides, profiles=("multi-gpu",))
+            self.cleanups.append(self.launcher.stop)
+            self.launcher.up(list(self.SERVICES))
+            self.api = self.launcher.service("api")
+            storage_url = self.api.env["LENS_STORAGE_URL"]
+            assert storage_url == f"s3://{BUCKET}/{PREFIX}", f"compose LENS_STORAGE_URL is {storage_url!r}"
+            self.workers = [self.launcher.service(name) for name in (*self.GPU_WORKERS, "cpu-worker", "trainer")]
+            self.client = httpx.Client(base_url=self.api.base_url, timeout=30,
+                                       headers={"Authorization": f"Bearer {self.create_key('workers')}"})
+            self.cleanups.append(self.client.close)
+        except BaseException:
+            self.stop()
+            raise
+
+    def create_key(self, name: str) -> str:
+        """A fresh API key, created in the job store with the API's own LENS_SECRET_KEY."""
+        from services.api.auth import create_key
+
+        database = self.database()
+        try:
+            with database.session() as session:
+                return create_key(session, self.api.env["LENS_SECRET_KEY"], name).token
+        finally:
+            database.dispose()
 
 
 def scene_archive(folder: Path) -> bytes:

@@ -1,5 +1,7 @@
-"""The farm end to end, as real processes: Redis, uvicorn serving the API, two gpu workers, one cpu worker, the
-trainer service and moto's S3 server over HTTP. A `pipeline` job on a micro toy world goes from upload to a
+"""The farm end to end, as real processes started from docker-compose.yml by the native launcher
+(tests/compose_launcher.py): the create-bucket job, the api under uvicorn, gpu-worker-0 and gpu-worker-1, the
+cpu-worker and the trainer, each with its compose command and environment, on a test-owned Redis, a scratch
+PostgreSQL database and moto's S3 server over HTTP. A `pipeline` job on a micro toy world goes from upload to a
 trained CoordiNet; a render job is cancelled half-way."""
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from sqlalchemy import select
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from farm import Farm, scene_archive  # noqa: E402
+from farm import ComposeFarm, scene_archive  # noqa: E402
 
 from lens_core.cameras import opengl_to_opencv  # noqa: E402
 from lens_core.datasets.cambridge import read_pose_lines  # noqa: E402
@@ -49,7 +51,7 @@ def pipeline_body(scene_id: str) -> dict:
 
 @pytest.fixture(scope="module")
 def farm(tmp_path_factory):
-    farm = Farm(tmp_path_factory.mktemp("farm"))
+    farm = ComposeFarm(tmp_path_factory.mktemp("farm"))
     yield farm
     farm.stop()
 
@@ -127,7 +129,8 @@ def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_jo
     assert artifacts["regressor/regress.safetensors"] == "regressor" and artifacts["plots/error_cdf.png"] == "plot"
     assert artifacts["checkpoint/model.safetensors"] == "checkpoint" and artifacts["manifest.json"] == "manifest"
 
-    # Both gpu workers rendered: 16 views in 4 chunks, each finished on its first attempt.
+    # Both gpu workers (compose services gpu-worker-0 and gpu-worker-1, named by their --name) rendered: 16 views in
+    # 4 chunks, each finished on its first attempt.
     database = farm.database()
     try:
         with database.session() as session:
@@ -137,7 +140,7 @@ def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_jo
         database.dispose()
     assert len(rows) == VIRTUAL_VIEWS // CHUNK_SIZE
     assert {(state, attempts) for state, attempts, _ in rows} == {("succeeded", 1)}
-    assert {worker for _, _, worker in rows} == {"gpu1", "gpu2"}, rows
+    assert {worker for _, _, worker in rows} == {"gpu-worker-0", "gpu-worker-1"}, rows
     print(f"pipeline wall time {pipeline_job['wall_s']:.1f} s; chunks by worker {sorted(w for *_, w in rows)}")
 
 

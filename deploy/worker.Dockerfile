@@ -1,0 +1,43 @@
+# syntax=docker/dockerfile:1
+# A LENS farm worker (`lens worker`) with CUDA: torch==2.14.1 from PyPI is the CUDA 13.0 build and brings the CUDA
+# runtime, cuBLAS, cuDNN and NCCL as pip packages, so a slim Python base is all the image needs; the GPU driver
+# (>= 580 for CUDA 13.0) comes from the host through the NVIDIA Container Toolkit. The same image runs the cpu
+# worker (torch falls back to the CPU when no GPU is visible).
+#
+#   docker build -f deploy/worker.Dockerfile -t lens-farm/worker:0.1.0 .
+#   docker build -f deploy/worker.Dockerfile --build-arg PIP_EXTRA_INDEX_URL=<a torch index> ...   # another torch build
+#
+# Build context: the repository root (deploy/worker.Dockerfile.dockerignore keeps it to the sources).
+
+ARG PYTHON_IMAGE=python:3.11.14-slim-bookworm
+
+FROM ${PYTHON_IMAGE} AS build
+ARG PIP_EXTRA_INDEX_URL
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+RUN python -m venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY lens_core lens_core
+COPY lens_client lens_client
+COPY services services
+COPY workers workers
+RUN pip install '.[worker]' \
+ && python -c "import torch, torchvision, workers.celery_app, workers.health; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
+
+FROM ${PYTHON_IMAGE} AS runtime
+RUN groupadd --system --gid 10001 lens \
+ && useradd --system --uid 10001 --gid lens --home-dir /home/lens --create-home --shell /usr/sbin/nologin lens \
+ && install -d -o lens -g lens /var/lib/lens
+COPY --from=build /opt/venv /opt/venv
+ENV PATH=/opt/venv/bin:$PATH \
+    PYTHONUNBUFFERED=1 \
+    PYTHONDONTWRITEBYTECODE=1 \
+    LENS_DATA_DIR=/var/lib/lens \
+    NVIDIA_VISIBLE_DEVICES=all \
+    NVIDIA_DRIVER_CAPABILITIES=compute,utility
+WORKDIR /opt/lens
+USER 10001:10001
+HEALTHCHECK --interval=15s --timeout=10s --start-period=120s --retries=3 \
+  CMD ["python", "-m", "workers.health", "/tmp/lens-worker.alive", "--max-age", "60"]
+CMD ["lens", "worker", "--queues", "gpu", "--concurrency", "1", "--heartbeat-file", "/tmp/lens-worker.alive"]
