@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint bench services clean
+.PHONY: install demo test lint bench services browser clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11" >&2; exit 1; }
@@ -19,12 +19,16 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/lens demo --out demo_output
 
-## Start Redis and PostgreSQL if they are down, then run the whole test suite.
-test: $(STAMP) services
+## Start Redis and PostgreSQL if they are down, install Chromium if missing, then run the whole test suite.
+test: $(STAMP) services browser
 	$(BIN)/python -m pytest
 
 services:
 	@bash scripts/ensure_services.sh
+
+## Debian's Chromium for the dashboard's browser test (tests/dashboard).
+browser:
+	@bash scripts/ensure_browser.sh
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -7,7 +7,10 @@ Presets:
 - `fast` (alias `cpu`): the same NeRF-W heads (appearance N_a=48, transient N_tau=16) on a
   multiresolution hash-grid position encoding (Instant-NGP) with a one-layer 64-wide trunk,
   one field, sampled by marching through an occupancy grid with empty-space skipping and
-  early ray termination; Adam 1e-2, 2048 rays per batch.
+  early ray termination; Adam 1e-2. Sized for CPUs, which take a few hundred steps a minute
+  where a GPU takes thousands: the field starts transparent, the grid is refreshed every 8
+  steps with a short memory (decay 0.5), and each step evaluates about 2^15 samples (nerfacc's
+  dynamic batch: few rays while the grid is still full, more once empty space is skipped).
 """
 
 from __future__ import annotations
@@ -60,6 +63,11 @@ class FieldConfig:
     """N_a: appearance embedding size fed to the colour head; 0 disables appearance."""
     transient_dim: int = 16
     """N_tau: transient embedding size; 0 disables the transient head (NeRF-A)."""
+    density_bias: float = 0.0
+    """Added to the static density head's output before the softplus (not a weight, so nerf_pl
+    checkpoints load unchanged). Negative values start the field transparent: Instant-NGP and
+    nerfacc start at an opacity of about 0.002 per marching step, so free space falls out of the
+    occupancy grid within its first updates instead of being marched as fog."""
     beta_min: float = 0.03
     """Minimum uncertainty, added to the composited beta (NeRF-W eq. 11, nerf_pl)."""
 
@@ -149,7 +157,17 @@ class TrainConfig:
     max_seconds: float | None = None
     """Stop after this much wall time (training steps only) even if iterations remain."""
     batch_rays: int = 1024
-    """Rays per optimiser step, drawn uniformly from all training pixels."""
+    """Rays per optimiser step, drawn uniformly from all training pixels (the first step's
+    count when target_samples is set)."""
+    target_samples: int | None = None
+    """Dynamic batch (nerfacc): after each step the ray count is rescaled so that a step
+    evaluates about this many field samples, within [min_batch_rays, max_batch_rays]. Early
+    on, while the occupancy grid is still full, batches are small and steps many; once empty
+    space is skipped, batches grow. None: always batch_rays."""
+    min_batch_rays: int = 128
+    """Least rays per step under target_samples."""
+    max_batch_rays: int = 8192
+    """Most rays per step under target_samples."""
     lr: float = 5e-4
     """Adam learning rate at the start."""
     lr_final: float = 5e-5
@@ -177,7 +195,13 @@ class TrainConfig:
     """Rays per forward pass while evaluating."""
 
     def __post_init__(self) -> None:
-        require_positive(self, "iterations", "batch_rays", "lr", "lr_final", "downscale", "chunk_rays")
+        require_positive(self, "iterations", "batch_rays", "lr", "lr_final", "downscale", "chunk_rays",
+                         "min_batch_rays", "max_batch_rays")
+        if self.target_samples is not None and self.target_samples <= 0:
+            raise ValueError(f"train.target_samples: must be positive or None, got {self.target_samples}")
+        if self.min_batch_rays > self.max_batch_rays:
+            raise ValueError(f"train.min_batch_rays: {self.min_batch_rays} exceeds max_batch_rays = "
+                             f"{self.max_batch_rays}")
         require_non_negative(self, "lambda_u", "checkpoint_every", "eval_every", "eval_views")
         if self.near is not None and self.far is not None and not 0 <= self.near < self.far:
             raise ValueError(f"train.near/far: need 0 <= near < far, got {self.near}, {self.far}")
@@ -238,11 +262,13 @@ def preset(name: str) -> NerfConfig:
         return NerfConfig(
             field=FieldConfig(
                 depth=1, width=64, skips=(), colour_width=32, transient_depth=2, transient_width=32,
-                position_encoding="hash",
+                position_encoding="hash", density_bias=-3.0,
             ),
-            sampling=SamplingConfig(strategy="marching", march_steps=384, march_block=16),
-            occupancy=OccupancyConfig(enabled=True, resolution=64, threshold=0.01, update_every=32, warmup_updates=4),
-            train=TrainConfig(batch_rays=2048, lr=1e-2, lr_final=1e-3, adam_eps=1e-15, iterations=20_000),
+            sampling=SamplingConfig(strategy="marching", march_steps=256, march_block=16),
+            occupancy=OccupancyConfig(enabled=True, resolution=64, threshold=0.01, ema_decay=0.5, update_every=8,
+                                      warmup_updates=4),
+            train=TrainConfig(batch_rays=512, target_samples=2**15, lr=1e-2, lr_final=1e-3, adam_eps=1e-15,
+                              iterations=20_000),
             preset="fast",
         )
     raise ValueError(f"preset: unknown preset {name!r}, expected one of {PRESETS}")

@@ -95,7 +95,7 @@ class HashGridEncoding(nn.Module):
         index = self._corner_index(coords) + self.offsets[:, None, None, None]  # (N, L, 2, 2, 2)
         weight = weights[:, :, 0, :, None, None] * weights[:, :, 1, None, :, None] * weights[:, :, 2, None, None, :]
         values = _GatherRows.apply(self.table, index.reshape(-1).long()).reshape(n, self.levels, 8, self.features)
-        return (weight.reshape(n, self.levels, 8, 1) * values).sum(dim=2).reshape(n, -1)  # (N, L F)
+        return (weight.reshape(n, self.levels, 8, 1) * values).sum(dim=2).reshape(n, self.out_dim)  # (N, L F)
 
     def _corner_index(self, coords: Tensor) -> Tensor:
         """(N, L, 3, 2) int32 corner coordinates per axis -> (N, L, 2, 2, 2) table index within each level.

@@ -102,7 +102,11 @@ class NerfWField(nn.Module):
 
     def density(self, points: Tensor) -> Tensor:
         """(N, 3) NeRF-space points -> (N,) static density (what the occupancy grid and LENS query)."""
-        return F.softplus(self.density_head(self._trunk(points))).squeeze(-1).float()
+        return self._activate(self.density_head(self._trunk(points))).float()
+
+    def _activate(self, raw: Tensor) -> Tensor:
+        """(N, 1) density head output -> (N,) sigma = softplus(raw + density_bias) (NeRF-W eq. 5)."""
+        return F.softplus(raw + self.config.density_bias).squeeze(-1)
 
     def forward(
         self, points: Tensor, rows: Tensor, directions: Tensor, appearance: Tensor | None = None,
@@ -116,7 +120,7 @@ class NerfWField(nn.Module):
         cat([z, gamma(d), l_a]) through one Linear, with fewer operations).
         """
         h = self._trunk(points)  # (M, W)
-        density = F.softplus(self.density_head(h)).squeeze(-1)  # (M,)
+        density = self._activate(self.density_head(h))  # (M,)
         features = self.feature_head(h)  # (M, W)
         ray_inputs = [self.direction_encoding(directions)]  # (R, 3 + 6 L_d)
         if self.appearance_dim > 0:

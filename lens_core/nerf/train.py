@@ -152,6 +152,8 @@ class Trainer:
         self.step = 0
         self.elapsed = 0.0
         self.samples_evaluated = 0
+        self.rays_trained = 0
+        self.batch_rays = tc.batch_rays
         self.history: list[dict[str, float]] = []
 
     @classmethod
@@ -178,8 +180,7 @@ class Trainer:
     # ---- one step -----------------------------------------------------------------------
     def sample_batch(self) -> tuple[RayBatch, torch.Tensor]:
         """A random batch of training rays with their embeddings (gradients reach the embeddings)."""
-        pick = torch.randint(0, len(self.rays), (self.config.train.batch_rays,), generator=self.generator,
-                             device=self.device)
+        pick = torch.randint(0, len(self.rays), (self.batch_rays,), generator=self.generator, device=self.device)
         frame = self.rays.frame[pick].long()
         rows = self.rays.rows[frame]
         n = pick.shape[0]
@@ -208,7 +209,17 @@ class Trainer:
         self.optimizer.step()
         self.step += 1
         self.samples_evaluated += output.samples_evaluated
+        self.rays_trained += target.shape[0]
+        self._resize_batch(output.samples_evaluated)
         return loss
+
+    def _resize_batch(self, samples_evaluated: int) -> None:
+        """nerfacc's dynamic batch: rescale the ray count towards target_samples per step."""
+        tc = self.config.train
+        if tc.target_samples is None:
+            return
+        wanted = self.batch_rays * tc.target_samples / max(samples_evaluated, 1)
+        self.batch_rays = int(min(max(round(wanted), tc.min_batch_rays), tc.max_batch_rays))
 
     def _set_learning_rate(self) -> None:
         """Cosine decay from lr to lr_final over the run: iterations, or max_seconds when that ends first."""
@@ -228,7 +239,7 @@ class Trainer:
         final_eval=False skips the held-out evaluation at the end (result.eval is then None).
         """
         tc = self.config.train
-        start_step, session_time = self.step, 0.0
+        start_rays, session_time = self.rays_trained, 0.0
         bar = tqdm(total=tc.iterations, initial=self.step, desc="nerf train", unit="it", disable=not self.progress)
         while self.step < tc.iterations and (tc.max_seconds is None or self.elapsed < tc.max_seconds):
             began = time.perf_counter()
@@ -246,7 +257,7 @@ class Trainer:
         result = self.evaluate() if final_eval else None
         self._record(result)
         path = self.save() if self.out is not None else None
-        rays = (self.step - start_step) * tc.batch_rays
+        rays = self.rays_trained - start_rays
         return TrainResult(
             steps=self.step, seconds=self.elapsed, rays_per_second=rays / session_time if session_time else 0.0,
             samples_per_ray=self.samples_evaluated / rays if rays else 0.0, eval=result, checkpoint=path,
@@ -307,7 +318,8 @@ class Trainer:
         return save_checkpoint(target, self.model, self.bounds, self.scene.name, state)
 
     def _state_tensors(self) -> dict[str, torch.Tensor]:
-        tensors = {"generator": self.generator.get_state()}
+        tensors = {"generator": self.generator.get_state(), "batch_rays": torch.tensor(self.batch_rays),
+                   "rays_trained": torch.tensor(self.rays_trained)}
         names = {id(p): n for n, p in self.model.named_parameters()}
         for group in self.optimizer.param_groups:
             for param in group["params"]:
@@ -319,6 +331,9 @@ class Trainer:
         self.step, self.elapsed, self.history = state.step, state.elapsed_s, list(state.history)
         if "generator" in state.tensors:
             self.generator.set_state(state.tensors["generator"])
+        if "batch_rays" in state.tensors:
+            self.batch_rays = int(state.tensors["batch_rays"])
+            self.rays_trained = int(state.tensors["rays_trained"])
         for name, param in self.model.named_parameters():
             moments = {key: state.tensors[f"adam.{name}.{key}"] for key in ("step", "exp_avg", "exp_avg_sq")
                        if f"adam.{name}.{key}" in state.tensors}

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 
 PRESETS = ("outdoor", "indoor")
+TEST_HEADINGS = ("different", "same")
 
 # Per-preset values for the fields whose default is None.
 _PRESET_DEFAULTS = MappingProxyType(
@@ -80,6 +81,12 @@ class ToyWorldConfig:
     """Small blocks inside the walkable area (kiosks, statues / furniture). Preset 8 / 10."""
     clearance: float | None = None
     """Least horizontal distance from a camera path to any block, metres. Preset 1.5 / 0.4."""
+    test_heading: str = "different"
+    """"different": the test loop walks the other way round and looks in other directions than
+    the training cameras near it (the hard case: a pose regressor must extrapolate in position
+    and orientation); "same": it walks the same way with the training loop's view direction, like
+    a second video of the same walk on another line (7-Scenes, Cambridge), so the training
+    cameras nearest to a test camera look roughly the same way (LENS copies their orientations)."""
 
     def __post_init__(self) -> None:
         if self.preset not in PRESETS:
@@ -116,6 +123,8 @@ class ToyWorldConfig:
             )
         if int(self.n_props) != self.n_props or self.n_props < 0:
             raise ValueError(f"toyworld.n_props: must be a non-negative integer, got {self.n_props!r}")
+        if self.test_heading not in TEST_HEADINGS:
+            raise ValueError(f"toyworld.test_heading: expected one of {TEST_HEADINGS}, got {self.test_heading!r}")
         if not self.clearance > 0:
             raise ValueError(f"toyworld.clearance: must be positive, got {self.clearance!r}")
 

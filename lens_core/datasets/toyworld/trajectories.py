@@ -156,6 +156,9 @@ def camera_paths(config: ToyWorldConfig) -> CameraPaths:
         train_view, test_view = dict(heading_offset=deg(65)), dict(heading_offset=deg(-50))
         heading_peak, pitch_peak, roll_peak = deg(30), deg(8), deg(4)
 
+    if config.test_heading == "same":
+        test_shape["clockwise"], test_view = train_shape["clockwise"], dict(train_view)
+
     def loop(shape: dict, view: dict) -> LoopPath:
         return LoopPath(
             **shape,
