@@ -20,7 +20,8 @@ MIN_PRODUCTION_SECRET_LENGTH = 32
 class Settings(BaseSettings):
     """Every knob of the API and its helpers. Each field is the environment variable `LENS_<NAME>`."""
 
-    model_config = SettingsConfigDict(env_prefix="LENS_", extra="ignore", frozen=True)
+    # Only the environment (no .env file); errors never echo the values, which hold secrets.
+    model_config = SettingsConfigDict(env_prefix="LENS_", extra="ignore", frozen=True, hide_input_in_errors=True)
 
     env: Literal["development", "production"] = "development"
     """`production` refuses defaults that are only safe on a developer's machine (the secret)."""
@@ -44,6 +45,9 @@ class Settings(BaseSettings):
     """How long a send to the broker may wait for a connection before the API answers 503."""
     api_threads: int = Field(4, ge=1, le=256)
     """Threads running the API's blocking handlers (database and broker calls), per process."""
+    api_key_cache_s: float = Field(2.0, ge=0, le=300)
+    """Seconds an API process trusts a key the job store confirmed, without asking again (0: ask on every
+    request). A revoked key stops working within this time."""
     secret_key: SecretStr = SecretStr(DEFAULT_SECRET)
     """Key of the HMAC that hashes API keys; changing it invalidates every key."""
     max_request_bytes: int = Field(8 * 1024**2, ge=1024)
@@ -71,8 +75,8 @@ class Settings(BaseSettings):
     @model_validator(mode="after")
     def _check_production(self) -> Settings:
         if self.env == "production":
-            secret = self.secret_key.get_secret_value()
-            if not secret or secret == DEFAULT_SECRET or len(secret) < MIN_PRODUCTION_SECRET_LENGTH:
+            secret = self.secret_key.get_secret_value().strip()
+            if secret == DEFAULT_SECRET or len(secret) < MIN_PRODUCTION_SECRET_LENGTH:
                 raise ValueError(
                     "LENS_SECRET_KEY: production needs a secret of at least "
                     f"{MIN_PRODUCTION_SECRET_LENGTH} characters that is not the development default"

@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass, field
 from enum import StrEnum
 from pathlib import Path
@@ -61,6 +61,12 @@ STAGE_TASKS: dict[str, TaskName] = {
 }
 """The task that opens each pipeline stage."""
 
+
+def stage_task_id(job_id: str, stage: str) -> str:
+    """Task id of the task that opens a pipeline's `stage` (a job of any other kind opens it with its id)."""
+    return f"{job_id}-{stage}"
+
+
 SENT_AT_HEADER = "lens_sent_at"
 """Message header: when the task was sent (epoch seconds), to measure queueing."""
 
@@ -89,6 +95,11 @@ class JobCancelled(Exception):
 
 class WaitForDependencies(Exception):
     """A job this one depends on has not finished yet."""
+
+
+class LeaseLost(Exception):
+    """The render chunk this task claimed is no longer its own: its lease expired and the reconciler handed it to
+    another worker. The task stops without recording anything (the new owner carries the chunk on)."""
 
 
 TRANSIENT_ERRORS = (StorageError, OperationalError, DBAPIError)
@@ -177,6 +188,16 @@ class JobContext:
         """Count `count` more items done; raises JobCancelled when the job was cancelled (one statement)."""
         with self.session() as session:
             state = jobstate.add_progress(session, self.job_id, self.stage, count)
+        self._raise_if_cancelled(state)
+
+    def advance_chunk(self) -> None:
+        """One more view of the claimed chunk is stored: renew the chunk's lease and count the view, in one
+        transaction. LeaseLost when the chunk was handed to another worker (the view is not counted: the new owner
+        finds it stored), JobCancelled when the job was cancelled."""
+        with self.session() as session:
+            if not jobstate.touch_chunk(session, self.job_id, self.chunk.index, self.worker, utcnow()):
+                raise LeaseLost(f"render chunk {self.chunk.index} of job {self.job_id} is no longer {self.worker}'s")
+            state = jobstate.add_progress(session, self.job_id, self.stage, 1)
         self._raise_if_cancelled(state)
 
     def check_cancelled(self) -> None:
@@ -272,7 +293,8 @@ class JobTask(Task):
         try:
             if not self.begin(ctx):
                 return None
-            self.end(ctx, self.run(ctx))
+            with self.holding(ctx):
+                self.end(ctx, self.run(ctx))
         except Retry:
             raise
         except WaitForDependencies as exc:
@@ -280,6 +302,8 @@ class JobTask(Task):
             raise self.retry(countdown=ctx.settings.dependency_poll_s, max_retries=None) from None
         except JobCancelled:
             self.cancelled(ctx)
+        except LeaseLost as exc:
+            ctx.info(f"stopped: {exc}")
         except JobFailure as exc:
             self.failed(ctx, exc)
         except Exception as exc:
@@ -287,6 +311,10 @@ class JobTask(Task):
         return None
 
     # ---- hooks ----------------------------------------------------------------------------------------------------
+    def holding(self, ctx: JobContext) -> AbstractContextManager:
+        """What the task holds while it runs and records its outcome (a render chunk: its lease)."""
+        return nullcontext()
+
     def begin(self, ctx: JobContext) -> bool:
         """Load the job and mark it running; False skips the task."""
         with ctx.session() as session:
@@ -353,7 +381,7 @@ class JobTask(Task):
 
     def send_stage(self, ctx: JobContext, stage: str) -> None:
         ctx.info(f"next stage {stage}")
-        ctx.send(STAGE_TASKS[stage], JobPayload(job_id=ctx.job_id), f"{ctx.job_id}-{stage}")
+        ctx.send(STAGE_TASKS[stage], JobPayload(job_id=ctx.job_id), stage_task_id(ctx.job_id, stage))
 
     def resend_next_stage(self, ctx: JobContext) -> None:
         """A redelivered task whose stage already succeeded: send the next stage again if it never started (the

@@ -8,6 +8,10 @@
 - Each worker process reserves one task at a time (prefetch multiplier 1); Redis hands an unacknowledged task to
   another worker only after `LENS_VISIBILITY_TIMEOUT_S`, well above the longest chunk; tasks still running when
   the broker connection is lost are cancelled (they are redelivered, and are idempotent).
+- A render chunk holds a lease in the ledger, renewed while its worker process lives (`workers.leases`): a chunk
+  whose worker went silent for `LENS_CHUNK_LEASE_S` is handed to another worker by the reconciler
+  (`workers.reconciler`), which every worker consuming `cpu` runs in a thread; it also sends again whatever the
+  broker lost (a Redis restart without persistence), from the job store's state.
 - Task names are the stable names of `services.contracts.TaskName`; only ids cross the broker, as JSON.
 """
 
@@ -74,5 +78,8 @@ def create_app(settings: WorkerSettings | None = None) -> Celery:
     signals.worker_process_init.connect(child_started, weak=False, dispatch_uid="lens-configure-process")
     for module in TASK_MODULES:
         __import__(module)
+    from workers.reconciler import ReconcilerStep  # imports the render tasks: after they are registered
+
+    app.steps["worker"].add(ReconcilerStep)
     app.finalize(auto=True)
     return app

@@ -9,14 +9,14 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime
+from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import case, func, literal, select, update
+from sqlalchemy import and_, case, func, literal, or_, select, update
 from sqlalchemy.orm import Session
 
 from services.contracts import JobKind, JobState
-from services.db import Job, JobStage, RenderChunk
+from services.db import Job, JobStage, RenderChunk, utcnow
 from services.db.models import UTCDateTime
 
 ACTIVE = (JobState.queued.value, JobState.running.value)
@@ -213,15 +213,19 @@ def fail_job(session: Session, job_id: str, stage: str | None, reason: str, mess
 # ---- the render ledger -----------------------------------------------------------------------------------------
 
 
-def ensure_chunks(session: Session, job_id: str, pose_count: int, chunk_size: int) -> int:
-    """Ledger rows for `pose_count` poses in chunks of `chunk_size` (kept when they exist); the chunk count."""
+def ensure_chunks(
+    session: Session, job_id: str, pose_count: int, chunk_size: int, now: datetime | None = None
+) -> int:
+    """Ledger rows for `pose_count` poses in chunks of `chunk_size` (kept when they exist), their heartbeat `now`;
+    the chunk count."""
     existing = set(session.scalars(select(RenderChunk.index).where(RenderChunk.job_id == job_id)))
     count = (pose_count + chunk_size - 1) // chunk_size
     for index in range(count):
         if index not in existing:
             first = index * chunk_size
             count_here = min(chunk_size, pose_count - first)
-            session.add(RenderChunk(job_id=job_id, index=index, first_pose=first, pose_count=count_here))
+            session.add(RenderChunk(job_id=job_id, index=index, first_pose=first, pose_count=count_here,
+                                    heartbeat_at=now or utcnow()))
     return count
 
 
@@ -244,22 +248,43 @@ def unfinished_chunks(session: Session, job_id: str) -> int:
     )
 
 
-def claim_chunk(session: Session, job_id: str, index: int, worker: str, now: datetime) -> ChunkClaim | None:
-    """Mark the chunk running for `worker`, one more attempt; None unless it was queued or running (a running
-    chunk is one whose worker was lost: the broker redelivered it)."""
+def claim_chunk(
+    session: Session, job_id: str, index: int, worker: str, now: datetime, lease_s: float, redelivered: bool = False
+) -> ChunkClaim | None:
+    """Mark the chunk running for `worker`, one more attempt, its heartbeat now; None unless it was queued, or
+    running with a lost worker: its heartbeat older than `lease_s`, or the broker `redelivered` the message (it
+    does so only when the consumer that had it is gone). A duplicate message for a chunk another worker is
+    rendering gets None, so a chunk has one owner at a time."""
     last_error = session.scalar(
         select(RenderChunk.error_message).where(RenderChunk.job_id == job_id, RenderChunk.index == index)
     )
+    lost = or_(RenderChunk.heartbeat_at.is_(None), RenderChunk.heartbeat_at < _time(now - timedelta(seconds=lease_s)))
+    claimable = or_(
+        RenderChunk.state == JobState.queued.value,
+        and_(RenderChunk.state == JobState.running.value, or_(lost, literal(redelivered))),
+    )
     row = session.execute(
         update(RenderChunk)
-        .where(RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.state.in_(ACTIVE))
+        .where(RenderChunk.job_id == job_id, RenderChunk.index == index, claimable)
         .values(state=JobState.running.value, attempts=RenderChunk.attempts + 1, worker=worker, started_at=now,
-                finished_at=None)
+                finished_at=None, heartbeat_at=now)
         .returning(RenderChunk.first_pose, RenderChunk.pose_count, RenderChunk.attempts)
     ).one_or_none()
     if row is None:
         return None
     return ChunkClaim(index, row.first_pose, row.pose_count, row.attempts, last_error)
+
+
+def touch_chunk(session: Session, job_id: str, index: int, worker: str, now: datetime) -> bool:
+    """Renew `worker`'s lease on its running chunk; False when the chunk is no longer its own (the reconciler
+    handed it to another worker, or the job ended): the caller stops."""
+    result = session.execute(
+        update(RenderChunk)
+        .where(RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.worker == worker,
+               RenderChunk.state == JobState.running.value)
+        .values(heartbeat_at=now)
+    )
+    return result.rowcount == 1
 
 
 def chunk_state(session: Session, job_id: str, index: int) -> JobState | None:
@@ -268,16 +293,22 @@ def chunk_state(session: Session, job_id: str, index: int) -> JobState | None:
 
 
 def end_chunk(
-    session: Session, job_id: str, index: int, state: JobState, now: datetime, error: str | None = None
+    session: Session, job_id: str, index: int, state: JobState, now: datetime, error: str | None = None,
+    worker: str | None = None,
 ) -> bool:
-    """A running chunk succeeded, failed, was cancelled, or (state queued) waits for its retry."""
+    """A running chunk succeeded, failed, was cancelled, or (state queued) waits for its retry; with `worker`,
+    only while that worker still owns it."""
+    conditions = [RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.state == JobState.running.value]
+    if worker is not None:
+        conditions.append(RenderChunk.worker == worker)
     result = session.execute(
         update(RenderChunk)
-        .where(RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.state == JobState.running.value)
+        .where(*conditions)
         .values(
             state=state.value,
             finished_at=None if state == JobState.queued else now,
             error_message=error,
+            heartbeat_at=now,
         )
     )
     return result.rowcount == 1

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from services.archives import ArchiveLimits
 from services.settings import Settings
+from workers.faults import parse_faults
 
 
 class WorkerSettings(Settings):
@@ -41,6 +42,24 @@ class WorkerSettings(Settings):
     """Least time between two cancellation checks of a long step (CoordiNet training), seconds."""
     render_chunk_rays: int = Field(8192, ge=64)
     """Rays per forward pass when rendering (bounds GPU memory)."""
+    chunk_lease_s: float = Field(120.0, gt=0)
+    """Lease of a claimed render chunk, seconds. Its worker renews it every quarter of this while the process
+    lives (`workers.leases`); a chunk whose lease expired lost its worker, and the reconciler hands it on."""
+    reconcile_interval_s: float = Field(30.0, ge=0)
+    """How often the reconciler in each worker consuming `cpu` re-sends lost work, seconds; 0 turns it off."""
+    reconcile_grace_s: float = Field(30.0, ge=0)
+    """Work that has had no message in the broker for this long since it was last sent is sent again, seconds."""
+    fault_injection: str = ""
+    """Test-only faults (`workers.faults`): `ACTION:JOB_ID:CHUNK_INDEX,...`; refused unless LENS_ENV=development."""
+
+    @model_validator(mode="after")
+    def _check_faults(self) -> WorkerSettings:
+        if self.fault_injection.strip():
+            if self.env != "development":
+                raise ValueError("LENS_FAULT_INJECTION: fault injection is for tests; it is refused unless "
+                                 "LENS_ENV=development")
+            parse_faults(self.fault_injection)
+        return self
 
     @property
     def resolved_cache_dir(self) -> Path:

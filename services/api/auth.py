@@ -40,11 +40,15 @@ def create_key(session: Session, secret: str, name: str) -> NewKey:
 
 
 def find_key(session: Session, secret: str, token: str) -> ApiKey | None:
-    """The active key whose token is `token`, or None."""
-    row = session.scalar(select(ApiKey).where(ApiKey.key_hash == hash_key(secret, token)))
-    if row is None or row.revoked_at is not None:
+    """The active key whose token is `token`, or None. Candidates are the keys with the token's display prefix;
+    each stored HMAC is compared with the token's in constant time (`hmac.compare_digest`), so the answer time
+    says nothing about how close a guess came."""
+    digest = hash_key(secret, token)
+    candidates = session.scalars(select(ApiKey).where(ApiKey.prefix == token[:DISPLAY_PREFIX_LENGTH])).all()
+    matches = [row for row in candidates if hmac.compare_digest(row.key_hash, digest)]
+    if not matches or matches[0].revoked_at is not None:
         return None
-    return row
+    return matches[0]
 
 
 def revoke_key(session: Session, key_id: str) -> bool:

@@ -10,10 +10,11 @@ from fastapi import Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
-from services.api.auth import find_key
+from services.api.auth import find_key, hash_key
 from services.api.errors import ApiError
+from services.api.keycache import ApiKeyCache, AuthenticatedKey
 from services.api.metrics import HttpMetrics
-from services.db import ApiKey, Database
+from services.db import Database
 from services.dispatch import Dispatcher
 from services.settings import Settings
 from services.storage import ObjectStore, open_store
@@ -28,6 +29,7 @@ class AppServices:
     store: ObjectStore
     dispatcher: Dispatcher
     metrics: HttpMetrics
+    key_cache: ApiKeyCache
 
     @classmethod
     def open(cls, settings: Settings) -> AppServices:
@@ -37,6 +39,7 @@ class AppServices:
             store=open_store(settings.resolved_storage_url, settings.s3_endpoint_url, settings.s3_region),
             dispatcher=Dispatcher(settings.broker_url, settings.broker_timeout_s, settings.broker_key_prefix),
             metrics=HttpMetrics(),
+            key_cache=ApiKeyCache(settings.api_key_cache_s),
         )
 
     def close(self) -> None:
@@ -77,23 +80,32 @@ SessionDep = Annotated[Session, Depends(get_session)]
 _UNAUTHORIZED_HEADERS = {"WWW-Authenticate": "Bearer"}
 
 
-def _lookup_key(services: AppServices, token: str) -> ApiKey | None:
+def _lookup_key(services: AppServices, token: str) -> AuthenticatedKey | None:
     with services.db.sessions() as session:
-        return find_key(session, services.settings.secret_key.get_secret_value(), token)
+        row = find_key(session, services.settings.secret_key.get_secret_value(), token)
+        return None if row is None else AuthenticatedKey(id=row.id, name=row.name)
 
 
-async def current_api_key(request: Request, services: ServicesDep) -> ApiKey:
-    """The API key of `Authorization: Bearer <key>`; 401 when missing, malformed, unknown or revoked."""
+async def current_api_key(request: Request, services: ServicesDep) -> AuthenticatedKey:
+    """The API key of `Authorization: Bearer <key>`; 401 when missing, malformed, unknown or revoked.
+
+    A key the job store confirmed less than `LENS_API_KEY_CACHE_S` ago is taken from the app's `ApiKeyCache`
+    (no session, no thread); anything else is looked up."""
     header = request.headers.get("authorization")
     if not header:
         raise ApiError(401, "unauthorized", "missing Authorization: Bearer <api key>", headers=_UNAUTHORIZED_HEADERS)
     scheme, _, token = header.partition(" ")
-    if scheme.lower() != "bearer" or not token.strip():
+    token = token.strip()
+    if scheme.lower() != "bearer" or not token:
         raise ApiError(401, "unauthorized", "expected Authorization: Bearer <api key>", headers=_UNAUTHORIZED_HEADERS)
-    key = await run_in_threadpool(_lookup_key, services, token.strip())
+    digest = hash_key(services.settings.secret_key.get_secret_value(), token)
+    key = services.key_cache.get(digest)
     if key is None:
-        raise ApiError(401, "unauthorized", "invalid or revoked API key", headers=_UNAUTHORIZED_HEADERS)
+        key = await run_in_threadpool(_lookup_key, services, token)
+        if key is None:
+            raise ApiError(401, "unauthorized", "invalid or revoked API key", headers=_UNAUTHORIZED_HEADERS)
+        services.key_cache.put(digest, key)
     return key
 
 
-ApiKeyDep = Annotated[ApiKey, Depends(current_api_key)]
+ApiKeyDep = Annotated[AuthenticatedKey, Depends(current_api_key)]

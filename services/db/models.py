@@ -183,5 +183,8 @@ class RenderChunk(Base):
     started_at: Mapped[datetime | None] = mapped_column(default=None)
     finished_at: Mapped[datetime | None] = mapped_column(default=None)
     error_message: Mapped[str | None] = mapped_column(Text, default=None)
+    heartbeat_at: Mapped[datetime | None] = mapped_column(default=None)
+    """Last sign of life: planned or re-sent while queued; claimed or a view stored while running. A running
+    chunk whose heartbeat is older than the lease lost its worker (the reconciler hands it on)."""
 
     __table_args__ = (UniqueConstraint("job_id", "index", name="uq_render_chunks_index"),)

@@ -8,7 +8,7 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy import Connection, Engine, create_engine, event, inspect, select, text
+from sqlalchemy import Connection, DateTime, Engine, create_engine, event, inspect, select, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -32,7 +32,19 @@ def _initial_schema(connection: Connection) -> None:
     Base.metadata.create_all(connection)
 
 
-MIGRATIONS: tuple[Migration, ...] = (Migration(1, "initial schema", _initial_schema),)
+def _render_chunk_heartbeat(connection: Connection) -> None:
+    """`render_chunks.heartbeat_at`, the lease of a running chunk (a version-1 database lacks it; a new one has
+    it from the initial schema, which is built from the current models)."""
+    if "heartbeat_at" in {column["name"] for column in inspect(connection).get_columns("render_chunks")}:
+        return
+    column_type = DateTime(timezone=True).compile(dialect=connection.dialect)
+    connection.execute(text(f"ALTER TABLE render_chunks ADD COLUMN heartbeat_at {column_type}"))
+
+
+MIGRATIONS: tuple[Migration, ...] = (
+    Migration(1, "initial schema", _initial_schema),
+    Migration(2, "render chunk heartbeat (lease)", _render_chunk_heartbeat),
+)
 """Every schema version in order; append, never edit."""
 
 

@@ -30,10 +30,10 @@ def test_schema_is_created_then_left_alone(database_url):
     assert TABLES <= set(inspect(db.engine).get_table_names())
     # Several processes starting at once: each migration runs once.
     with ThreadPoolExecutor(4) as pool:
-        assert list(pool.map(lambda _: Database(database_url).migrate(), range(4))) == [1, 1, 1, 1]
+        assert list(pool.map(lambda _: Database(database_url).migrate(), range(4))) == [MIGRATIONS[-1].version] * 4
     with db.engine.connect() as connection:
-        versions = connection.execute(text("SELECT version FROM lens_schema")).scalars().all()
-    assert versions == [1]
+        versions = connection.execute(text("SELECT version FROM lens_schema ORDER BY version")).scalars().all()
+    assert versions == [migration.version for migration in MIGRATIONS]
     db.dispose()
 
 
@@ -44,12 +44,13 @@ def test_a_later_migration_is_applied_once(database_url):
     def add_column(connection) -> None:
         connection.execute(text("ALTER TABLE jobs ADD COLUMN note VARCHAR(20)"))
 
-    later = (*MIGRATIONS, Migration(2, "jobs.note", add_column))
-    assert migrate(db.engine, later) == 2
-    assert migrate(db.engine, later) == 2
+    newer = MIGRATIONS[-1].version + 1
+    later = (*MIGRATIONS, Migration(newer, "jobs.note", add_column))
+    assert migrate(db.engine, later) == newer
+    assert migrate(db.engine, later) == newer
     assert "note" in {column["name"] for column in inspect(db.engine).get_columns("jobs")}
-    # Code that knows only version 1 refuses the newer database instead of corrupting it.
-    with pytest.raises(SchemaTooNewError, match="version 2"):
+    # Code that knows only the older versions refuses the newer database instead of corrupting it.
+    with pytest.raises(SchemaTooNewError, match=f"version {newer}"):
         migrate(db.engine)
     db.dispose()
 

@@ -11,7 +11,7 @@ import pytest
 
 from services.storage import InvalidKey, LocalStore, ObjectNotFound, StorageError, open_store
 from services.storage.manifest import read_manifest, write_manifest
-from services.storage.s3 import S3Store
+from services.storage.s3 import S3Retry, S3Store
 
 
 def test_put_get_stat(store):
@@ -114,7 +114,7 @@ def test_s3_check_fails_for_a_missing_bucket(moto, aws_env):
 
 
 def test_s3_unreachable_endpoint_is_a_storage_error(aws_env):
-    store = S3Store("bucket", endpoint_url="http://127.0.0.1:9")
+    store = S3Store("bucket", endpoint_url="http://127.0.0.1:9", retry=S3Retry(max_elapsed_s=0.5))
     with pytest.raises(StorageError):
         store.get_bytes("jobs/a/b")
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+from datetime import timedelta
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,7 @@ from PIL import Image
 from sqlalchemy import select, update
 
 from services.contracts import JobKind, JobState, Queue, TaskName
-from services.db import RenderChunk
+from services.db import RenderChunk, utcnow
 from services.storage.keys import checkpoint_prefix, render_query_key, view_key
 from workers.files import upload_folder
 
@@ -78,9 +79,9 @@ def test_plan_chunks_and_finalise(workers, nerf_job):
     # to the same bytes; the others are left alone.
     before = {i: (workers.store.root / view_key(job_id, i)).stat().st_mtime_ns for i in (0, 2)}
     workers.store.delete(view_key(job_id, 1))
-    with workers.db.session() as session:
+    with workers.db.session() as session:  # running, its worker silent for longer than the lease
         session.execute(update(RenderChunk).where(RenderChunk.job_id == job_id, RenderChunk.index == 0)
-                        .values(state="running"))
+                        .values(state="running", heartbeat_at=utcnow() - timedelta(hours=1)))
     workers.run(TaskName.render_chunk.value, job_id=job_id, chunk_index=0)
     assert {i: workers.store.get_bytes(view_key(job_id, i)) for i in range(3)} == first
     assert {i: (workers.store.root / view_key(job_id, i)).stat().st_mtime_ns for i in (0, 2)} == before
@@ -110,7 +111,7 @@ def test_a_chunk_over_its_attempt_cap_fails_the_job_naming_it(workers, nerf_job)
     # Chunk 1 was started twice (the cap in these tests) and its worker died both times.
     with workers.db.session() as session:
         session.execute(update(RenderChunk).where(RenderChunk.job_id == job_id, RenderChunk.index == 1)
-                        .values(state="running", attempts=2))
+                        .values(state="running", attempts=2, heartbeat_at=utcnow() - timedelta(hours=1)))
     workers.run(TaskName.render_chunk.value, job_id=job_id, chunk_index=1)
     job = workers.job(job_id)
     assert (job.state, job.error_reason) == ("failed", "chunk_failed")

@@ -43,13 +43,13 @@ def test_claiming_a_chunk_counts_attempts(workers):
         assert jobstate.ensure_chunks(session, job_id, pose_count=10, chunk_size=4) == 3  # 4 + 4 + 2 poses
     with workers.db.session() as session:
         assert jobstate.ensure_chunks(session, job_id, pose_count=10, chunk_size=4) == 3  # kept, not doubled
-        first = jobstate.claim_chunk(session, job_id, 2, "w1", utcnow())
+        first = jobstate.claim_chunk(session, job_id, 2, "w1", utcnow(), lease_s=60)
     assert (first.first_pose, first.pose_count, first.attempts, first.last_error) == (8, 2, 1, None)
     with workers.db.session() as session:  # the worker was lost; the broker hands the chunk to another one
-        again = jobstate.claim_chunk(session, job_id, 2, "w2", utcnow())
+        again = jobstate.claim_chunk(session, job_id, 2, "w2", utcnow(), lease_s=60, redelivered=True)
         assert again.attempts == 2
         assert jobstate.end_chunk(session, job_id, 2, JobState.succeeded, utcnow())
-        assert jobstate.claim_chunk(session, job_id, 2, "w3", utcnow()) is None  # finished chunks stay finished
+        assert jobstate.claim_chunk(session, job_id, 2, "w3", utcnow(), lease_s=60) is None  # finished stays so
         assert jobstate.unfinished_chunks(session, job_id) == 2
         worker = session.get(RenderChunk, 3).worker
     assert worker == "w2"

@@ -6,10 +6,14 @@
 - `lens.render_chunk` (gpu) renders its views to `jobs/{id}/views/{index:06d}.png`. It is idempotent: a view
   already stored is skipped, and a view rendered again gives the same bytes. Progress counts every view; the
   cancel flag is read with each count, so a cancelled job stops within one view and keeps the views it stored.
-  A chunk started more than `LENS_CHUNK_MAX_ATTEMPTS` times fails its job, naming the chunk. The task that
-  finishes the last chunk sends `lens.finalize_render`.
+  A chunk has one owner at a time: claiming it starts its lease (`heartbeat_at`), which the worker renews while it
+  lives (`workers.leases`) and with every stored view; a duplicate message for a chunk that a live worker renders
+  is dropped, and a worker whose lease expired (the reconciler, `workers.reconciler`, handed the chunk on) stops
+  at its next view. A chunk started more than `LENS_CHUNK_MAX_ATTEMPTS` times fails its job, naming the chunk.
+  The task that finishes the last chunk sends `lens.finalize_render`.
 - `lens.finalize_render` (cpu) writes the synthetic dataset (nerfstudio `transforms.json`, Cambridge
-  `virtual_poses.txt`) and the dataset manifest `jobs/{id}/dataset.json`; finishing the stage is one
+  `virtual_poses.txt`), a contact sheet of the first views (`jobs/{id}/plots/contact_sheet.png`) and the
+  dataset manifest `jobs/{id}/dataset.json`; finishing the stage is one
   conditional UPDATE, so when several finalisers race exactly one moves the job on (for a pipeline: to CoordiNet
   training).
 """
@@ -31,15 +35,17 @@ from services.storage.keys import (
     chunk_report_key,
     dataset_manifest_key,
     job_prefix,
+    plot_key,
     render_query_key,
     transforms_key,
     view_key,
     views_prefix,
 )
 from services.storage.manifest import write_manifest
-from workers import jobstate
+from workers import faults, jobstate
 from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason
 from workers.job_requests import checkpoint_location, poses_location, render_settings
+from workers.leases import LeaseKeeper
 
 RENDER_STAGE = "render"
 DEFAULT_FOV_X_DEG = 60.0
@@ -47,6 +53,29 @@ DEFAULT_FOV_X_DEG = 60.0
 DATASET_FORMAT = "lens-dataset"
 DATASET_VERSION = 1
 VIRTUAL_NAME = "virtual/{index:06d}.png"
+CONTACT_SHEET = "contact_sheet.png"
+CONTACT_SHEET_VIEWS = 16
+"""Views on the contact sheet: the first ones, in a grid of 4 columns."""
+
+
+def chunk_task_id(job_id: str, index: int) -> str:
+    """Task id of the `lens.render_chunk` message of a chunk (the same for every send of it)."""
+    return f"{job_id}-chunk-{index:06d}"
+
+
+def finalize_task_id(job_id: str) -> str:
+    return f"{job_id}-finalize"
+
+
+def chunk_cap_message(index: int, first_pose: int, pose_count: int, cap: int, last_error: str | None) -> str:
+    """Why a chunk that reached the attempt cap fails its job."""
+    reason = last_error or "its worker was lost (killed or disconnected) while rendering"
+    return (f"{describe_chunk(index, first_pose, pose_count)} was started {cap} times without finishing; "
+            f"last attempt: {reason}")
+
+
+def describe_chunk(index: int, first_pose: int, pose_count: int) -> str:
+    return f"render chunk {index} (poses {first_pose}..{first_pose + pose_count - 1})"
 
 
 # ---- the views to render -----------------------------------------------------------------------------------------
@@ -122,7 +151,7 @@ def plan_render(ctx: JobContext) -> Outcome:
     ctx.store.put_bytes(render_query_key(ctx.job_id), json.dumps(query.to_dict()).encode(), "application/json")
     chunk_size = render_settings(ctx.job).chunk_size
     with ctx.session() as session:
-        chunks = jobstate.ensure_chunks(session, ctx.job_id, len(query), chunk_size)
+        chunks = jobstate.ensure_chunks(session, ctx.job_id, len(query), chunk_size, utcnow())
         jobstate.set_total(session, ctx.job_id, RENDER_STAGE, len(query))
     with ctx.session() as session:
         queued = jobstate.chunks_in(session, ctx.job_id, [JobState.queued.value])
@@ -130,14 +159,14 @@ def plan_render(ctx: JobContext) -> Outcome:
     ctx.info(f"{len(query)} views in {chunks} chunks of {chunk_size}; sending {len(queued)}")
     for index in queued:
         ctx.send(TaskName.render_chunk, RenderChunkPayload(job_id=ctx.job_id, chunk_index=index),
-                 f"{ctx.job_id}-chunk-{index:06d}")
+                 chunk_task_id(ctx.job_id, index))
     if unfinished == 0:
         send_finalize(ctx)
     return Outcome.continues
 
 
 def send_finalize(ctx: JobContext) -> None:
-    ctx.send(TaskName.finalize_render, JobPayload(job_id=ctx.job_id), f"{ctx.job_id}-finalize")
+    ctx.send(TaskName.finalize_render, JobPayload(job_id=ctx.job_id), finalize_task_id(ctx.job_id))
 
 
 # ---- one chunk -------------------------------------------------------------------------------------------------
@@ -169,28 +198,41 @@ class ChunkTask(JobTask):
                 if ctx.job is not None and ctx.job.state == JobState.cancelled:
                     jobstate.end_chunk(session, ctx.job_id, index, JobState.cancelled, utcnow())
                 return False
-            ctx.chunk = jobstate.claim_chunk(session, ctx.job_id, index, ctx.worker, utcnow())
+            ctx.chunk = jobstate.claim_chunk(session, ctx.job_id, index, ctx.worker, utcnow(),
+                                             ctx.settings.chunk_lease_s, self.redelivered())
             state = None if ctx.chunk is not None else jobstate.chunk_state(session, ctx.job_id, index)
         if ctx.chunk is None:
-            ctx.info(f"chunk {index} skipped: it is {state}")
+            ctx.info(f"chunk {index} skipped: it is {state}" + (" on a live worker" if state == "running" else ""))
             if state == JobState.succeeded:
                 self.finalize_if_last(ctx)  # redelivered after it finished: the finaliser may not have been sent
             return False
         cap = ctx.settings.chunk_max_attempts
         if ctx.chunk.attempts > cap:
-            reason = ctx.chunk.last_error or "its worker was lost (killed or disconnected) while rendering"
-            raise JobFailure("chunk_failed", f"{self.describe(ctx)} was started {cap} times without finishing; "
-                                             f"last attempt: {reason}")
+            chunk = ctx.chunk
+            raise JobFailure("chunk_failed", chunk_cap_message(chunk.index, chunk.first_pose, chunk.pose_count, cap,
+                                                               chunk.last_error))
         return True
+
+    def holding(self, ctx: JobContext) -> LeaseKeeper:
+        """The chunk's lease, renewed from a thread while the chunk renders (`workers.leases`)."""
+        return LeaseKeeper(ctx.services.db, ctx.job_id, ctx.chunk.index, ctx.worker, ctx.settings.chunk_lease_s)
+
+    def redelivered(self) -> bool:
+        """Whether the broker handed this message out again because the consumer that had it is gone."""
+        return bool((self.request.delivery_info or {}).get("redelivered"))
 
     def describe(self, ctx: JobContext) -> str:
         chunk = ctx.chunk
-        return (f"render chunk {chunk.index} (poses {chunk.first_pose}..{chunk.first_pose + chunk.pose_count - 1})"
+        return (describe_chunk(chunk.index, chunk.first_pose, chunk.pose_count)
                 if chunk is not None else f"render chunk {ctx.payload.chunk_index}")
 
     def end(self, ctx: JobContext, outcome: Outcome | None) -> None:
         with ctx.session() as session:
-            jobstate.end_chunk(session, ctx.job_id, ctx.chunk.index, JobState.succeeded, utcnow())
+            owned = jobstate.end_chunk(session, ctx.job_id, ctx.chunk.index, JobState.succeeded, utcnow(),
+                                       worker=ctx.worker)
+        if not owned:
+            ctx.info(f"{self.describe(ctx)} was handed to another worker before it finished here")
+            return
         self.finalize_if_last(ctx)
 
     def finalize_if_last(self, ctx: JobContext) -> None:
@@ -201,14 +243,19 @@ class ChunkTask(JobTask):
 
     def cancelled(self, ctx: JobContext) -> None:
         with ctx.session() as session:
-            jobstate.end_chunk(session, ctx.job_id, ctx.payload.chunk_index, JobState.cancelled, utcnow())
+            jobstate.end_chunk(session, ctx.job_id, ctx.payload.chunk_index, JobState.cancelled, utcnow(),
+                               worker=self.owner(ctx))
         ctx.info(f"{self.describe(ctx)} stopped: the job was cancelled")
 
     def failed(self, ctx: JobContext, failure: JobFailure) -> None:
         with ctx.session() as session:
             jobstate.end_chunk(session, ctx.job_id, ctx.payload.chunk_index, JobState.failed, utcnow(),
-                               failure.message)
+                               failure.message, worker=self.owner(ctx))
         super().failed(ctx, failure)
+
+    def owner(self, ctx: JobContext) -> str | None:
+        """The worker whose claim an update must hold: this one once it claimed the chunk."""
+        return ctx.worker if ctx.chunk is not None else None
 
     def error(self, ctx: JobContext, exc: Exception) -> None:
         """Retry the chunk while it has attempts left (transient errors and bugs alike), then fail the job."""
@@ -219,7 +266,12 @@ class ChunkTask(JobTask):
         message = f"{type(exc).__name__}: {exc}"
         if reason in (None, "worker_error") and ctx.chunk.attempts < ctx.settings.chunk_max_attempts:
             with ctx.session() as session:
-                jobstate.end_chunk(session, ctx.job_id, ctx.chunk.index, JobState.queued, utcnow(), message)
+                owned = jobstate.end_chunk(session, ctx.job_id, ctx.chunk.index, JobState.queued, utcnow(), message,
+                                           worker=ctx.worker)
+            if not owned:
+                ctx.info(f"{self.describe(ctx)} attempt {ctx.chunk.attempts} failed ({message}) after it was "
+                         "handed to another worker")
+                return
             delay = ctx.settings.retry_delay_s * 2 ** (ctx.chunk.attempts - 1)
             ctx.info(f"{self.describe(ctx)} attempt {ctx.chunk.attempts} failed ({message}); retry in {delay:.1f} s")
             raise self.retry(countdown=delay, max_retries=None) from exc
@@ -232,6 +284,7 @@ def render_chunk(ctx: JobContext) -> Outcome:
     """Render the chunk's views that are not stored yet, counting each one (and seeing a cancel) as it lands."""
     began = time.time()
     chunk, store = ctx.chunk, ctx.store
+    faults.before_chunk(ctx.settings, ctx.job_id, chunk.index)
     timer = time.perf_counter()
     query = ctx.services.queries.get(render_query_key(ctx.job_id))
     renderer = ctx.services.renderers.get(checkpoint_location(ctx.job, store))
@@ -253,7 +306,7 @@ def render_chunk(ctx: JobContext) -> Outcome:
         store_s += time.perf_counter() - timer
         timer = time.perf_counter()
         rendered += 1
-        ctx.advance()  # progress + the cancel flag, one transaction
+        ctx.advance_chunk()  # lease + progress + the cancel flag, one transaction
         bookkeeping_s += time.perf_counter() - timer
     sent_at = ctx.task.request.get(SENT_AT_HEADER)
     report = {
@@ -286,6 +339,15 @@ def real_split(ctx: JobContext) -> dict | None:
             "metric_scale": scene.metric_scale, "splits": splits}
 
 
+def store_contact_sheet(ctx: JobContext, keys: list[str]) -> None:
+    """`plots/contact_sheet.png`: the views under `keys` tiled 4 to a row (a job with no views has none)."""
+    from lens_core.contact_sheet import png_contact_sheet
+
+    if keys:
+        sheet = png_contact_sheet([ctx.store.get_bytes(key) for key in keys], columns=4)
+        ctx.store.put_bytes(plot_key(ctx.job_id, CONTACT_SHEET), sheet, "image/png")
+
+
 @shared_task(base=JobTask, name=TaskName.finalize_render.value, stage=RENDER_STAGE, opens_stage=False)
 def finalize_render(ctx: JobContext) -> Outcome | None:
     """Write transforms.json, virtual_poses.txt and dataset.json once every chunk has succeeded."""
@@ -304,6 +366,7 @@ def finalize_render(ctx: JobContext) -> Outcome | None:
     missing = [key for key in keys if key not in stored]
     if missing:
         raise JobFailure("views_missing", f"{len(missing)} rendered views are not in the store, e.g. {missing[0]}")
+    store_contact_sheet(ctx, keys[:CONTACT_SHEET_VIEWS])
     relative = [key[len(prefix):] for key in keys]  # views/000000.png, beside transforms.json
     with ctx.workdir() as work:
         transforms = write_transforms_json(work / "transforms.json", relative, query.poses, query.intrinsics,

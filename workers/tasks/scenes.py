@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 from celery import shared_task
 
 from services.contracts import TaskName, ValidateScenePayload, ValidationStatus
@@ -19,6 +21,22 @@ def _record(ctx: JobContext, scene_id: str, **values) -> None:
         scene.validated_at = utcnow()
 
 
+def check_camera_sizes(scene, max_pixels: int) -> None:
+    """Refuse cameras larger than the image pixel limit (a scene file can claim any resolution for its images)."""
+    from lens_core.datasets import SceneError
+
+    for name, camera in zip(scene.image_names, scene.intrinsics, strict=True):
+        pixels = camera.width * camera.height
+        if pixels > max_pixels:
+            raise SceneError(f"{name}: camera of {camera.width}x{camera.height} = {pixels} pixels exceeds the limit "
+                             f"of {max_pixels} (LENS_MAX_IMAGE_PIXELS)")
+
+
+def archive_relative(message: str, cache_root: str) -> str:
+    """A reader's message with the worker's cache paths cut down to paths inside the uploaded archive."""
+    return re.sub(re.escape(cache_root) + r"/scenes/[^/\s]+/tree/", "", message)
+
+
 @shared_task(base=JobTask, name=TaskName.validate_scene.value, stage="validate_scene",
              payload_model=ValidateScenePayload)
 def validate_scene(ctx: JobContext) -> Outcome:
@@ -28,12 +46,15 @@ def validate_scene(ctx: JobContext) -> Outcome:
 
     scene_id = ctx.payload.scene_id
     ctx.progress(0, 1)
+    cache = str(ctx.services.files.root)
     try:
         scene = ctx.load_scene(scene_id)
+        check_camera_sizes(scene, ctx.settings.max_image_pixels)
         summary = scene.summary()
     except (SceneError, ArchiveError) as exc:
-        _record(ctx, scene_id, validation_status=ValidationStatus.invalid.value, validation_error=str(exc))
-        raise JobFailure("scene_invalid", str(exc)) from None
+        problem = archive_relative(str(exc), cache)
+        _record(ctx, scene_id, validation_status=ValidationStatus.invalid.value, validation_error=problem)
+        raise JobFailure("scene_invalid", problem) from None
     train = scene.indices("train")
     centres = scene.camera_centres[train if len(train) else slice(None)]
     _record(

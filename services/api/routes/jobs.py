@@ -12,14 +12,14 @@ from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Query
-from fastapi.responses import JSONResponse
 from sqlalchemy import func, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
 from services.api.errors import ERROR_RESPONSES, ApiError, FieldError, not_found
-from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, IdPath
+from services.api.responses import ModelResponse
+from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_OFFSET, MAX_PAGE_SIZE, IdPath
 from services.api.schemas.jobs import (
     JobCreate,
     JobError,
@@ -200,11 +200,11 @@ def _stage_names(kind: JobKind) -> tuple[str, ...]:
     return PIPELINE_STAGES if kind == JobKind.pipeline else (kind.value,)
 
 
-def _accepted(job: Job, replayed: bool = False) -> JSONResponse:
+def _accepted(job: Job, replayed: bool = False) -> ModelResponse:
     headers = {"Location": f"/v1/jobs/{job.id}"}
     if replayed:
         headers["Idempotent-Replayed"] = "true"
-    return JSONResponse(job_public(job).model_dump(mode="json"), status_code=202, headers=headers)
+    return ModelResponse(job_public(job), status_code=202, headers=headers)
 
 
 def _dispatch(services: ServicesDep, session: Session, job: Job) -> None:
@@ -225,7 +225,7 @@ def _find_idempotent(session: Session, api_key_id: str, key: str) -> Job | None:
     return session.scalar(select(Job).where(Job.api_key_id == api_key_id, Job.idempotency_key == key))
 
 
-def _replay(services: ServicesDep, session: Session, job: Job, request_hash: str) -> JSONResponse:
+def _replay(services: ServicesDep, session: Session, job: Job, request_hash: str) -> ModelResponse:
     if job.request_hash != request_hash:
         raise FieldError(
             ("header", "Idempotency-Key"),
@@ -246,7 +246,7 @@ def create_job(
     session: SessionDep,
     api_key: ApiKeyDep,
     idempotency_key: Annotated[str | None, Header(min_length=1, max_length=255)] = None,
-) -> JSONResponse:
+) -> ModelResponse:
     """Submit a job; 202 with `Location: /v1/jobs/{id}`. Reusing an `Idempotency-Key` returns the same job."""
     request = body.model_dump(mode="json")
     request_hash = canonical_hash(request)
@@ -290,7 +290,7 @@ def list_jobs(
     kind: JobKind | None = None,
     scene_id: Annotated[str | None, Query(min_length=1, max_length=64)] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = DEFAULT_PAGE_SIZE,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> JobList:
     """Jobs, newest first, filtered by state, kind and scene."""
     query = select(Job)
@@ -306,12 +306,12 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic, responses=ERROR_RESPONSES)
-def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> JobPublic:
+def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ModelResponse:
     """A job: state, progress, stage, timings, error, attempts."""
     job = session.get(Job, job_id)
     if job is None:
         raise not_found("job", job_id)
-    return job_public(job)
+    return ModelResponse(job_public(job))
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobPublic, responses=ERROR_RESPONSES)

@@ -27,7 +27,7 @@ from services.api.errors import (
     validation_error_response,
     validation_issues,
 )
-from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_PAGE_SIZE, IdPath
+from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_OFFSET, MAX_PAGE_SIZE, IdPath
 from services.api.schemas.scenes import (
     Bounds,
     SceneArchive,
@@ -271,7 +271,7 @@ def list_scenes(
     session: SessionDep,
     api_key: ApiKeyDep,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = DEFAULT_PAGE_SIZE,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
     validation: ValidationStatus | None = None,
 ) -> SceneList:
     """Scenes, newest first."""

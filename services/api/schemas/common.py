@@ -15,6 +15,9 @@ IdPath = Annotated[str, Path(min_length=1, max_length=MAX_ID_LENGTH, description
 
 DEFAULT_PAGE_SIZE = 50
 MAX_PAGE_SIZE = 200
+MAX_OFFSET = 1_000_000_000
+"""Largest list offset: far past any job store's rows, and within every database's integers (a larger one was a
+500 from SQLite)."""
 
 
 class StrictModel(BaseModel):

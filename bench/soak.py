@@ -1,0 +1,296 @@
+"""Soak: 50 concurrent clients submit small render jobs and poll them for about 5 minutes while workers are
+SIGKILLed at random and started again; then every job's dataset is checked view by view.
+
+The farm is the fault tests' (tests/faults/faultfarm.py), all real processes: Redis on its own port, a scratch
+PostgreSQL database, moto's S3 server (behind a TCP proxy), uvicorn, G gpu workers and one cpu worker running
+the reconciler, with a 2 s chunk lease. Each client loops: POST a render job of V views (the tiny NeRF-W, 32x24,
+chunks of C), then GET it every P seconds until it ends. A chaos loop kills a random worker (gpu ones three times
+as often as the cpu one) every U(K/2, 3K/2) seconds and starts it again one second later. When the time is up,
+submitting stops, the chaos stops, and the jobs still running get up to D minutes to finish.
+
+Then, for every job: its state, and for each succeeded one the views in S3 against the ones expected (lost:
+missing; duplicated: an object under views/ that should not be there, or a view listed twice in the dataset
+manifest), the manifest sizes against the store, and the ledger's attempts.
+
+Prints a table and writes bench/results/soak.json (machine, command, rows: one per request kind; headline
+jobs_submitted, jobs_completed, views_lost, views_duplicated, p99_ms, http_5xx; goals 0 lost, 0 duplicated,
+0 5xx, every job completed).
+
+    .venv/bin/python -u bench/soak.py                  # the full run: 5 minutes, 50 clients
+    .venv/bin/python -u bench/soak.py --minutes 0.5    # a smoke test
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import random
+import shutil
+import sys
+import tempfile
+import time
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import httpx
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT / "tests" / "faults"))
+
+from faultfarm import FaultFarm  # noqa: E402
+
+RESULTS = REPO_ROOT / "bench" / "results" / "soak.json"
+TERMINAL = ("succeeded", "failed", "cancelled")
+
+
+@dataclass
+class Row:
+    """Latency of one kind of request over the whole run."""
+
+    request: str
+    count: int
+    http_5xx: int
+    other_errors: int
+    """4xx answers and transport errors (no answer)."""
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    max_ms: float
+
+
+@dataclass
+class Tally:
+    """What the clients saw."""
+
+    latencies: dict[str, list[float]] = field(default_factory=lambda: {"submit": [], "poll": []})
+    statuses: dict[str, Counter] = field(default_factory=lambda: {"submit": Counter(), "poll": Counter()})
+    submitted: list[str] = field(default_factory=list)
+    final: dict[str, str] = field(default_factory=dict)
+    """Job id -> last state a client saw."""
+
+    def record(self, kind: str, started: float, status: int | str) -> None:
+        self.latencies[kind].append((time.perf_counter() - started) * 1000)
+        self.statuses[kind][status] += 1
+
+
+def percentile(sorted_values: list[float], q: float) -> float:
+    """Nearest-rank percentile: the smallest value with at least q% of the values at or below it."""
+    if not sorted_values:
+        return 0.0
+    rank = max(1, -(-len(sorted_values) * q // 100))  # ceil(n q / 100)
+    return sorted_values[int(rank) - 1]
+
+
+def render_body(farm: FaultFarm, args: argparse.Namespace) -> dict:
+    return {"kind": "render", "checkpoint": {"job_id": farm.nerf_job},
+            "poses": [farm.poses[i % len(farm.poses)] for i in range(args.views)],
+            "resolution": {"width": 32, "height": 24}, "chunk_size": args.chunk_size}
+
+
+async def client(http: httpx.AsyncClient, body: dict, deadline: float, args: argparse.Namespace, tally: Tally) -> None:
+    """Submit, poll until the job ends, again, until `deadline`."""
+    while time.monotonic() < deadline:
+        started = time.perf_counter()
+        try:
+            response = await http.post("/v1/jobs", json=body)
+        except httpx.TransportError:
+            tally.record("submit", started, "transport_error")
+            await asyncio.sleep(args.poll_s)
+            continue
+        tally.record("submit", started, response.status_code)
+        if response.status_code != 202:
+            await asyncio.sleep(args.poll_s)
+            continue
+        job_id = response.json()["id"]
+        tally.submitted.append(job_id)
+        while time.monotonic() < deadline:
+            await asyncio.sleep(args.poll_s)
+            started = time.perf_counter()
+            try:
+                response = await http.get(f"/v1/jobs/{job_id}")
+            except httpx.TransportError:
+                tally.record("poll", started, "transport_error")
+                continue
+            tally.record("poll", started, response.status_code)
+            if response.status_code == 200:
+                tally.final[job_id] = response.json()["state"]
+                if tally.final[job_id] in TERMINAL:
+                    break
+
+
+async def chaos(farm: FaultFarm, deadline: float, args: argparse.Namespace, kills: Counter) -> None:
+    """Kill a random worker every U(K/2, 3K/2) s and start it again a second later."""
+    rng = random.Random(args.seed)
+    workers = [*farm.gpu, *farm.gpu, *farm.gpu, farm.cpu]  # a gpu worker 3 times as likely per gpu worker
+    while True:
+        pause = rng.uniform(args.kill_every_s / 2, 3 * args.kill_every_s / 2)
+        if time.monotonic() + pause >= deadline:
+            return
+        await asyncio.sleep(pause)
+        worker = rng.choice(workers)
+        if worker.alive():
+            worker.kill()
+            kills[worker.name] += 1
+            await asyncio.sleep(1.0)
+            worker.start()
+
+
+async def drive(farm: FaultFarm, args: argparse.Namespace) -> tuple[Tally, Counter, float]:
+    tally, kills = Tally(), Counter()
+    deadline = time.monotonic() + args.minutes * 60
+    headers = {"Authorization": farm.client.headers["Authorization"]}
+    limits = httpx.Limits(max_connections=args.clients)
+    async with httpx.AsyncClient(base_url=str(farm.client.base_url), headers=headers, timeout=60,
+                                 limits=limits) as http:
+        body = render_body(farm, args)
+        started = time.monotonic()
+        await asyncio.gather(chaos(farm, deadline, args, kills),
+                             *(client(http, body, deadline, args, tally) for _ in range(args.clients)))
+    return tally, kills, time.monotonic() - started
+
+
+def drain(farm: FaultFarm, tally: Tally, minutes: float) -> float:
+    """Restart any dead worker, then wait for the submitted jobs to end (at most `minutes`); seconds waited."""
+    started = time.monotonic()
+    farm.ensure_healthy()
+    deadline = started + minutes * 60
+    pending = list(tally.submitted)
+    while pending and time.monotonic() < deadline:
+        states = {job_id: farm.job(job_id)["state"] for job_id in pending}
+        tally.final.update(states)
+        pending = [job_id for job_id, state in states.items() if state not in TERMINAL]
+        if pending:
+            time.sleep(0.5)
+    return time.monotonic() - started
+
+
+def audit(farm: FaultFarm, tally: Tally, views: int, chunk_size: int) -> dict:
+    """Check every submitted job's dataset against its request (see the module docstring)."""
+    from services.storage.keys import view_key
+
+    store = farm.store(direct=True)
+    lost = duplicated = manifest_mismatches = ledger_mismatches = 0
+    attempts = chunks = 0
+    failures: Counter = Counter()
+    for job_id in tally.submitted:
+        job = farm.job(job_id)
+        if job["state"] != "succeeded":
+            failures[f"{job['state']}: {(job.get('error') or {}).get('reason', '-')}"] += 1
+            continue
+        expected = [view_key(job_id, i) for i in range(views)]
+        stored = {info.key: info.size for info in store.list(f"jobs/{job_id}/")}
+        present = [key for key in stored if "/views/" in key]
+        lost += sum(key not in stored for key in expected)
+        dataset = json.loads(store.get_bytes(f"jobs/{job_id}/dataset.json"))
+        frames = [frame["key"] for frame in dataset["metadata"]["synthetic"]["frames"]]
+        duplicated += len(set(present) - set(expected)) + (len(frames) - len(set(frames)))
+        lost += len(set(expected) - set(frames))
+        manifest = json.loads(store.get_bytes(f"jobs/{job_id}/manifest.json"))
+        manifest_mismatches += sum(stored.get(item["key"]) != item["size"] for item in manifest["objects"])
+        ledger = farm.chunks(job_id)
+        chunks += len(ledger)
+        attempts += sum(chunk.attempts for chunk in ledger)
+        tiling = [(first, min(chunk_size, views - first)) for first in range(0, views, chunk_size)]
+        ledger_mismatches += [(c.first_pose, c.pose_count) for c in ledger] != tiling or \
+            any(c.state != "succeeded" for c in ledger)
+    completed = sum(1 for job_id in tally.submitted if farm.job(job_id)["state"] == "succeeded")
+    return {"jobs_completed": completed, "views_lost": lost, "views_duplicated": duplicated,
+            "manifest_mismatches": manifest_mismatches, "ledger_mismatches": ledger_mismatches,
+            "chunks": chunks, "chunk_attempts": attempts,
+            "jobs_not_completed": dict(failures)}
+
+
+def rows_of(tally: Tally) -> list[Row]:
+    names = {"submit": "POST /v1/jobs", "poll": "GET /v1/jobs/{id}"}
+    rows = []
+    for kind in ("submit", "poll", "all"):
+        kinds = ("submit", "poll") if kind == "all" else (kind,)
+        latencies = sorted(value for k in kinds for value in tally.latencies[k])
+        statuses = sum((tally.statuses[k] for k in kinds), Counter())
+        server_errors = sum(n for status, n in statuses.items() if isinstance(status, int) and status >= 500)
+        ok = sum(n for status, n in statuses.items() if status in (200, 202))
+        rows.append(Row(request=names.get(kind, "all"), count=len(latencies), http_5xx=server_errors,
+                        other_errors=sum(statuses.values()) - ok - server_errors,
+                        p50_ms=round(percentile(latencies, 50), 2), p90_ms=round(percentile(latencies, 90), 2),
+                        p99_ms=round(percentile(latencies, 99), 2), max_ms=round(max(latencies, default=0.0), 2)))
+    return rows
+
+
+def machine() -> dict:
+    model = next((line.split(":", 1)[1].strip() for line in Path("/proc/cpuinfo").read_text().splitlines()
+                  if line.startswith("model name")), platform.processor())
+    return {"platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+            "cpu_model": model, "load_average_1m_before": round(os.getloadavg()[0], 2)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=5.0, help="how long clients submit (default 5)")
+    parser.add_argument("--clients", type=int, default=50)
+    parser.add_argument("--views", type=int, default=8, help="views per render job")
+    parser.add_argument("--chunk-size", type=int, default=2)
+    parser.add_argument("--gpu-workers", type=int, default=2)
+    parser.add_argument("--poll-s", type=float, default=0.5, help="seconds between two polls of a job")
+    parser.add_argument("--kill-every-s", type=float, default=10.0, help="mean seconds between two kills")
+    parser.add_argument("--drain-minutes", type=float, default=5.0, help="most time the last jobs get to finish")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    info = machine()
+    workdir = Path(tempfile.mkdtemp(prefix="soak-"))
+    farm = FaultFarm(workdir, gpu_workers=args.gpu_workers)
+    try:
+        print(f"farm up: {args.gpu_workers} gpu workers, 1 cpu worker; {args.clients} clients for "
+              f"{args.minutes:g} min", flush=True)
+        tally, kills, driven_s = asyncio.run(drive(farm, args))
+        drained_s = drain(farm, tally, args.drain_minutes)
+        audited = audit(farm, tally, args.views, args.chunk_size)
+    finally:
+        farm.stop()
+        shutil.rmtree(workdir, ignore_errors=True)
+    info["load_average_1m_after"] = round(os.getloadavg()[0], 2)
+    rows = rows_of(tally)
+    everything = rows[-1]
+    headline = {
+        "jobs_submitted": len(tally.submitted),
+        "jobs_completed": audited["jobs_completed"],
+        "views_expected": len(tally.submitted) * args.views,
+        "views_lost": audited["views_lost"],
+        "views_duplicated": audited["views_duplicated"],
+        "manifest_mismatches": audited["manifest_mismatches"],
+        "ledger_mismatches": audited["ledger_mismatches"],
+        "p99_ms": everything.p99_ms,
+        "http_5xx": everything.http_5xx,
+        "worker_kills": dict(kills),
+        "chunks": audited["chunks"],
+        "chunk_attempts": audited["chunk_attempts"],
+        "jobs_not_completed": audited["jobs_not_completed"],
+        "submit_seconds": round(driven_s, 1),
+        "drain_seconds": round(drained_s, 1),
+    }
+    goals_met = {"views_lost": headline["views_lost"] == 0, "views_duplicated": headline["views_duplicated"] == 0,
+                 "http_5xx": headline["http_5xx"] == 0,
+                 "all_jobs_completed": headline["jobs_completed"] == headline["jobs_submitted"]}
+    result = {"machine": info, "command": " ".join(["python", "bench/soak.py", *sys.argv[1:]]),
+              "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+              "rows": [asdict(row) for row in rows], **headline, "goals_met": goals_met}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"\n{'request':<20} {'count':>7} {'5xx':>5} {'other':>6} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} "
+          f"{'max ms':>8}")
+    for row in rows:
+        print(f"{row.request:<20} {row.count:>7} {row.http_5xx:>5} {row.other_errors:>6} {row.p50_ms:>8.1f} "
+              f"{row.p90_ms:>8.1f} {row.p99_ms:>8.1f} {row.max_ms:>8.1f}")
+    print(f"\njobs submitted {headline['jobs_submitted']}, completed {headline['jobs_completed']}; views lost "
+          f"{headline['views_lost']}, duplicated {headline['views_duplicated']}; 5xx {headline['http_5xx']}; "
+          f"kills {headline['worker_kills']}; chunk attempts {headline['chunk_attempts']} for "
+          f"{headline['chunks']} chunks; not completed {headline['jobs_not_completed']}")
+    print(f"goals met: {goals_met}; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

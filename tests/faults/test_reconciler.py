@@ -1,0 +1,272 @@
+"""The reconciler pass by pass, in this process, against a real Redis (its own port) and a SQLite job store:
+what it sends again, what it leaves alone, and that several reconcilers send a lost message once. Time is moved
+by passing `now`, so nothing sleeps."""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+from datetime import timedelta
+
+import pytest
+from faultfarm import RedisProcess
+from sqlalchemy import create_engine, inspect, select, text, update
+
+from services.contracts import JobKind, JobPayload, JobState, TaskName
+from services.db import Database, Job, JobStage, RenderChunk, utcnow
+from services.db.session import MIGRATIONS, migrate
+from services.dispatch import Dispatcher
+from workers import jobstate
+from workers.reconciler import Reconciler, broker_task_ids, queue_keys
+from workers.settings import WorkerSettings
+from workers.tasks.render import chunk_task_id
+
+LEASE_S, GRACE_S, CAP = 10.0, 5.0, 3
+
+
+@pytest.fixture(scope="module")
+def redis_server(tmp_path_factory):
+    server = RedisProcess(tmp_path_factory.mktemp("reconciler-redis"))
+    yield server
+    server.stop()
+
+
+@pytest.fixture
+def settings(tmp_path, redis_server) -> WorkerSettings:
+    with redis_server.client() as client:
+        client.flushall()
+    return WorkerSettings(data_dir=tmp_path, database_url=f"sqlite:///{tmp_path / 'lens.db'}",
+                          broker_url=redis_server.url, chunk_lease_s=LEASE_S, reconcile_grace_s=GRACE_S,
+                          chunk_max_attempts=CAP)
+
+
+@pytest.fixture
+def db(settings):
+    database = Database(settings.resolved_database_url)
+    database.migrate()
+    yield database
+    database.dispose()
+
+
+@pytest.fixture
+def reconciler(settings, db):
+    reconciler = Reconciler(settings)
+    yield reconciler
+    reconciler.close()
+
+
+def messages(redis_server) -> list[tuple[str, str, dict]]:
+    """(task name, task id, kwargs) of every message waiting in Redis, from the raw lists."""
+    found = []
+    with redis_server.client() as client:
+        for queue in ("gpu", "cpu", "train"):
+            for key in queue_keys(queue):
+                for raw in client.lrange(key, 0, -1):
+                    message = json.loads(raw)
+                    headers = message["headers"]
+                    found.append((headers["task"], headers["id"], json.loads(_body(message))[1]))
+    return sorted(found, key=lambda item: item[1])
+
+
+def _body(message: dict) -> bytes:
+    import base64
+
+    return base64.b64decode(message["body"])
+
+
+def add_job(db, kind: JobKind, stages: tuple[str, ...], **fields) -> str:
+    with db.session() as session:
+        job = Job(kind=kind.value, request={}, request_hash="",
+                  stages=[JobStage(position=i, name=name) for i, name in enumerate(stages)], **fields)
+        session.add(job)
+        session.flush()
+        return job.id
+
+
+def running_render(db, chunks: int, planned_at) -> str:
+    """A running render job with `chunks` queued chunks of 2 poses, planned at `planned_at`."""
+    job_id = add_job(db, JobKind.render, ("render",), state=JobState.running.value, stage="render")
+    with db.session() as session:
+        session.execute(update(JobStage).where(JobStage.job_id == job_id).values(state=JobState.running.value))
+        jobstate.ensure_chunks(session, job_id, chunks * 2, 2, planned_at)
+    return job_id
+
+
+def test_broker_task_ids_sees_every_priority_and_unacked_messages(settings, redis_server):
+    dispatcher = Dispatcher(settings.broker_url)
+    try:
+        for priority in (0, 5, 9):  # Redis sub-queues gpu, gpu:4, gpu:9
+            dispatcher.send(TaskName.finalize_render, JobPayload(job_id=f"p{priority}"), f"task-{priority}", priority)
+        with dispatcher.celery.connection_for_read() as connection, redis_server.client() as client:
+            taken = connection.default_channel.basic_get("cpu", no_ack=False)  # a consumer holds one, unacked
+            assert client.hlen("unacked") == 1 and taken.headers["id"] in {"task-0", "task-5", "task-9"}
+            # Two still wait in their priority lists; the delivered one is found in the unacked hash.
+            waiting = {task_id for _, task_id, _ in messages(redis_server)}
+            assert len(waiting) == 2 and taken.headers["id"] not in waiting
+            assert broker_task_ids(client) == {"task-0", "task-5", "task-9"}
+    finally:
+        dispatcher.close()
+
+
+def test_lost_queued_chunks_are_sent_once(settings, db, reconciler, redis_server):
+    planned = utcnow() - timedelta(seconds=60)
+    job_id = running_render(db, 3, planned)
+    dispatcher = Dispatcher(settings.broker_url)
+    dispatcher.send(TaskName.render_chunk, _chunk_payload(job_id, 1), chunk_task_id(job_id, 1))  # chunk 1 is there
+    dispatcher.close()
+    report = reconciler.run_once()
+    # Chunks 0 and 2 had no message and were last sent 60 s ago (grace 5 s): sent again, chunk 1 left alone.
+    assert report.resent_chunks == [chunk_task_id(job_id, 0), chunk_task_id(job_id, 2)]
+    assert [(name, task_id) for name, task_id, _ in messages(redis_server)] == [
+        ("lens.render_chunk", chunk_task_id(job_id, i)) for i in range(3)]
+    assert reconciler.run_once().resent_chunks == []  # now every chunk has its message
+    with redis_server.client() as client:
+        client.flushall()  # the broker forgets everything again
+    # Chunk 1 was last sent 60 s ago: at once. Chunks 0 and 2 were sent just now: only once the grace has passed.
+    assert reconciler.run_once().resent_chunks == [chunk_task_id(job_id, 1)]
+    later = reconciler.run_once(now=utcnow() + timedelta(seconds=GRACE_S + 1))
+    assert later.resent_chunks == [chunk_task_id(job_id, 0), chunk_task_id(job_id, 2)]
+    assert len(messages(redis_server)) == 3
+
+
+def _chunk_payload(job_id: str, index: int):
+    from services.contracts import RenderChunkPayload
+
+    return RenderChunkPayload(job_id=job_id, chunk_index=index)
+
+
+def test_concurrent_reconcilers_send_a_lost_chunk_once(settings, db, redis_server):
+    job_id = running_render(db, 4, utcnow() - timedelta(seconds=60))
+    reconcilers = [Reconciler(settings) for _ in range(4)]
+    barrier = threading.Barrier(len(reconcilers))
+    reports = []
+
+    def run(reconciler: Reconciler) -> None:
+        barrier.wait()
+        reports.append(reconciler.run_once())
+
+    threads = [threading.Thread(target=run, args=(reconciler,)) for reconciler in reconcilers]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=60)
+    for reconciler in reconcilers:
+        reconciler.close()
+    # Four passes at once over 4 lost chunks: each chunk is claimed by exactly one of them.
+    sent = sorted(task_id for report in reports for task_id in report.resent_chunks)
+    assert len(reports) == 4 and len(sent) == 4 and len(set(sent)) == 4
+    assert len(messages(redis_server)) == 4 and {kwargs["job_id"] for *_, kwargs in messages(redis_server)} == {
+        job_id}
+
+
+def test_expired_leases_hand_chunks_on_or_fail_the_job_at_the_cap(settings, db, reconciler, redis_server):
+    now = utcnow()
+    rendering, capped = running_render(db, 2, now), running_render(db, 1, now)
+    with db.session() as session:
+        assert jobstate.claim_chunk(session, rendering, 0, "gpu0@host/10", now, LEASE_S)
+        assert jobstate.claim_chunk(session, rendering, 1, "gpu1@host/11", now, LEASE_S)
+        assert jobstate.claim_chunk(session, capped, 0, "gpu2@host/12", now, LEASE_S)
+        # `capped` has been started CAP times already.
+        session.execute(update(RenderChunk).where(RenderChunk.job_id == capped).values(attempts=CAP))
+    later = now + timedelta(seconds=LEASE_S + 1)
+    with db.session() as session:  # gpu1 is alive: it renewed its lease just now
+        assert jobstate.touch_chunk(session, rendering, 1, "gpu1@host/11", later)
+    report = reconciler.run_once(now=later)
+    assert report.lost_chunks == [f"{rendering}-chunk-000000"] and report.failed_chunks == [f"{capped}-chunk-000000"]
+    with db.session() as session:
+        rows = {row.index: row for row in session.scalars(select(RenderChunk).where(RenderChunk.job_id == rendering))}
+        # 11 s since gpu0's claim, with a 10 s lease.
+        assert (rows[0].state, rows[0].attempts) == ("queued", 1)
+        assert rows[0].error_message == "worker gpu0@host/10 lost: no heartbeat for 11.0 s (lease 10 s)"
+        assert rows[1].state == "running" and session.get(Job, rendering).state == "running"
+        job = session.get(Job, capped)
+        assert (job.state, job.error_reason) == ("failed", "chunk_failed")
+        assert job.error_message == ("render chunk 0 (poses 0..1) was started 3 times without finishing; last attempt: "
+                                     "worker gpu2@host/12 lost: no heartbeat for 11.0 s (lease 10 s)")
+    # Only the handed-on chunk was sent.
+    assert [task_id for _, task_id, _ in messages(redis_server)] == [f"{rendering}-chunk-000000"]
+    with db.session() as session:  # its next worker's claim counts attempt 2 and sees why the first one ended
+        claim = jobstate.claim_chunk(session, rendering, 0, "gpu3@host/13", later, LEASE_S)
+    assert (claim.attempts, claim.last_error) == (2, rows[0].error_message)
+    # A running chunk of a job that has ended (the API cancelled it) and whose worker is gone: marked cancelled.
+    with db.session() as session:
+        session.execute(update(Job).where(Job.id == rendering).values(state=JobState.cancelled.value))
+    final = reconciler.run_once(now=later + timedelta(seconds=LEASE_S + 1))
+    assert sorted(final.orphaned_chunks) == [f"{rendering}-chunk-000000", f"{rendering}-chunk-000001"]
+    assert final.sent == 0
+
+
+def test_a_fresh_claim_refuses_duplicates_and_a_redelivery_takes_over(db):
+    now = utcnow()
+    job_id = running_render(db, 1, now)
+    with db.session() as session:
+        assert jobstate.claim_chunk(session, job_id, 0, "w1@h/1", now, LEASE_S).attempts == 1
+        # A duplicate message while w1 renders: refused, the chunk keeps one owner.
+        assert jobstate.claim_chunk(session, job_id, 0, "w2@h/2", now + timedelta(seconds=1), LEASE_S) is None
+        # The broker redelivered it (w1's connection died): w3 takes it over, and w1 can no longer renew or end it.
+        assert jobstate.claim_chunk(session, job_id, 0, "w3@h/3", now, LEASE_S, redelivered=True).attempts == 2
+        assert not jobstate.touch_chunk(session, job_id, 0, "w1@h/1", now)
+        assert not jobstate.end_chunk(session, job_id, 0, JobState.succeeded, now, worker="w1@h/1")
+        assert jobstate.end_chunk(session, job_id, 0, JobState.succeeded, now, worker="w3@h/3")
+
+
+def test_lost_entry_stage_and_finaliser_messages_are_sent_again(settings, db, reconciler, redis_server):
+    old = utcnow() - timedelta(seconds=60)
+    queued = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=old)
+    never_dispatched = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=None)  # the API's 503
+    pipeline = add_job(db, JobKind.pipeline, ("nerf_train", "poses", "render", "train_regressor"),
+                       state=JobState.running.value, stage="poses", updated_at=old)
+    with db.session() as session:
+        session.execute(update(JobStage).where(JobStage.job_id == pipeline, JobStage.position == 0)
+                        .values(state=JobState.succeeded.value))
+    finishing = running_render(db, 2, old)
+    with db.session() as session:
+        for index in range(2):
+            jobstate.claim_chunk(session, finishing, index, "w@h/1", old, LEASE_S)
+            jobstate.end_chunk(session, finishing, index, JobState.succeeded, old)
+        session.execute(update(Job).where(Job.id == finishing).values(updated_at=old))
+    unplanned = add_job(db, JobKind.render, ("render",), state=JobState.running.value, stage="render", updated_at=old)
+    with db.session() as session:
+        session.execute(update(JobStage).where(JobStage.job_id == unplanned).values(state=JobState.running.value))
+
+    report = reconciler.run_once()
+    assert report.resent_jobs == [queued]
+    assert sorted(report.resent_stages) == sorted([f"{pipeline}-poses", f"{finishing}-finalize", unplanned])
+    sent = {(name, task_id) for name, task_id, _ in messages(redis_server)}
+    assert sent == {("lens.nerf_train", queued), ("lens.poses", f"{pipeline}-poses"),
+                    ("lens.finalize_render", f"{finishing}-finalize"), ("lens.plan_render", unplanned)}
+    assert never_dispatched not in {task_id for _, task_id in sent}
+    assert reconciler.run_once().sent == 0  # claimed: the same rows are not stale any more
+
+
+def test_a_version_1_job_store_gains_the_chunk_lease(tmp_path):
+    url = f"sqlite:///{tmp_path / 'v1.db'}"
+    engine = create_engine(url)
+    with engine.begin() as connection:  # the version-1 table, as that code created it (no heartbeat_at)
+        connection.execute(text("CREATE TABLE lens_schema (version INTEGER PRIMARY KEY, description VARCHAR(200), "
+                                "applied_at DATETIME)"))
+        connection.execute(text("INSERT INTO lens_schema VALUES (1, 'initial schema', '2026-01-01')"))
+        connection.execute(text('CREATE TABLE render_chunks (id INTEGER PRIMARY KEY, job_id VARCHAR(36), "index" '
+                                "INTEGER, first_pose INTEGER, pose_count INTEGER, state VARCHAR(16), attempts "
+                                "INTEGER, worker VARCHAR(255), started_at DATETIME, finished_at DATETIME, "
+                                "error_message TEXT)"))
+    assert migrate(engine) == MIGRATIONS[-1].version == 2
+    assert "heartbeat_at" in {column["name"] for column in inspect(engine).get_columns("render_chunks")}
+    engine.dispose()
+
+
+def test_the_reconciler_runs_alone_as_a_command(settings, db, redis_server):
+    import subprocess
+    import sys
+
+    from farm_servers import REPO_ROOT
+
+    job_id = running_render(db, 1, utcnow() - timedelta(seconds=60))
+    env = {**os.environ, "LENS_DATABASE_URL": settings.database_url, "LENS_BROKER_URL": settings.broker_url,
+           "LENS_DATA_DIR": str(settings.data_dir), "LENS_RECONCILE_GRACE_S": "5"}
+    result = subprocess.run([sys.executable, "-m", "workers.reconciler", "--once"], cwd=REPO_ROOT, env=env,
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout.strip().splitlines()[-1])["resent_chunks"] == [chunk_task_id(job_id, 0)]
+    assert [task_id for _, task_id, _ in messages(redis_server)] == [chunk_task_id(job_id, 0)]

@@ -1,0 +1,408 @@
+"""The reconciler: sends again the work whose broker message was lost, from the state in the job store.
+
+Job state lives in the database; Redis only carries messages. A Redis without persistence forgets every queued
+and unacknowledged message when it restarts, and a killed worker's message waits in Redis's unacked set until
+the visibility timeout (hours). Each pass (`Reconciler.run_once`) reads the active work from the job store and
+the task ids present in the broker (waiting in a queue, or delivered and not yet acknowledged), then:
+
+1. a running render chunk whose lease expired (no heartbeat for `LENS_CHUNK_LEASE_S`) lost its worker: it goes
+   back to queued with that reason and is sent again, or, once it was started `LENS_CHUNK_MAX_ATTEMPTS` times,
+   fails its job naming the chunk (a chunk that kills every worker it meets); in a job that already ended it
+   is marked cancelled;
+2. a queued render chunk of a running job with no message, last sent more than `LENS_RECONCILE_GRACE_S` ago,
+   is sent again;
+3. a queued job (dispatched, never started) whose entry task is missing is sent again;
+4. a running job whose current stage is queued (a pipeline's next stage) and whose stage task is missing gets it;
+5. a running render stage whose plan is missing (no ledger yet) or whose finaliser is missing (every chunk
+   succeeded) gets that task again.
+
+Each re-send is claimed first by a conditional UPDATE (the row still stale), so several reconcilers (one in
+every worker consuming `cpu`) send a lost message once; a duplicate that slips through is harmless, because
+tasks are idempotent and a chunk has one owner at a time (`workers.jobstate.claim_chunk`).
+
+Not reconciled: a running stage other than rendering (NeRF-W training, virtual cameras, CoordiNet) with no
+message. Its worker may still be running it after a broker restart; a killed one is redelivered by the broker
+after the visibility timeout.
+
+Runs inside every `lens worker` that consumes `cpu` (`ReconcilerStep`, every `LENS_RECONCILE_INTERVAL_S`), or
+alone: `python -m workers.reconciler [--once] [--interval S]`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import threading
+from collections.abc import Iterable
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timedelta
+
+import redis
+from celery import bootsteps
+from pydantic import BaseModel
+from sqlalchemy import case, func, or_, select, update
+from sqlalchemy.orm import Session
+
+from services.contracts import (
+    BROKER_TRANSPORT_OPTIONS,
+    ENTRY_TASKS,
+    JobKind,
+    JobPayload,
+    JobState,
+    Queue,
+    RenderChunkPayload,
+    TaskName,
+    ValidateScenePayload,
+)
+from services.db import Database, Job, JobStage, RenderChunk, utcnow
+from services.dispatch import Dispatcher
+from workers import jobstate
+from workers.base import STAGE_TASKS, stage_task_id
+from workers.settings import WorkerSettings, load_worker_settings
+from workers.tasks.render import RENDER_STAGE, chunk_cap_message, chunk_task_id, finalize_task_id
+
+log = logging.getLogger("lens.reconciler")
+
+UNACKED_KEY = "unacked"
+"""Kombu's Redis hash of delivered, unacknowledged messages (delivery tag -> [message, exchange, routing key])."""
+_LIST_PAGE = 1000
+
+
+def queue_keys(queue: str) -> list[str]:
+    """Redis list keys of a queue, one per priority step (kombu: the name for priority 0, `name<sep>N` above)."""
+    sep = BROKER_TRANSPORT_OPTIONS["sep"]
+    return [queue if step == 0 else f"{queue}{sep}{step}" for step in BROKER_TRANSPORT_OPTIONS["priority_steps"]]
+
+
+def _message_id(raw: bytes | str) -> str | None:
+    try:
+        message = json.loads(raw)
+    except ValueError:
+        return None
+    if isinstance(message, list):  # an unacked entry: [message, exchange, routing key]
+        message = message[0] if message else {}
+    headers = message.get("headers") if isinstance(message, dict) else None
+    return headers.get("id") if isinstance(headers, dict) else None
+
+
+def broker_task_ids(client: redis.Redis, key_prefix: str = "", queues: Iterable[str] = tuple(Queue)) -> set[str]:
+    """Ids of every task in the broker: waiting in one of `queues` (any priority) or delivered and unacked."""
+    ids: set[str] = set()
+    for queue in queues:
+        for key in queue_keys(str(queue)):
+            start = 0
+            while page := client.lrange(key_prefix + key, start, start + _LIST_PAGE - 1):
+                ids.update(filter(None, map(_message_id, page)))
+                start += _LIST_PAGE
+    for _, raw in client.hscan_iter(key_prefix + UNACKED_KEY):
+        ids.update(filter(None, [_message_id(raw)]))
+    return ids
+
+
+@dataclass
+class ReconcileReport:
+    """What one pass did; each list names the task ids sent (or the chunks marked)."""
+
+    lost_chunks: list[str] = field(default_factory=list)
+    """Running chunks whose lease expired, sent again."""
+    failed_chunks: list[str] = field(default_factory=list)
+    """Running chunks whose lease expired at the attempt cap: their job failed."""
+    orphaned_chunks: list[str] = field(default_factory=list)
+    """Running chunks with an expired lease in a job that had ended: marked cancelled."""
+    resent_chunks: list[str] = field(default_factory=list)
+    """Queued chunks whose message was missing."""
+    resent_jobs: list[str] = field(default_factory=list)
+    """Queued jobs whose entry task was missing."""
+    resent_stages: list[str] = field(default_factory=list)
+    """Stage openers, render plans and finalisers that were missing."""
+
+    @property
+    def sent(self) -> int:
+        return len(self.lost_chunks) + len(self.resent_chunks) + len(self.resent_jobs) + len(self.resent_stages)
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    job_id: str
+    index: int
+    first_pose: int
+    pose_count: int
+    attempts: int
+    worker: str | None
+    heartbeat_at: datetime | None
+    job_state: str
+    priority: int
+
+
+class Reconciler:
+    """One job store and one broker; `run_once` is a pass (see the module docstring)."""
+
+    def __init__(self, settings: WorkerSettings) -> None:
+        self.settings = settings
+        self.db = Database(settings.resolved_database_url)
+        self.dispatcher = Dispatcher(settings.broker_url, settings.broker_timeout_s, settings.broker_key_prefix)
+        self.redis = redis.Redis.from_url(settings.broker_url, socket_timeout=settings.broker_timeout_s * 5,
+                                          socket_connect_timeout=settings.broker_timeout_s)
+
+    def close(self) -> None:
+        self.redis.close()
+        self.dispatcher.close()
+        self.db.dispose()
+
+    def run_once(self, now: datetime | None = None) -> ReconcileReport:
+        """One pass. The job store is read before the broker, so work that starts in between is seen as running
+        (or as present in the broker), never as lost."""
+        now = now or utcnow()
+        report = ReconcileReport()
+        lease_cutoff = now - timedelta(seconds=self.settings.chunk_lease_s)
+        grace_cutoff = now - timedelta(seconds=self.settings.reconcile_grace_s)
+        with self.db.session() as session:
+            stale_running = self._chunks(session, JobState.running, lease_cutoff)
+            stale_queued = self._chunks(session, JobState.queued, grace_cutoff)
+            queued_jobs = session.execute(
+                select(Job.id, Job.kind, Job.scene_id, Job.priority)
+                .where(Job.state == JobState.queued.value, Job.dispatched_at.is_not(None),
+                       Job.dispatched_at < grace_cutoff)
+            ).all()
+            stale_running_jobs = session.execute(
+                select(Job.id, Job.kind, Job.stage, Job.priority)
+                .where(Job.state == JobState.running.value, Job.updated_at < grace_cutoff)
+            ).all()
+            stage_states = self._stage_states(session, [row.id for row in stale_running_jobs])
+        present = broker_task_ids(self.redis, self.settings.broker_key_prefix)
+        for chunk in stale_running:
+            self._lost_chunk(chunk, now, lease_cutoff, report)
+        for chunk in stale_queued:
+            if chunk.job_state == JobState.running.value and chunk_task_id(chunk.job_id, chunk.index) not in present:
+                self._resend_queued_chunk(chunk, now, grace_cutoff, report)
+        for job in queued_jobs:
+            if job.id not in present:
+                self._resend_entry(job, now, grace_cutoff, report)
+        for job in stale_running_jobs:
+            self._resend_stage(job, stage_states.get(job.id, {}), present, now, grace_cutoff, report)
+        return report
+
+    # ---- reading ---------------------------------------------------------------------------------------------------
+    def _chunks(self, session: Session, state: JobState, cutoff: datetime) -> list[_Chunk]:
+        rows = session.execute(
+            select(RenderChunk.job_id, RenderChunk.index, RenderChunk.first_pose, RenderChunk.pose_count,
+                   RenderChunk.attempts, RenderChunk.worker, RenderChunk.heartbeat_at, Job.state, Job.priority)
+            .join(Job, Job.id == RenderChunk.job_id)
+            .where(RenderChunk.state == state.value, _stale(RenderChunk.heartbeat_at, cutoff))
+            .order_by(RenderChunk.job_id, RenderChunk.index)
+        ).all()
+        return [_Chunk(*row) for row in rows]
+
+    def _stage_states(self, session: Session, job_ids: list[str]) -> dict[str, dict[str, tuple[str, int, int]]]:
+        """Per job: stage name -> (state, ledger rows, unfinished ledger rows)."""
+        if not job_ids:
+            return {}
+        stages = session.execute(
+            select(JobStage.job_id, JobStage.name, JobStage.state).where(JobStage.job_id.in_(job_ids))
+        ).all()
+        ledger = {
+            row.job_id: (row.total, row.unfinished)
+            for row in session.execute(
+                select(RenderChunk.job_id, func.count().label("total"),
+                       func.sum(case((RenderChunk.state != JobState.succeeded.value, 1), else_=0)).label("unfinished"))
+                .where(RenderChunk.job_id.in_(job_ids))
+                .group_by(RenderChunk.job_id)
+            )
+        }
+        states: dict[str, dict[str, tuple[str, int, int]]] = {}
+        for row in stages:
+            total, unfinished = ledger.get(row.job_id, (0, 0))
+            states.setdefault(row.job_id, {})[row.name] = (row.state, int(total), int(unfinished or 0))
+        return states
+
+    # ---- acting ------------------------------------------------------------------------------------------------------
+    def _claim_chunk(self, chunk: _Chunk, cutoff: datetime, state: JobState, values: dict) -> bool:
+        """Update a chunk still in `state` and still stale (so one reconciler of several acts on it)."""
+        with self.db.session() as session:
+            result = session.execute(
+                update(RenderChunk)
+                .where(RenderChunk.job_id == chunk.job_id, RenderChunk.index == chunk.index,
+                       RenderChunk.state == state.value, _stale(RenderChunk.heartbeat_at, cutoff))
+                .values(**values)
+            )
+            return result.rowcount == 1
+
+    def _lost_chunk(self, chunk: _Chunk, now: datetime, cutoff: datetime, report: ReconcileReport) -> None:
+        task_id = chunk_task_id(chunk.job_id, chunk.index)
+        silent = "no heartbeat" if chunk.heartbeat_at is None else \
+            f"no heartbeat for {(now - chunk.heartbeat_at).total_seconds():.1f} s"
+        reason = f"worker {chunk.worker} lost: {silent} (lease {self.settings.chunk_lease_s:g} s)"
+        if chunk.job_state != JobState.running.value:
+            if self._claim_chunk(chunk, cutoff, JobState.running,
+                                 {"state": JobState.cancelled.value, "finished_at": now, "heartbeat_at": now,
+                                  "error_message": reason}):
+                report.orphaned_chunks.append(task_id)
+            return
+        cap = self.settings.chunk_max_attempts
+        if chunk.attempts >= cap:
+            message = chunk_cap_message(chunk.index, chunk.first_pose, chunk.pose_count, cap, reason)
+            if self._claim_chunk(chunk, cutoff, JobState.running,
+                                 {"state": JobState.failed.value, "finished_at": now, "heartbeat_at": now,
+                                  "error_message": reason}):
+                with self.db.session() as session:
+                    jobstate.fail_job(session, chunk.job_id, RENDER_STAGE, "chunk_failed", message, now)
+                log.error("reconciler: job %s failed: %s", chunk.job_id, message)
+                report.failed_chunks.append(task_id)
+            return
+        if self._claim_chunk(chunk, cutoff, JobState.running,
+                             {"state": JobState.queued.value, "heartbeat_at": now, "error_message": reason}):
+            log.warning("reconciler: %s: %s; sent again", task_id, reason)
+            self._send(TaskName.render_chunk, RenderChunkPayload(job_id=chunk.job_id, chunk_index=chunk.index),
+                       task_id, chunk.priority)
+            report.lost_chunks.append(task_id)
+
+    def _resend_queued_chunk(self, chunk: _Chunk, now: datetime, cutoff: datetime, report: ReconcileReport) -> None:
+        task_id = chunk_task_id(chunk.job_id, chunk.index)
+        if self._claim_chunk(chunk, cutoff, JobState.queued, {"heartbeat_at": now}):
+            log.warning("reconciler: %s is queued but not in the broker; sent again", task_id)
+            self._send(TaskName.render_chunk, RenderChunkPayload(job_id=chunk.job_id, chunk_index=chunk.index),
+                       task_id, chunk.priority)
+            report.resent_chunks.append(task_id)
+
+    def _resend_entry(self, job, now: datetime, cutoff: datetime, report: ReconcileReport) -> None:
+        kind = JobKind(job.kind)
+        with self.db.session() as session:
+            claimed = session.execute(
+                update(Job)
+                .where(Job.id == job.id, Job.state == JobState.queued.value, Job.dispatched_at < cutoff)
+                .values(dispatched_at=now)
+            ).rowcount == 1
+        if not claimed:
+            return
+        payload: BaseModel = (ValidateScenePayload(job_id=job.id, scene_id=job.scene_id)
+                              if kind == JobKind.validate_scene and job.scene_id else JobPayload(job_id=job.id))
+        log.warning("reconciler: job %s is queued but its %s task is not in the broker; sent again", job.id,
+                    ENTRY_TASKS[kind].value)
+        self._send(ENTRY_TASKS[kind], payload, job.id, job.priority)
+        report.resent_jobs.append(job.id)
+
+    def _resend_stage(self, job, stages: dict[str, tuple[str, int, int]], present: set[str], now: datetime,
+                      cutoff: datetime, report: ReconcileReport) -> None:
+        """A running job idle for longer than the grace: send what should be in the broker and is not."""
+        stage = job.stage
+        if stage is None or stage not in stages:
+            return
+        state, chunks, unfinished = stages[stage]
+        pipeline = job.kind == JobKind.pipeline.value
+        opener_id = stage_task_id(job.id, stage) if pipeline else job.id
+        task: TaskName | None = None
+        task_id = opener_id
+        if state == JobState.queued.value and pipeline:
+            task = STAGE_TASKS[stage]
+        elif state == JobState.running.value and stage == RENDER_STAGE:
+            if chunks == 0:
+                task = TaskName.plan_render
+            elif unfinished == 0:
+                task, task_id = TaskName.finalize_render, finalize_task_id(job.id)
+        if task is None or task_id in present:
+            return
+        with self.db.session() as session:
+            claimed = session.execute(
+                update(Job)
+                .where(Job.id == job.id, Job.state == JobState.running.value, Job.updated_at < cutoff)
+                .values(updated_at=now)
+            ).rowcount == 1
+        if claimed:
+            log.warning("reconciler: job %s stage %s: %s is not in the broker; sent again", job.id, stage, task.value)
+            self._send(task, JobPayload(job_id=job.id), task_id, job.priority)
+            report.resent_stages.append(task_id)
+
+    def _send(self, task: TaskName, payload: BaseModel, task_id: str, priority: int) -> None:
+        self.dispatcher.send(task, payload, task_id, priority)
+
+
+def _stale(column, cutoff: datetime):
+    """`column` is NULL or older than `cutoff`."""
+    return or_(column.is_(None), column < cutoff)
+
+
+class ReconcilerLoop:
+    """Runs `Reconciler.run_once` every `interval_s` in a daemon thread until stopped; a failed pass (broker or
+    database down) is logged and tried again at the next tick."""
+
+    def __init__(self, settings: WorkerSettings, interval_s: float | None = None) -> None:
+        self.settings = settings
+        self.interval_s = interval_s if interval_s is not None else settings.reconcile_interval_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def _run(self) -> None:
+        reconciler = Reconciler(self.settings)
+        try:
+            while not self._stop.wait(self.interval_s):
+                try:
+                    report = reconciler.run_once()
+                except Exception as exc:  # the broker or the database is down: next tick
+                    log.warning("reconciler: pass failed: %s: %s", type(exc).__name__, exc)
+                    continue
+                if report.sent or report.failed_chunks or report.orphaned_chunks:
+                    log.info("reconciler: %s", json.dumps(asdict(report)))
+        finally:
+            reconciler.close()
+
+    def start(self) -> None:
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="lens-reconciler", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=self.interval_s + 10)
+            self._thread = None
+
+
+class ReconcilerStep(bootsteps.StartStopStep):
+    """Worker bootstep: a worker that consumes `cpu` runs the reconciler loop (unless the interval is 0)."""
+
+    def __init__(self, parent, **kwargs) -> None:
+        super().__init__(parent, **kwargs)
+        self.loop = None
+        settings: WorkerSettings = parent.app.lens_services.settings
+        consumed = set(parent.app.amqp.queues.consume_from or ())
+        if Queue.cpu.value in consumed and settings.reconcile_interval_s > 0:
+            self.loop = ReconcilerLoop(settings)
+
+    def start(self, parent) -> None:
+        if self.loop is not None:
+            self.loop.start()
+
+    def stop(self, parent) -> None:
+        if self.loop is not None:
+            self.loop.stop()
+
+    shutdown = stop
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m workers.reconciler", description=__doc__.splitlines()[0])
+    parser.add_argument("--once", action="store_true", help="one pass, print its report as JSON, exit")
+    parser.add_argument("--interval", type=float, default=None, help="seconds between passes "
+                        "[default: LENS_RECONCILE_INTERVAL_S]")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    settings = load_worker_settings()
+    if args.once:
+        reconciler = Reconciler(settings)
+        try:
+            print(json.dumps(asdict(reconciler.run_once())))
+        finally:
+            reconciler.close()
+        return 0
+    loop = ReconcilerLoop(settings, args.interval if args.interval is not None else settings.reconcile_interval_s or 30)
+    loop.start()
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        loop.stop()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
