@@ -10,7 +10,7 @@
   the broker connection is lost are cancelled (they are redelivered, and are idempotent).
 - A render chunk holds a lease in the ledger, renewed while its worker process lives (`workers.leases`): a chunk
   whose worker went silent for `LENS_CHUNK_LEASE_S` is handed to another worker by the reconciler
-  (`workers.reconciler`), which every worker consuming `cpu` runs in a thread; it also sends again whatever the
+  (`workers.reconciler`), which every worker consuming `cpu` runs as a child process; it also sends again whatever the
   broker lost (a Redis restart without persistence), from the job store's state.
 - Task names are the stable names of `services.contracts.TaskName`; only ids cross the broker, as JSON.
 """

@@ -33,6 +33,10 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
+import signal
+import subprocess
+import sys
 import threading
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
@@ -359,30 +363,52 @@ class ReconcilerLoop:
 
 
 class ReconcilerStep(bootsteps.StartStopStep):
-    """Worker bootstep: a worker that consumes `cpu` runs the reconciler loop (unless the interval is 0)."""
+    """Worker bootstep: a worker that consumes `cpu` runs the reconciler (unless the interval is 0) as a child
+    process, `python -m workers.reconciler --parent-pid PID`.
+
+    Not a thread: a prefork worker forks pool children at any time (at start, and again whenever one dies), and
+    a fork taken while a thread of the parent holds a lock (the import lock while SQLAlchemy loads a dialect,
+    a logging handler's lock, a connection pool's) leaves the child blocked on that lock for ever. The child
+    process shares nothing with the pool; it stops with the worker, and exits by itself when the worker dies.
+    """
 
     def __init__(self, parent, **kwargs) -> None:
         super().__init__(parent, **kwargs)
-        self.loop = None
+        self.process: subprocess.Popen | None = None
         settings: WorkerSettings = parent.app.lens_services.settings
         consumed = set(parent.app.amqp.queues.consume_from or ())
-        if Queue.cpu.value in consumed and settings.reconcile_interval_s > 0:
-            self.loop = ReconcilerLoop(settings)
+        self.enabled = Queue.cpu.value in consumed and settings.reconcile_interval_s > 0
 
     def start(self, parent) -> None:
-        if self.loop is not None:
-            self.loop.start()
+        if self.enabled and self.process is None:
+            command = [sys.executable, "-m", "workers.reconciler", "--parent-pid", str(os.getpid())]
+            self.process = subprocess.Popen(command)
 
     def stop(self, parent) -> None:
-        if self.loop is not None:
-            self.loop.stop()
+        if self.process is not None:
+            self.process.terminate()
+            try:
+                self.process.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+            self.process = None
 
     shutdown = stop
+
+
+def wait_while_alive(parent_pid: int | None, stop: threading.Event) -> None:
+    """Block until `stop` is set or, with a parent pid, until that process is gone (this one is re-parented)."""
+    while not stop.wait(1.0):
+        if parent_pid is not None and os.getppid() != parent_pid:
+            return
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m workers.reconciler", description=__doc__.splitlines()[0])
     parser.add_argument("--once", action="store_true", help="one pass, print its report as JSON, exit")
+    parser.add_argument("--parent-pid", type=int, default=None, help="exit when this process (the worker that "
+                        "started this reconciler) is gone")
     parser.add_argument("--interval", type=float, default=None, help="seconds between passes "
                         "[default: LENS_RECONCILE_INTERVAL_S]")
     args = parser.parse_args(argv)
@@ -396,10 +422,14 @@ def main(argv: list[str] | None = None) -> int:
             reconciler.close()
         return 0
     loop = ReconcilerLoop(settings, args.interval if args.interval is not None else settings.reconcile_interval_s or 30)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
     loop.start()
     try:
-        threading.Event().wait()
+        wait_while_alive(args.parent_pid, stop)
     except KeyboardInterrupt:
+        pass
+    finally:
         loop.stop()
     return 0
 
