@@ -27,6 +27,7 @@ from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
 from lens_core.nerf.renderer import NerfRenderer, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
+from lens_core.plots import RatioErrors, plot_error_vs_ratio
 from lens_core.regress.config import regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
@@ -202,6 +203,11 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
             errors[label] = trained.test_errors
         cdf = out / "error_cdf.png"
         plot_error_cdf(errors, path=cdf, title=f"{scene.name}: CoordiNet test errors")
+        ratio = len(synthetic) / len(scene.indices("train"))
+        by_ratio = out / "error_vs_ratio.png"
+        plot_error_vs_ratio([RatioErrors(0.0, errors["real"], "real"), RatioErrors(ratio, errors["real + LENS"],
+                                                                                 "real + LENS")],
+                            path=by_ratio, title=f"{scene.name}: CoordiNet test error vs LENS views per real image")
         real, lens = errors["real"], errors["real + LENS"]
         numbers = {
             "real_median_m": round(real.median_translation_m, 3),
@@ -210,7 +216,8 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
             "lens_median_deg": round(lens.median_rotation_deg, 2),
             "translation_error_reduction": round(1 - lens.median_translation_m / real.median_translation_m, 3),
         }
-        outputs = {"real": str(out / "regress_real"), "lens": str(out / "regress_lens"), "error_cdf": str(cdf)}
+        outputs = {"real": str(out / "regress_real"), "lens": str(out / "regress_lens"), "error_cdf": str(cdf),
+                   "error_vs_ratio": str(by_ratio)}
         return errors, outputs, numbers
 
     return _timed("regress", run)
@@ -239,8 +246,12 @@ class DemoConfig:
 
     out: Path = Path("demo_output")
     """Folder for every output."""
-    world: str = "outdoor"
-    """Toy-world preset: "outdoor" (2D plane) or "indoor" (3D)."""
+    world: str = "indoor"
+    """Toy-world preset: "indoor" (3D room) or "outdoor" (2D plane)."""
+    test_heading: str = "same"
+    """Toy-world test loop: "same" (a second walk that looks the way the training walk looks nearby, as in
+    7-Scenes) or "different" (other view directions: a harder test that LENS's copied orientations
+    cannot cover)."""
     n_train: int = 40
     """Training frames (the biased video trajectory)."""
     n_test: int = 20
@@ -251,13 +262,13 @@ class DemoConfig:
     """Image height in pixels."""
     pipeline: PipelineConfig = field(
         default_factory=lambda: PipelineConfig(
-            nerf_seconds=240.0, lens_overrides={"resolution": 16, "views_per_image": 2.0}, render_scale=0.5
+            nerf_seconds=240.0, lens_overrides={"resolution": 32, "views_per_image": 5.0}, render_scale=0.5
         )
     )
-    """Pipeline settings sized for 15 minutes on 2 CPU cores: 2 virtual views per real image
-    (the paper uses 5 outdoors) rendered at half size (a CPU NeRF marches the outdoor sky's
-    empty rays to the far bound), and a density grid of r_v = 16, since on the outdoor plane
-    B+ is only 2 m tall and the paper's r_v = 128 would query 270 M points."""
+    """Pipeline settings sized for 15 minutes on 2 CPU cores: 5 virtual views per real image
+    (the paper uses 10 indoors) rendered at half size (a CPU NeRF pays per ray), and a density
+    grid of r_v = 32: B+ is only 1.1 m tall in the toy room, so the paper's r_v = 128 would
+    query 28 M points."""
 
 
 def run_demo(config: DemoConfig) -> PipelineReport:
@@ -266,7 +277,7 @@ def run_demo(config: DemoConfig) -> PipelineReport:
     out.mkdir(parents=True, exist_ok=True)
     seed = config.pipeline.seed
     world_scene = make_scene(config.world, n_train=config.n_train, n_test=config.n_test, width=config.width,
-                             height=config.height, seed=seed)
+                             height=config.height, seed=seed, test_heading=config.test_heading)
     scene, scene_record = scene_stage(world_scene, out, config.pipeline.progress)
     pipeline_config = dataclasses.replace(config.pipeline, lens_preset=config.pipeline.lens_preset or config.world)
     pipeline = run_pipeline(scene, out, pipeline_config)

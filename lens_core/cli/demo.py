@@ -11,12 +11,15 @@ import click
 @click.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo_output"),
               show_default=True, help="Folder for every output (scene, renders, plots, report).")
-@click.option("--world", type=click.Choice(["outdoor", "indoor"]), default="outdoor", show_default=True,
-              help="Toy-world preset.")
+@click.option("--world", type=click.Choice(["indoor", "outdoor"]), default="indoor", show_default=True,
+              help="Toy-world preset: a furnished room (3D virtual-camera grid) or an open square (2D grid).")
+@click.option("--test-heading", type=click.Choice(["same", "different"]), default="same", show_default=True,
+              help="Test walk: looks the way the training walk looks nearby (as in 7-Scenes), or elsewhere "
+                   "(harder: LENS copies the nearest training camera's orientation).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for the world and every random step.")
 @click.option("--nerf-seconds", type=click.FloatRange(min=1), default=None,
               help="Wall-time budget for NeRF-W training (default: the demo preset's).")
-def demo(out: Path, world: str, seed: int, nerf_seconds: float | None) -> None:
+def demo(out: Path, world: str, test_heading: str, seed: int, nerf_seconds: float | None) -> None:
     """Run the LENS pipeline on a procedural toy world: local files only, no services.
 
     Writes the scene, every stage's outputs and report.md under --out.
@@ -25,6 +28,6 @@ def demo(out: Path, world: str, seed: int, nerf_seconds: float | None) -> None:
 
     pipeline = DemoConfig().pipeline
     pipeline = dataclasses.replace(pipeline, seed=seed, nerf_seconds=nerf_seconds or pipeline.nerf_seconds)
-    report = run_demo(DemoConfig(out=out, world=world, pipeline=pipeline))
+    report = run_demo(DemoConfig(out=out, world=world, test_heading=test_heading, pipeline=pipeline))
     click.echo(report.to_markdown())
     click.echo(f"report: {out / 'report.md'}")

@@ -8,9 +8,11 @@ Presets:
   multiresolution hash-grid position encoding (Instant-NGP) with a one-layer 64-wide trunk,
   one field, sampled by marching through an occupancy grid with empty-space skipping and
   early ray termination; Adam 1e-2. Sized for CPUs, which take a few hundred steps a minute
-  where a GPU takes thousands: the field starts transparent, the grid is refreshed every 8
-  steps with a short memory (decay 0.5), and each step evaluates about 2^15 samples (nerfacc's
-  dynamic batch: few rays while the grid is still full, more once empty space is skipped).
+  where a GPU takes thousands: the grid is refreshed every 8 steps with a short memory (decay
+  0.5), and each step evaluates about 2^15 samples (nerfacc's dynamic batch: few rays while
+  the grid is still full, more once empty space is skipped). The field does not start
+  transparent (density_bias 0): on the indoor toy world a transparent start (-3) halved the
+  marched samples but fell from 18.3 to 11.6 dB held-out PSNR at 150 steps.
 """
 
 from __future__ import annotations
@@ -262,7 +264,7 @@ def preset(name: str) -> NerfConfig:
         return NerfConfig(
             field=FieldConfig(
                 depth=1, width=64, skips=(), colour_width=32, transient_depth=2, transient_width=32,
-                position_encoding="hash", density_bias=-3.0,
+                position_encoding="hash",
             ),
             sampling=SamplingConfig(strategy="marching", march_steps=256, march_block=16),
             occupancy=OccupancyConfig(enabled=True, resolution=64, threshold=0.01, ema_decay=0.5, update_every=8,
