@@ -22,6 +22,7 @@ from lens_core.datasets.toyworld import (
     write_scene,
 )
 from lens_core.datasets.toyworld.geometry import cast_rays
+from lens_core.datasets.toyworld.trajectories import camera_paths
 
 # An odd-sized camera: pixel (row 60, column 80) has its centre (80.5, 60.5) on the optical axis.
 ON_AXIS = Intrinsics.from_fov(161, 121, 60.0)
@@ -295,3 +296,23 @@ def test_write_scene_then_load_scene_round_trip(tmp_path):
     assert loaded.intrinsics[0].fx == pytest.approx(scene.intrinsics[0].fx)
     # PNGs hold 8 bits: at most half a step (0.5 / 255) from the rendered colour.
     assert np.abs(loaded.image(4) - scene.image(4)).max() <= 0.5 / 255 + 1e-6
+
+
+@pytest.mark.parametrize("preset", ["indoor", "outdoor"])
+def test_test_heading_same_walks_the_training_way_with_its_view_direction(preset):
+    different = camera_paths(toy_world_config(preset))
+    same = camera_paths(toy_world_config(preset, test_heading="same"))
+    # Presets: train anticlockwise, test clockwise; heading offsets 65 / -50 deg indoors, 0 / 35 deg outdoors.
+    expected = {"indoor": (np.radians(65.0), np.radians(-50.0)), "outdoor": (0.0, np.radians(35.0))}[preset]
+    assert (different.train.clockwise, different.test.clockwise) == (False, True)
+    assert (different.train.heading_offset, different.test.heading_offset) == pytest.approx(expected)
+    # "same": the test loop keeps its own place and size but walks and looks as the training loop does.
+    assert same.test.clockwise is False
+    assert same.test.heading_offset == pytest.approx(expected[0])
+    assert same.test.radii == different.test.radii and same.test.centre == different.test.centre
+    assert same.train.heading_offset == different.train.heading_offset
+
+
+def test_unknown_test_heading_is_refused_by_name():
+    with pytest.raises(ValueError, match="toyworld.test_heading"):
+        toy_world_config("indoor", test_heading="sideways")
