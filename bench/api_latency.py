@@ -1,24 +1,29 @@
 """Latency of POST /v1/jobs with 50 concurrent clients, against a real uvicorn process.
 
-For each job store (SQLite file, or a scratch PostgreSQL database) it starts the API (Redis db 13 under a
-unique key prefix), uploads one scene, opens C clients (one httpx.AsyncClient and one connection each), warms
-them up, then times `nerf_train` submissions in two modes:
+For each job store (SQLite file, or a scratch PostgreSQL database) and each number of uvicorn worker processes
+(`--server-workers`, repeatable) it starts the API (Redis db 13 under a unique key prefix), uploads one scene,
+opens C clients (one keep-alive connection each), warms them up, then times `nerf_train` submissions in two modes:
 
 - closed: every client sends its next request as soon as the last one is answered (the server saturates, so
   latency is queueing: by Little's law about C / throughput);
 - paced: requests arrive at random (Poisson) at a fixed total rate below saturation; latency is counted from
   the scheduled send time, so a client held up by a slow answer still pays for it.
 
-Prints a table and writes bench/results/api_latency.json (machine, command, rows; headline p50_ms and p99_ms
-from the closed-loop SQLite row, the default deployment).
+The clients are `raw` by default: a minimal HTTP/1.1 client on asyncio streams that sends prebuilt request bytes
+and reads the status line, headers and Content-Length body (about a tenth of httpx's CPU per request; on a 2-core
+machine the load generator's CPU is taken from the server it measures). `--client httpx` uses httpx.AsyncClient.
 
-    .venv/bin/python bench/api_latency.py --requests 1000 --paced-rate 100
+Prints a table and writes bench/results/api_latency.json (machine, command, rows; headline p50_ms and p99_ms
+from the closed-loop SQLite row with the lowest p99, the default deployment).
+
+    .venv/bin/python bench/api_latency.py --requests 1000 --paced-rate 100 --server-workers 1 --server-workers 2
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import importlib.util
 import io
 import json
 import os
@@ -46,6 +51,8 @@ GOAL_P99_MS = 50.0
 class Row:
     backend: str
     mode: str
+    server_workers: int
+    client: str
     clients: int
     offered_rps: float | None
     requests: int
@@ -70,11 +77,77 @@ def scene_archive() -> bytes:
     return buffer.getvalue()
 
 
+class RawClient:
+    """One keep-alive HTTP/1.1 connection that POSTs one prebuilt request and reads the answer's status and body."""
+
+    def __init__(self, base_url: str, path: str, key: str, body: dict) -> None:
+        url = httpx.URL(base_url)
+        self.host, self.port = url.host, url.port
+        payload = json.dumps(body).encode()
+        self.request = (
+            f"POST {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\nAuthorization: Bearer {key}\r\n"
+            f"Content-Type: application/json\r\nContent-Length: {len(payload)}\r\n\r\n"
+        ).encode() + payload
+        self.reader: asyncio.StreamReader | None = None
+        self.writer: asyncio.StreamWriter | None = None
+
+    async def __aenter__(self) -> RawClient:
+        await self._connect()
+        return self
+
+    async def __aexit__(self, *exc_info) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+    async def _connect(self) -> None:
+        self.reader, self.writer = await asyncio.open_connection(self.host, self.port)
+
+    async def post(self) -> tuple[int, bytes]:
+        """(status, body) of one request; reconnects when the server closed the connection."""
+        self.writer.write(self.request)
+        head = await self.reader.readuntil(b"\r\n\r\n")
+        status = int(head[9:12])
+        length, close = 0, False
+        for line in head.split(b"\r\n")[1:]:
+            name, _, value = line.partition(b":")
+            name = name.strip().lower()
+            if name == b"content-length":
+                length = int(value)
+            elif name == b"connection" and value.strip().lower() == b"close":
+                close = True
+        body = await self.reader.readexactly(length)
+        if close:
+            self.writer.close()
+            await self._connect()
+        return status, body
+
+
+class HttpxClient:
+    """The same requests through httpx.AsyncClient (one connection)."""
+
+    def __init__(self, base_url: str, path: str, key: str, body: dict) -> None:
+        self.http = httpx.AsyncClient(base_url=base_url, headers={"Authorization": f"Bearer {key}"}, timeout=60)
+        self.path, self.body = path, body
+
+    async def __aenter__(self) -> HttpxClient:
+        return self
+
+    async def __aexit__(self, *exc_info) -> None:
+        await self.http.aclose()
+
+    async def post(self) -> tuple[int, bytes]:
+        response = await self.http.post(self.path, json=self.body)
+        return response.status_code, response.content
+
+
+CLIENTS = {"raw": RawClient, "httpx": HttpxClient}
+
+
 async def drive(
-    base_url: str, key: str, body: dict, clients: int, requests: int, warmup: int, rate: float | None
+    base_url: str, key: str, body: dict, args: argparse.Namespace, rate: float | None
 ) -> tuple[list[float], int, float]:
-    """(latencies in ms, error count, timed seconds) of `requests` submissions spread over `clients`."""
-    headers = {"Authorization": f"Bearer {key}"}
+    """(latencies in ms, error count, timed seconds) of `args.requests` submissions spread over `args.clients`."""
+    clients, requests, warmup = args.clients, args.requests, args.warmup
     latencies: list[float] = []
     errors = 0
     ready = asyncio.Barrier(clients + 1)
@@ -89,18 +162,18 @@ async def drive(
 
     async def client(offsets: list[float]) -> None:
         nonlocal errors
-        async with httpx.AsyncClient(base_url=base_url, headers=headers, timeout=60) as http:
+        async with CLIENTS[args.client](base_url, "/v1/jobs", key, body) as http:
             for _ in range(warmup):
-                await http.post("/v1/jobs", json=body)
+                await http.post()
             await ready.wait()
             await go.wait()
             for offset in offsets:
                 if rate is not None:
                     await asyncio.sleep(max(0.0, start + offset - time.perf_counter()))
                 sent = start + offset if rate is not None else time.perf_counter()
-                response = await http.post("/v1/jobs", json=body)
+                status, _ = await http.post()
                 latencies.append((time.perf_counter() - sent) * 1000)
-                errors += response.status_code != 202
+                errors += status != 202
 
     tasks = [asyncio.create_task(client(share)) for share in shares]
     await ready.wait()
@@ -110,12 +183,13 @@ async def drive(
     return latencies, errors, time.perf_counter() - start
 
 
-def measure(backend: str, args: argparse.Namespace, workdir: Path) -> list[Row]:
+def measure(backend: str, server_workers: int, args: argparse.Namespace, workdir: Path) -> list[Row]:
     database = ScratchPostgres() if backend == "postgresql" else None
-    folder = workdir / backend
+    folder = workdir / f"{backend}-{server_workers}"
     folder.mkdir()
     url = database.url if database else f"sqlite:///{folder / 'lens.db'}"
-    server = ApiServer(folder, url, {"LENS_MAX_UPLOAD_BYTES": str(1024**2), "LENS_MAX_POSES": "100000"})
+    env = {"LENS_MAX_UPLOAD_BYTES": str(1024**2), "LENS_MAX_POSES": "100000"}
+    server = ApiServer(folder, url, env, workers=server_workers)
     rows = []
     try:
         key = server.create_key("bench")
@@ -127,14 +201,14 @@ def measure(backend: str, args: argparse.Namespace, workdir: Path) -> list[Row]:
         scene.raise_for_status()
         body = {"kind": "nerf_train", "scene_id": scene.json()["id"], "preset": "small"}
         for mode, rate in (("closed", None), ("paced", args.paced_rate)):
-            latencies, errors, seconds = asyncio.run(
-                drive(server.base_url, key, body, args.clients, args.requests, args.warmup, rate)
-            )
+            latencies, errors, seconds = asyncio.run(drive(server.base_url, key, body, args, rate))
             ordered = sorted(latencies)
             rows.append(
                 Row(
                     backend=backend,
                     mode=mode,
+                    server_workers=server_workers,
+                    client=args.client,
                     clients=args.clients,
                     offered_rps=rate,
                     requests=len(ordered),
@@ -161,27 +235,40 @@ def main() -> None:
     parser.add_argument("--requests", type=int, default=1000, help="timed requests per mode")
     parser.add_argument("--warmup", type=int, default=2, help="untimed requests per client first")
     parser.add_argument("--paced-rate", type=float, default=100.0, help="total offered rate of the paced mode")
+    parser.add_argument(
+        "--server-workers", type=int, action="append", help="uvicorn worker processes (repeatable; default: 1)"
+    )
+    parser.add_argument("--client", choices=sorted(CLIENTS), default="raw", help="load generator's HTTP client")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     load_before = os.getloadavg()[0]
     rows: list[Row] = []
     print(
-        f"{'backend':<11}{'mode':<8}{'offered':>9}{'n':>6}{'err':>5}{'req/s':>8}{'p50 ms':>9}{'p90 ms':>9}"
-        f"{'p99 ms':>9}{'max ms':>9}"
+        f"{'backend':<11}{'mode':<8}{'workers':>8}{'offered':>9}{'n':>6}{'err':>5}{'req/s':>8}{'p50 ms':>9}"
+        f"{'p90 ms':>9}{'p99 ms':>9}{'max ms':>9}"
     )
     with tempfile.TemporaryDirectory(prefix="lens-bench-") as workdir:
         for backend in args.backend or ["sqlite", "postgresql"]:
-            for row in measure(backend, args, Path(workdir)):
-                rows.append(row)
-                offered = f"{row.offered_rps:.0f}/s" if row.offered_rps else "-"
-                print(
-                    f"{row.backend:<11}{row.mode:<8}{offered:>9}{row.requests:>6}{row.errors:>5}"
-                    f"{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}"
-                    f"{row.max_ms:>9.2f}",
-                    flush=True,
-                )
-    headline = next((r for r in rows if r.backend == "sqlite" and r.mode == "closed"), rows[0])
-    paced = next((r for r in rows if r.backend == headline.backend and r.mode == "paced"), None)
+            for server_workers in args.server_workers or [1]:
+                for row in measure(backend, server_workers, args, Path(workdir)):
+                    rows.append(row)
+                    offered = f"{row.offered_rps:.0f}/s" if row.offered_rps else "-"
+                    print(
+                        f"{row.backend:<11}{row.mode:<8}{row.server_workers:>8}{offered:>9}{row.requests:>6}"
+                        f"{row.errors:>5}{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}{row.p90_ms:>9.2f}"
+                        f"{row.p99_ms:>9.2f}{row.max_ms:>9.2f}",
+                        flush=True,
+                    )
+    closed = [r for r in rows if r.mode == "closed"]
+    headline = min((r for r in closed if r.backend == "sqlite"), key=lambda r: r.p99_ms, default=closed[0])
+    paced = next(
+        (
+            r
+            for r in rows
+            if r.backend == headline.backend and r.server_workers == headline.server_workers and r.mode == "paced"
+        ),
+        None,
+    )
     result = {
         "machine": {
             "platform": platform.platform(),
@@ -189,8 +276,10 @@ def main() -> None:
             "cpus": os.cpu_count(),
             "load_average_1m_before": round(load_before, 2),
             "load_average_1m_after": round(os.getloadavg()[0], 2),
-            "note": "2 shared cores; other processes were loading the CPU during the run; "
-            "server, load generator, Redis and PostgreSQL share the machine",
+            "note": "server, load generator, Redis and PostgreSQL share the machine's cores; the load averages "
+            "say how busy it was with other work",
+            "uvicorn_http": "httptools" if importlib.util.find_spec("httptools") else "h11",
+            "uvicorn_loop": "uvloop" if importlib.util.find_spec("uvloop") else "asyncio",
         },
         "command": " ".join(["python", *sys.argv]),
         "rows": [asdict(row) for row in rows],
@@ -199,7 +288,8 @@ def main() -> None:
         "p99_ms_paced": paced.p99_ms if paced else None,
         "paced_rate_rps": args.paced_rate,
         "p99_goal_ms": GOAL_P99_MS,
-        "headline": f"{headline.backend}, {headline.mode} loop, {headline.clients} clients",
+        "headline": f"{headline.backend}, {headline.mode} loop, {headline.clients} clients, "
+        f"{headline.server_workers} server worker(s), {headline.client} client",
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")

@@ -74,6 +74,10 @@ def create_db_engine(url: str) -> Engine:
 
 
 def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
+    """WAL with synchronous=NORMAL: a commit appends to the write-ahead log without an fsync (the log is synced at
+    checkpoints), so a commit costs microseconds. A committed job survives a crash or kill of the API process; a
+    power loss or OS crash may lose the commits made since the log was last synced, never corrupting the file.
+    Deployments that need every commit on disk use PostgreSQL, which syncs each commit."""
     cursor = dbapi_connection.cursor()
     cursor.execute("PRAGMA journal_mode=WAL")
     cursor.execute("PRAGMA synchronous=NORMAL")

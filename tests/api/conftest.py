@@ -51,6 +51,10 @@ class ServerPool:
             {"LENS_STORAGE_URL": "s3://lens-farm/farm", "LENS_S3_ENDPOINT_URL": moto.endpoint_url},
         )
 
+    def _start_long_key_cache(self, folder) -> ApiServer:
+        # Confirmed keys are trusted for 5 minutes: far longer than any test, so what the cache serves shows.
+        return ApiServer(folder, f"sqlite:///{folder / 'lens.db'}", {"LENS_API_KEY_CACHE_S": "300"})
+
     def _start_no_broker(self, folder) -> ApiServer:
         # Nothing listens on this port: every send to the broker fails.
         return ApiServer(
@@ -111,6 +115,12 @@ def sqlite_api(server_pool) -> Iterator[Api]:
 def s3_api(server_pool) -> Iterator[Api]:
     """The API storing objects in moto's S3 server over HTTP."""
     yield from _api(server_pool, "s3")
+
+
+@pytest.fixture(scope="session")
+def long_key_cache_api(server_pool) -> Iterator[Api]:
+    """The API over SQLite trusting a confirmed key for 300 s (LENS_API_KEY_CACHE_S)."""
+    yield from _api(server_pool, "long_key_cache")
 
 
 @pytest.fixture(scope="session")

@@ -14,6 +14,10 @@ from farm_servers import REPO_ROOT
 from services.api.auth import hash_key
 from services.cli import main as cli
 from services.db import ApiKey, Database
+from services.settings import Settings
+
+KEY_CACHE_S = Settings.model_fields["api_key_cache_s"].default
+"""How long the test servers (default settings) trust a confirmed key: 2 s."""
 
 ID = "00000000-0000-0000-0000-000000000000"
 PROTECTED = [
@@ -65,8 +69,23 @@ def test_revoked_key_is_401(api):
     runner = CliRunner()
     result = runner.invoke(cli, ["admin", "revoke-key", row.id], env=_cli_env(api))
     assert result.exit_code == 0, result.output
-    assert client.get("/v1/jobs").status_code == 401
+    assert seconds_until_refused(client, "/v1/jobs") <= KEY_CACHE_S + REFUSAL_MARGIN_S
     client.close()
+
+
+REFUSAL_MARGIN_S = 2.0
+"""Slack on a loaded 2-core machine for the polling request that sees the refusal."""
+
+
+def seconds_until_refused(client: httpx.Client, path: str) -> float:
+    """Seconds from now until `path` answers 401, polling every 50 ms. The server trusted the key for at most
+    KEY_CACHE_S since it last confirmed it (which was before the revocation), so the answer is at most KEY_CACHE_S
+    plus one request; the loop gives up well after that."""
+    start = time.monotonic()
+    while (status := client.get(path).status_code) == 200 and time.monotonic() - start < 3 * KEY_CACHE_S + 10:
+        time.sleep(0.05)
+    assert status == 401
+    return time.monotonic() - start
 
 
 def _cli_env(api) -> dict[str, str]:
@@ -88,7 +107,7 @@ def test_cli_create_list_revoke_in_process(sqlite_api):
     assert prefix == token[:12] + "..."
     assert line.split("\t")[-1] == "-"  # not revoked
     assert runner.invoke(cli, ["admin", "revoke-key", key_id], env=env).exit_code == 0
-    assert client.get("/v1/scenes").status_code == 401
+    assert seconds_until_refused(client, "/v1/scenes") <= KEY_CACHE_S + REFUSAL_MARGIN_S
     again = runner.invoke(cli, ["admin", "revoke-key", key_id], env=env)
     assert again.exit_code != 0 and "no active API key" in again.output
     client.close()

@@ -8,11 +8,12 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections.abc import Sequence
 from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Query
-from sqlalchemy import func, select, update
+from sqlalchemy import Row, func, insert, inspect, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -46,7 +47,7 @@ from services.contracts import (
     JobState,
     ValidationStatus,
 )
-from services.db import Job, JobStage, RenderChunk, Scene, utcnow
+from services.db import Job, JobStage, RenderChunk, Scene, new_id, utcnow
 from services.dispatch import DispatchError
 from services.settings import Settings
 
@@ -66,7 +67,8 @@ def _progress(done: int, total: int) -> Progress:
     return Progress(done=done, total=total, fraction=round(done / total, 6) if total else None)
 
 
-def _summary_fields(job: Job) -> dict:
+def _summary_fields(job: Job | Row) -> dict:
+    """The summary of a job record: an ORM `Job`, or a row of the `jobs` table (same attribute names)."""
     now = utcnow()
     ended = job.finished_at or (None if job.state in TERMINAL_STATES else now)
     return {
@@ -97,7 +99,8 @@ def job_summary(job: Job) -> JobSummary:
     return JobSummary(**_summary_fields(job))
 
 
-def job_public(job: Job) -> JobPublic:
+def job_public(job: Job | Row, stage_rows: Sequence[JobStage | Row] | None = None) -> JobPublic:
+    """The full record of a job; `stage_rows` default to the ORM job's own stages."""
     stages = [
         StagePublic(
             name=stage.name,
@@ -107,7 +110,7 @@ def job_public(job: Job) -> JobPublic:
             finished_at=stage.finished_at,
             error=stage.error_message,
         )
-        for stage in job.stages
+        for stage in (job.stages if stage_rows is None else stage_rows)
     ]
     return JobPublic(**_summary_fields(job), stages=stages, depends_on=list(job.depends_on), request=job.request)
 
@@ -208,17 +211,82 @@ def _accepted(job: Job, replayed: bool = False) -> ModelResponse:
 
 
 def _dispatch(services: ServicesDep, session: Session, job: Job) -> None:
-    """Send the job's entry task; on a broker failure record it and answer 503."""
+    """Send the job's entry task; on a broker failure record it and answer 503. `job` may be transient (a new job
+    written by `_insert_job`), so the failure is written with an UPDATE statement."""
     try:
         services.dispatcher.send(ENTRY_TASKS[JobKind(job.kind)], JobPayload(job_id=job.id), job.id, job.priority)
     except DispatchError as exc:
-        job.dispatched_at = None
-        job.error_reason, job.error_message = "dispatch_failed", str(exc)
+        failure = {"dispatched_at": None, "error_reason": "dispatch_failed", "error_message": str(exc)}
         if job.idempotency_key is None:
             # Nobody can retry this job; with a key, a replay of the request sends it again.
-            job.state, job.finished_at = JobState.failed.value, utcnow()
+            failure |= {"state": JobState.failed.value, "finished_at": utcnow()}
+        session.execute(update(Job).where(Job.id == job.id).values(**failure))
         session.commit()
         raise ApiError(503, "broker_unavailable", str(exc), headers={"Retry-After": "5"}) from None
+
+
+def _new_job(
+    body: JobCreate, refs: _References, request: dict, request_hash: str, idempotency_key: str | None, api_key_id: str
+) -> Job:
+    """A transient `Job` with its stages and every column set (what the database would fill in, too), so the
+    202 answer can be built from it without reading the rows back."""
+    kind = JobKind(body.kind)
+    now = utcnow()
+    queued = JobState.queued.value
+    return Job(
+        id=new_id(),
+        kind=kind.value,
+        state=queued,
+        priority=body.priority,
+        scene_id=refs.scene_id,
+        depends_on=refs.depends_on,
+        request=request,
+        request_hash=request_hash,
+        idempotency_key=idempotency_key,
+        api_key_id=api_key_id,
+        stage=None,
+        progress_done=0,
+        progress_total=len(body.poses) if isinstance(body, RenderJobCreate) and body.poses else 0,
+        error_reason=None,
+        error_message=None,
+        attempts=0,
+        created_at=now,
+        dispatched_at=now,
+        started_at=None,
+        finished_at=None,
+        updated_at=now,
+        stages=[
+            JobStage(
+                position=i,
+                name=name,
+                state=queued,
+                progress_done=0,
+                progress_total=0,
+                started_at=None,
+                finished_at=None,
+                error_message=None,
+            )
+            for i, name in enumerate(_stage_names(kind))
+        ],
+    )
+
+
+def _column_values(record: Job | JobStage) -> dict:
+    """The column attributes set on a transient record."""
+    state = inspect(record)
+    return {
+        attribute.key: state.dict[attribute.key]
+        for attribute in state.mapper.column_attrs
+        if attribute.key in state.dict
+    }
+
+
+def _insert_job(session: Session, job: Job) -> None:
+    """INSERT a new job and its stages as two statements. The ORM's unit of work (cascades, dependency sort,
+    identity map) costs more CPU than the statements themselves, and this is the API's busiest write; the
+    transaction, constraints and commit are the same."""
+    session.execute(insert(Job.__table__), [_column_values(job)])
+    session.execute(insert(JobStage.__table__), [{**_column_values(stage), "job_id": job.id} for stage in job.stages])
 
 
 def _find_idempotent(session: Session, api_key_id: str, key: str) -> Job | None:
@@ -254,22 +322,9 @@ def create_job(
         return _replay(services, session, existing, request_hash)
     _check_limits(body, services.settings)
     refs = _check_references(body, session, services)
-    kind = JobKind(body.kind)
-    job = Job(
-        kind=kind.value,
-        priority=body.priority,
-        scene_id=refs.scene_id,
-        depends_on=refs.depends_on,
-        request=request,
-        request_hash=request_hash,
-        idempotency_key=idempotency_key,
-        api_key_id=api_key.id,
-        progress_total=len(body.poses) if isinstance(body, RenderJobCreate) and body.poses else 0,
-        dispatched_at=utcnow(),
-        stages=[JobStage(position=i, name=name) for i, name in enumerate(_stage_names(kind))],
-    )
-    session.add(job)
+    job = _new_job(body, refs, request, request_hash, idempotency_key, api_key.id)
     try:
+        _insert_job(session, job)
         session.commit()
     except IntegrityError:
         # Two requests raced with the same Idempotency-Key; the other one's job stands.
@@ -308,10 +363,14 @@ def list_jobs(
 @router.get("/jobs/{job_id}", response_model=JobPublic, responses=ERROR_RESPONSES)
 def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ModelResponse:
     """A job: state, progress, stage, timings, error, attempts."""
-    job = session.get(Job, job_id)
+    # Plain rows, not ORM objects: this is what pollers hit, and the identity map would only cost CPU here.
+    job = session.execute(select(Job.__table__).where(Job.id == job_id)).first()
     if job is None:
         raise not_found("job", job_id)
-    return ModelResponse(job_public(job))
+    stages = session.execute(
+        select(JobStage.__table__).where(JobStage.job_id == job_id).order_by(JobStage.position)
+    ).all()
+    return ModelResponse(job_public(job, stages))
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobPublic, responses=ERROR_RESPONSES)
