@@ -16,7 +16,9 @@ from workers.tasks.render import chunk_task_id
 
 pytestmark = pytest.mark.slow
 
-VIEWS, CHUNK = 24, 6  # 4 chunks of 6 views, about 0.6 s of rendering each; 2 kills each at most (cap 3)
+# 6 chunks of 8 views, about 0.1 s a view: up to 2 kills each (cap 3), so 12 chances for the 5 kills that must land
+# mid-chunk; a kill often finds the worker already done with its chunk, and a re-run skips the stored views.
+VIEWS, CHUNK = 48, 8
 KILLS = 5
 
 
