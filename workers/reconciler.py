@@ -38,6 +38,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from collections.abc import Iterable
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timedelta
@@ -70,6 +71,8 @@ log = logging.getLogger("lens.reconciler")
 
 UNACKED_KEY = "unacked"
 """Kombu's Redis hash of delivered, unacknowledged messages (delivery tag -> [message, exchange, routing key])."""
+UNACKED_INDEX_KEY = "unacked_index"
+"""Kombu's Redis sorted set of the same delivery tags, scored by delivery time (Unix seconds)."""
 _LIST_PAGE = 1000
 
 
@@ -90,8 +93,16 @@ def _message_id(raw: bytes | str) -> str | None:
     return headers.get("id") if isinstance(headers, dict) else None
 
 
-def broker_task_ids(client: redis.Redis, key_prefix: str = "", queues: Iterable[str] = tuple(Queue)) -> set[str]:
-    """Ids of every task in the broker: waiting in one of `queues` (any priority) or delivered and unacked."""
+def broker_task_ids(client: redis.Redis, key_prefix: str = "", queues: Iterable[str] = tuple(Queue),
+                    unacked_max_age_s: float | None = None, now: float | None = None) -> set[str]:
+    """Ids of every task in the broker: waiting in one of `queues` (any priority) or delivered and unacked.
+
+    unacked_max_age_s: leave out messages delivered longer ago than this (Kombu's `unacked_index` holds each
+    delivery's time). A SIGKILLed worker's message stays unacked until the visibility timeout (hours) while
+    nobody works on it, so counting it as present would hide lost work; the callers only ask about short
+    tasks (render plans, finalisers, stage openers, queued chunks), which a live worker acknowledges or
+    starts (and records in the job store) within seconds, and a re-send of one is harmless (idempotent).
+    """
     ids: set[str] = set()
     for queue in queues:
         for key in queue_keys(str(queue)):
@@ -99,8 +110,13 @@ def broker_task_ids(client: redis.Redis, key_prefix: str = "", queues: Iterable[
             while page := client.lrange(key_prefix + key, start, start + _LIST_PAGE - 1):
                 ids.update(filter(None, map(_message_id, page)))
                 start += _LIST_PAGE
-    for _, raw in client.hscan_iter(key_prefix + UNACKED_KEY):
-        ids.update(filter(None, [_message_id(raw)]))
+    too_old: set[bytes] = set()
+    if unacked_max_age_s is not None:
+        cutoff = (time.time() if now is None else now) - unacked_max_age_s
+        too_old = set(client.zrangebyscore(key_prefix + UNACKED_INDEX_KEY, "-inf", cutoff))
+    for tag, raw in client.hscan_iter(key_prefix + UNACKED_KEY):
+        if tag not in too_old:
+            ids.update(filter(None, [_message_id(raw)]))
     return ids
 
 
@@ -174,7 +190,8 @@ class Reconciler:
                 .where(Job.state == JobState.running.value, Job.updated_at < grace_cutoff)
             ).all()
             stage_states = self._stage_states(session, [row.id for row in stale_running_jobs])
-        present = broker_task_ids(self.redis, self.settings.broker_key_prefix)
+        present = broker_task_ids(self.redis, self.settings.broker_key_prefix,
+                                  unacked_max_age_s=self.settings.reconcile_grace_s, now=now.timestamp())
         for chunk in stale_running:
             self._lost_chunk(chunk, now, lease_cutoff, report)
         for chunk in stale_queued:

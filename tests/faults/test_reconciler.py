@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import os
 import threading
+import time
 from datetime import timedelta
 
 import pytest
@@ -105,6 +106,12 @@ def test_broker_task_ids_sees_every_priority_and_unacked_messages(settings, redi
             waiting = {task_id for _, task_id, _ in messages(redis_server)}
             assert len(waiting) == 2 and taken.headers["id"] not in waiting
             assert broker_task_ids(client) == {"task-0", "task-5", "task-9"}
+            # Kombu indexed the delivery at its time t0 (just now). Asked 60 s later with a 30 s limit, the
+            # delivery is 60 s old > 30 s, so it counts as lost (a SIGKILLed worker's message waits unacked for
+            # the visibility timeout); asked now, 0 s old <= 30 s, it is still present.
+            later = time.time() + 60
+            assert broker_task_ids(client, unacked_max_age_s=30, now=later) == waiting
+            assert broker_task_ids(client, unacked_max_age_s=30) == {"task-0", "task-5", "task-9"}
     finally:
         dispatcher.close()
 
