@@ -200,9 +200,9 @@ def toy_world_experiments(args, config: RegressConfig, out: Path) -> tuple[list[
                           (oracle_render(world, plans[oracle_ratio]),), config, out)
     rows.append(row)
     curves[row.name] = errors
-    plot_error_vs_ratio(points, path=out.parent / "accuracy_toyworld_ratio.png",
+    plot_error_vs_ratio(points, path=args.out.parent / "accuracy_toyworld_ratio.png",
                         title=f"toy world ({args.world}): CoordiNet error vs LENS ratio")
-    plot_error_cdf(curves, path=out.parent / "accuracy_toyworld_cdf.png", title=f"toy world ({args.world})")
+    plot_error_cdf(curves, path=args.out.parent / "accuracy_toyworld_cdf.png", title=f"toy world ({args.world})")
     nerf_info = {"preset": args.world, "train": args.n_train, "test": args.n_test, "test_heading": args.test_heading,
                  "resolution": f"{args.width}x{args.height}", "top_ratio": oracle_ratio,
                  "ablation_ratio": args.ablation_ratio, "nerf_steps": nerf.nerf_steps,
@@ -227,7 +227,7 @@ def seven_scenes_experiment(args, config: RegressConfig, out: Path) -> tuple[lis
         row, errors = regress("d", name, scene, extra, config, out)
         rows.append(row)
         curves[name] = errors
-    plot_error_cdf(curves, path=out.parent / "accuracy_7scenes_cdf.png", title="7-Scenes redkitchen subset")
+    plot_error_cdf(curves, path=args.out.parent / "accuracy_7scenes_cdf.png", title="7-Scenes redkitchen subset")
     info = {"steps": nerf.nerf_steps, "seconds": round(nerf.nerf_seconds, 1), "test_psnr_db": nerf.test_psnr_db,
             "downscale": args.seven_downscale, "virtual_cameras": len(lens_plan.cameras)}
     return rows, info
