@@ -200,3 +200,24 @@ def finished_pipeline(request: pytest.FixtureRequest, farm: MiniFarm, scene_id: 
         assert job.state == "succeeded", f"{job}\n{farm.logs()}"
         stash[_PIPELINE] = FinishedJob(job.id, scene_id, time.monotonic() - started)
     return stash[_PIPELINE]
+
+
+# ---- the fixtures tests/client, tests/cli and tests/dashboard import into their conftest.py ----------------------
+@pytest.fixture(scope="session")
+def farm(request, tmp_path_factory) -> MiniFarm:
+    return mini_farm(request, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def idle(request, tmp_path_factory) -> IdleFarm:
+    return idle_farm(request, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def scene_id(request, farm, tmp_path_factory) -> str:
+    return micro_scene(request, farm, tmp_path_factory)
+
+
+@pytest.fixture(scope="session")
+def pipeline_job(request, farm, scene_id) -> FinishedJob:
+    return finished_pipeline(request, farm, scene_id)
