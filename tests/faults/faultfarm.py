@@ -317,11 +317,11 @@ class FaultFarm:
         return job_id
 
     # ---- through the API ---------------------------------------------------------------------------------------
-    def render_body(self, views: int, chunk_size: int) -> dict:
-        """A render job of `views` views (the 4 toy-world poses over and over) at VIEW_WIDTH x VIEW_HEIGHT."""
+    def render_body(self, views: int, chunk_size: int, width: int = VIEW_WIDTH, height: int = VIEW_HEIGHT) -> dict:
+        """A render job of `views` views (the 4 toy-world poses over and over) at `width` x `height`."""
         return {"kind": "render", "checkpoint": {"job_id": self.nerf_job},
                 "poses": [self.poses[i % len(self.poses)] for i in range(views)],
-                "resolution": {"width": VIEW_WIDTH, "height": VIEW_HEIGHT}, "chunk_size": chunk_size}
+                "resolution": {"width": width, "height": height}, "chunk_size": chunk_size}
 
     def submit(self, body: dict) -> str:
         response = self.client.post("/v1/jobs", json=body)

@@ -16,9 +16,12 @@ from workers.tasks.render import chunk_task_id
 
 pytestmark = pytest.mark.slow
 
-# 6 chunks of 8 views, about 0.1 s a view: up to 2 kills each (cap 3), so 12 chances for the 5 kills that must land
-# mid-chunk; a kill often finds the worker already done with its chunk, and a re-run skips the stored views.
+# 6 chunks of 8 views: up to 2 kills each (cap 3), so 12 chances for the 5 kills that must land mid-chunk; a kill
+# often finds the worker already done with its chunk, and a re-run skips the stored views. Views of 4x the farm's
+# usual pixels (about 0.1 s each on a quiet machine, 0.4 s under load) keep a chunk running for longer than one poll
+# of the ledger and the store even on a fast machine (at 96 x 72, CI once finished the job after 4 kills).
 VIEWS, CHUNK = 48, 8
+WIDTH, HEIGHT = 192, 144
 KILLS = 5
 
 
@@ -54,7 +57,7 @@ def kill_mid_chunk(farm: FaultFarm, job_id: str, seen: dict) -> tuple[int, int, 
 
 def test_five_sigkills_mid_chunk_lose_and_duplicate_nothing(farm):
     farm.gpu[1].stop()  # the farm's fixture starts it again afterwards
-    job_id = farm.submit(farm.render_body(VIEWS, CHUNK))
+    job_id = farm.submit(farm.render_body(VIEWS, CHUNK, WIDTH, HEIGHT))
     kills: list[tuple[int, int, str, bool]] = []
     seen: dict[tuple[int, int], int] = {}
     started = time.monotonic()
