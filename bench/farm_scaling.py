@@ -14,8 +14,10 @@ From each chunk's timing report (`jobs/{id}/render/chunks/*.json`) and the ledge
   `overhead_fraction` = total overhead / total render time (headline: the 1-worker run, where no chunk waits for
   a free worker behind another).
 
-Writes bench/results/farm_scaling.json (machine, command, rows; headline `scaling_ratio` and `overhead_fraction`;
-goals: ratio >= 1.8, overhead < 2 %).
+Each repeat (`--repeats`) measures 1 then 2 workers back to back; the headline `scaling_ratio` is the median of
+the repeats' ratios (the 2 cores also run Redis, the cpu worker and this script, so a busy neighbour moves a single
+ratio by a tenth). Writes bench/results/farm_scaling.json (machine, command, rows; `scaling_ratios`, headline
+`scaling_ratio` and `overhead_fraction`; goals: ratio >= 1.8, overhead < 2 %).
 
     .venv/bin/python bench/farm_scaling.py --short        # a quick check (about a minute)
     .venv/bin/python bench/farm_scaling.py                 # the full run: 96 views of 64x48 in chunks of 8
@@ -29,6 +31,7 @@ import json
 import os
 import platform
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -142,7 +145,7 @@ class Bench:
                 if state != "succeeded":
                     raise RuntimeError(f"render job {job_id} {state}")
                 return job_id
-            time.sleep(0.1)
+            time.sleep(1.0)  # the phase is timed from the chunk reports, not from this poll
         raise RuntimeError(f"render job {job_id} did not finish in {self.args.timeout} s")
 
     def measure(self, job_id: str, workers: int, views: int, chunk_size: int, resolution: str) -> Row:
@@ -179,9 +182,9 @@ class Bench:
             bookkeeping_ms_per_view=round(1000 * sum(r["bookkeeping_s"] for r in reports) / views, 3),
         )
 
-    def run(self, workers: int, nerf_job: str, poses, warmup_poses) -> Row:
-        env = {**self.env, "LENS_CACHE_DIR": str(self.workdir / f"cache-{workers}")}
-        logs = self.workdir / f"workers-{workers}"
+    def run(self, workers: int, nerf_job: str, poses, warmup_poses, repeat: int) -> Row:
+        env = {**self.env, "LENS_CACHE_DIR": str(self.workdir / f"cache-{workers}-{repeat}")}
+        logs = self.workdir / f"workers-{workers}-{repeat}"
         logs.mkdir()
         processes = [WorkerProcess(logs, env, f"gpu{i + 1}", ["worker", "--queues", "gpu"]) for i in range(workers)]
         processes.append(WorkerProcess(logs, env, "cpu1", ["worker", "--queues", "cpu"]))
@@ -215,6 +218,7 @@ def main() -> None:
     parser.add_argument("--width", type=int, default=64)
     parser.add_argument("--height", type=int, default=48)
     parser.add_argument("--nerf-steps", type=int, default=200)
+    parser.add_argument("--repeats", type=int, default=1, help="1-then-2-worker pairs; the headline is the median")
     parser.add_argument("--timeout", type=float, default=1800)
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
@@ -227,31 +231,41 @@ def main() -> None:
         scene = toy_scene()
         nerf_job = bench.add_checkpoint(train_checkpoint(scene, workdir / "checkpoint", args.nerf_steps))
         poses = [scene.poses[i % len(scene)] for i in range(args.views)]  # the training views, over and over
-        rows = [bench.run(workers, nerf_job, poses, poses[: 2 * workers]) for workers in (1, 2)]
+        # Each repeat measures 1 then 2 workers back to back, so a ratio never mixes two states of the machine.
+        pairs = [[bench.run(workers, nerf_job, poses, poses[: 2 * workers], repeat) for workers in (1, 2)]
+                 for repeat in range(args.repeats)]
     finally:
         bench.close()
         shutil.rmtree(workdir, ignore_errors=True)
     info["load_average_1m_after"] = round(os.getloadavg()[0], 2)
     info["note"] = ("2 cores shared by the API, Redis, the cpu worker, the bench and the render workers"
                     if info["cpus"] <= 2 else "")
-    ratio = rows[1].views_per_s / rows[0].views_per_s
+    ratios = [two.views_per_s / one.views_per_s for one, two in pairs]
+    ratio = statistics.median(ratios)
+    overhead = statistics.median(one.overhead_fraction for one, _ in pairs)
     result = {
         "machine": info,
         "command": " ".join(["python", "bench/farm_scaling.py", *sys.argv[1:]]),
         "mode": "short" if args.short else "full",
-        "rows": [asdict(row) for row in rows],
+        "rows": [{"repeat": repeat, **asdict(row)} for repeat, pair in enumerate(pairs) for row in pair],
+        "scaling_ratios": [round(r, 3) for r in ratios],
         "scaling_ratio": round(ratio, 3),
-        "overhead_fraction": rows[0].overhead_fraction,
+        "overhead_fraction": overhead,
         "goals": {"scaling_ratio_at_least": GOAL_SCALING, "overhead_fraction_below": GOAL_OVERHEAD},
-        "goals_met": {"scaling": ratio >= GOAL_SCALING, "overhead": rows[0].overhead_fraction < GOAL_OVERHEAD},
+        "goals_met": {"scaling": ratio >= GOAL_SCALING, "overhead": overhead < GOAL_OVERHEAD},
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
-    for row in rows:
-        print(f"{row.gpu_workers} gpu worker(s): {row.views_per_s:.2f} views/s over {row.render_phase_s:.1f} s, "
-              f"chunks {row.chunks_per_worker}, overhead {100 * row.overhead_fraction:.2f} % of render time "
-              f"(queue gap median {row.queue_gap_ms_median} ms, bookkeeping {row.bookkeeping_ms_per_view} ms/view)")
-    print(f"scaling ratio {ratio:.2f} (goal >= {GOAL_SCALING}); wrote {args.out}")
+    print(f"{'repeat':>6} {'workers':>7} {'views/s':>8} {'phase s':>8} {'render s':>9} {'overhead %':>10} "
+          f"{'gap ms':>7} {'book ms/view':>12}  chunks")
+    for repeat, pair in enumerate(pairs):
+        for row in pair:
+            print(f"{repeat:>6} {row.gpu_workers:>7} {row.views_per_s:>8.3f} {row.render_phase_s:>8.1f} "
+                  f"{row.render_s:>9.1f} {100 * row.overhead_fraction:>10.2f} {row.queue_gap_ms_median:>7.2f} "
+                  f"{row.bookkeeping_ms_per_view:>12.3f}  {row.chunks_per_worker}")
+    print(f"scaling ratio per repeat {', '.join(f'{r:.2f}' for r in ratios)}; median {ratio:.2f} "
+          f"(goal >= {GOAL_SCALING}); overhead {100 * overhead:.2f} % (goal < {100 * GOAL_OVERHEAD:g} %); "
+          f"wrote {args.out}")
 
 
 if __name__ == "__main__":

@@ -25,7 +25,7 @@ from lens_core.lens.plan import LensPlan, plan_virtual_views, save_plan
 from lens_core.lens.presets import lens_preset
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
-from lens_core.nerf.renderer import NerfRenderer, iter_pose_query, scene_sigma_fn
+from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
 from lens_core.plots import RatioErrors, plot_error_vs_ratio
 from lens_core.regress.config import regress_preset
@@ -49,8 +49,8 @@ class PipelineConfig:
     """LENS preset "outdoor" or "indoor"; None picks indoor for 7-Scenes, outdoor otherwise."""
     lens_overrides: dict = field(default_factory=dict)
     """Any LENS parameter by name (e.g. {"resolution": 32, "views_per_image": 2})."""
-    render_chunk: int = 8192
-    """Rays per rendering chunk (bounds memory)."""
+    render_chunk: int | None = None
+    """Rays per rendering chunk (bounds memory); None: `default_chunk_rays(device)` (1024 on the CPU)."""
     render_scale: float = 1.0
     """Render the virtual views at this fraction of the training images' width and height."""
     regress_preset: str = "cpu"
@@ -165,7 +165,8 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
 
     def run():
         folder = out / SYNTHETIC_FOLDER
-        renderer = NerfRenderer(trainer.model, trainer.bounds, chunk=config.render_chunk, device=config.device)
+        chunk = config.render_chunk or default_chunk_rays(trainer.device)
+        renderer = NerfRenderer(trainer.model, trainer.bounds, chunk=chunk, device=config.device)
         query = plan.query
         if config.render_scale != 1.0:
             sizes = [(max(1, round(k.width * config.render_scale)), max(1, round(k.height * config.render_scale)))

@@ -2,7 +2,7 @@
 
 `WorkerServices` is attached to the Celery app and opens everything on first use in each process (it checks the
 process id), so a prefork parent never shares a database connection with its children, never imports torch and
-never touches CUDA. `configure_process` sets the torch thread count once per process.
+never touches CUDA. `configure_process` sets the torch thread count and the heap thresholds once per process.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import os
 import socket
 from dataclasses import dataclass
 
+from lens_core.heap import keep_buffers_in_heap
 from services.db import Database
 from services.storage import ObjectStore, open_store
 from workers.files import LocalFiles
@@ -79,12 +80,13 @@ class WorkerServices:
 
     def _load_renderer(self, checkpoint_prefix: str):
         from lens_core.nerf.checkpoint import load_checkpoint
-        from lens_core.nerf.renderer import NerfRenderer, default_device
+        from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, default_device
 
         folder = self.files.fetch_prefix(checkpoint_prefix)
         device = default_device()
         loaded = load_checkpoint(folder, device=device)
-        return NerfRenderer(loaded.model, loaded.bounds, chunk=self.settings.render_chunk_rays, device=device)
+        chunk = self.settings.render_chunk_rays or default_chunk_rays(device)
+        return NerfRenderer(loaded.model, loaded.bounds, chunk=chunk, device=device)
 
     def _load_query(self, key: str):
         from lens_core.lens.pose_query import PoseQuery
@@ -98,7 +100,10 @@ class WorkerServices:
 
 
 def configure_process(settings: WorkerSettings) -> None:
-    """Once per process: torch uses `settings.torch_threads` threads (1 when several processes share a machine)."""
+    """Once per process: torch uses `settings.torch_threads` threads (1 when several processes share a machine),
+    and large buffers stay in the heap where `settings.keep_buffers_in_heap` asks for it."""
+    if settings.keep_buffers_in_heap:
+        keep_buffers_in_heap()
     os.environ.setdefault("OMP_NUM_THREADS", str(settings.torch_threads))
     import torch
 

@@ -40,8 +40,12 @@ class WorkerSettings(Settings):
     """`lens worker --healthcheck` fails when the heartbeat file is older than this, seconds."""
     cancel_check_interval_s: float = Field(1.0, ge=0)
     """Least time between two cancellation checks of a long step (CoordiNet training), seconds."""
-    render_chunk_rays: int = Field(8192, ge=64)
-    """Rays per forward pass when rendering (bounds GPU memory)."""
+    render_chunk_rays: int | None = Field(None, ge=64)
+    """Rays per forward pass when rendering (bounds GPU memory); None: 1024 on the CPU, 8192 on CUDA
+    (`lens_core.nerf.renderer.default_chunk_rays`)."""
+    keep_buffers_in_heap: bool = True
+    """Raise glibc's mmap and trim thresholds in each worker process (`lens_core.heap`): torch's render buffers
+    stay in the heap instead of being page-faulted in again on every forward pass."""
     chunk_lease_s: float = Field(120.0, gt=0)
     """Lease of a claimed render chunk, seconds. Its worker renews it every quarter of this while the process
     lives (`workers.leases`); a chunk whose lease expired lost its worker, and the reconciler hands it on."""

@@ -7,6 +7,8 @@ from pathlib import Path
 
 import click
 
+from lens_core.heap import keep_buffers_in_heap
+
 
 @click.command()
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=Path("demo_output"),
@@ -25,6 +27,8 @@ def demo(out: Path, world: str, test_heading: str, seed: int, nerf_seconds: floa
     Writes the scene, every stage's outputs and report.md under --out.
     """
     from lens_core.pipeline import DemoConfig, run_demo  # torch is imported only when the demo runs
+
+    keep_buffers_in_heap()  # renders and training reuse their large buffers (lens_core.heap)
 
     pipeline = DemoConfig().pipeline
     pipeline = dataclasses.replace(pipeline, seed=seed, nerf_seconds=nerf_seconds or pipeline.nerf_seconds)

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from lens_core.datasets import SceneError, load_scene
+from lens_core.heap import keep_buffers_in_heap
 
 
 @click.command()
@@ -33,6 +34,8 @@ def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_seconds: float,
     Writes report.md (a table of every stage) and the error CDF plot under --out.
     """
     from lens_core.pipeline import PipelineConfig, run_pipeline  # torch is imported only when this runs
+
+    keep_buffers_in_heap()  # renders and training reuse their large buffers (lens_core.heap)
 
     try:
         scene = load_scene(scene_path)

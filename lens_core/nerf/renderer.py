@@ -95,6 +95,18 @@ def default_device() -> torch.device:
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
 
 
+CPU_CHUNK_RAYS = 1024
+"""Rays per forward pass on the CPU: with `lens_core.heap` applied, a 64x48 view took 1.28 s against 1.59 s at 8192
+rays with glibc's defaults (`bench/results/render_chunk.json`)."""
+ACCELERATOR_CHUNK_RAYS = 8192
+"""Rays per forward pass on CUDA (bounds GPU memory)."""
+
+
+def default_chunk_rays(device: torch.device | str) -> int:
+    """Rays per forward pass for `device`: CPU_CHUNK_RAYS on the CPU, ACCELERATOR_CHUNK_RAYS elsewhere."""
+    return CPU_CHUNK_RAYS if torch.device(device).type == "cpu" else ACCELERATOR_CHUNK_RAYS
+
+
 class NerfRenderer:
     """Renders views of a trained model in chunks of rays (memory bounded by `chunk`)."""
 
