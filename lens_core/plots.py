@@ -85,6 +85,11 @@ def plot_error_vs_ratio(points: Sequence[RatioErrors], path: str | Path | None =
         ax.grid(alpha=0.3)
     figure.suptitle(title or "CoordiNet test error vs LENS synthetic ratio (bars: quartiles)")
     figure.tight_layout()
+    return figure_png(figure, path)
+
+
+def figure_png(figure: Figure, path: str | Path | None = None) -> bytes:
+    """The PNG bytes of `figure`, also written to `path` (its folder created) when one is given."""
     buffer = io.BytesIO()
     figure.savefig(buffer, format="png")
     png = buffer.getvalue()

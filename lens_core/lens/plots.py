@@ -8,7 +8,6 @@ matplotlib's Agg canvas (no display, no pyplot state) and return the PNG bytes.
 
 from __future__ import annotations
 
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from matplotlib.figure import Figure
 
 from lens_core.lens.cameras import estimate_up, fit_camera_plane
 from lens_core.lens.volume import DensityVolume
+from lens_core.plots import figure_png
 
 MAX_PLOTTED_POINTS = 150_000
 """Dense points drawn at most (every k-th point beyond that)."""
@@ -86,12 +86,7 @@ def points_at_camera_height(
 
 def _png(figure: Figure, path: str | Path | None) -> bytes:
     FigureCanvasAgg(figure)
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png", dpi=figure.dpi)
-    data = buffer.getvalue()
-    if path is not None:
-        Path(path).write_bytes(data)
-    return data
+    return figure_png(figure, path)
 
 
 def _legend(axes) -> None:

@@ -8,7 +8,6 @@ error = 2 acos(|<q_est, q_gt>|) in degrees; medians per scene).
 
 from __future__ import annotations
 
-import io
 import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,6 +22,7 @@ from tqdm import tqdm
 from lens_core.cameras import SceneNormalization, make_pose, quaternion_to_matrix
 from lens_core.datasets import Scene
 from lens_core.metrics import PoseErrors, pose_errors
+from lens_core.plots import figure_png
 from lens_core.regress.data import image_to_tensor
 from lens_core.regress.errors import RegressError
 from lens_core.regress.model import CoordiNet, PosePrediction
@@ -158,10 +158,4 @@ def plot_error_cdf(errors: PoseErrors | Mapping[str, PoseErrors], path: str | Pa
     if title:
         figure.suptitle(title)
     figure.tight_layout()
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png")
-    png = buffer.getvalue()
-    if path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_bytes(png)
-    return png
+    return figure_png(figure, path)
