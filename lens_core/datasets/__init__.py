@@ -1,6 +1,9 @@
 """Scene readers and writers. `load_scene(path)` detects the format and returns a `Scene`.
 
 One module per format; each has `FORMAT`, `detect(path) -> bool` and `read(path) -> Scene`.
+A format whose datasets ship pre-shrunk copies of their images (LLFF, COLMAP and nerfstudio's
+`images_2`, `images_4`, `images_8`) also has `read_downscaled(path, factor) -> Scene | None`,
+which reads such a copy and answers None when there is none.
 """
 
 from __future__ import annotations
@@ -48,14 +51,28 @@ def _reader_for(path: Path):
     )
 
 
-def load_scene(path: str | Path, format: str | None = None) -> Scene:
-    """Read the scene at `path` (a folder or file); `format` forces a reader by name."""
+def load_scene(path: str | Path, format: str | None = None, *, downscale: int = 1) -> Scene:
+    """Read the scene at `path` (a folder or file); `format` forces a reader by name.
+
+    `downscale` > 1 gives images shrunk by that integer factor and cameras scaled with them: the
+    dataset's own `images_{factor}` copy where the format has one, else the originals resized as
+    they load (box filter, sizes rounded to the nearest pixel).
+    """
     path = Path(path)
-    if format is None:
-        return _reader_for(path).read(path)
+    if isinstance(downscale, bool) or not isinstance(downscale, int) or downscale < 1:
+        raise SceneError(f"downscale: must be a positive integer, got {downscale!r}")
+    reader = _reader_for(path) if format is None else _reader_named(format)
+    if downscale == 1:
+        return reader.read(path)
+    read_downscaled = getattr(reader, "read_downscaled", None)
+    scene = read_downscaled(path, downscale) if read_downscaled is not None else None
+    return scene if scene is not None else reader.read(path).downscaled(downscale)
+
+
+def _reader_named(format: str):
     for reader in _readers():
         if reader.FORMAT == format:
-            return reader.read(path)
+            return reader
     raise UnknownSceneFormatError(f"format: unknown format {format!r}, expected one of {supported_formats()}")
 
 

@@ -9,17 +9,24 @@ XYZ is the camera centre in world coordinates and WPQR the world-to-camera rotat
 quaternion, w first (VisualSFM convention). So the camera-to-world pose is
 R_c2w = R(q)^T, t = XYZ. VisualSFM cameras look down +z with y down: OpenCV axes already.
 
-The files carry no intrinsics. An optional `intrinsics.json` beside them, in the
-`Intrinsics.to_dict` layout ({"width", "height", "fx", "fy", "cx", "cy"}, optional
-"distortion"), gives the camera at its stated size. Without it the camera is the PoseNet
-convention: f = 1670.48 px at 1920 px wide, scaled to the actual width, principal point at
-the image centre. Either is rescaled to the image size, read from the header of the first
-image; all frames of a scene share it. Frames keep their file order, train first.
+The pose files carry no intrinsics. In order of precedence, the camera comes from:
+1. an optional `intrinsics.json` beside them, in the `Intrinsics.to_dict` layout ({"width",
+   "height", "fx", "fy", "cx", "cy"}, optional "distortion"), at its stated size, shared by
+   every frame (a user's override);
+2. `reconstruction.nvm`, the VisualSFM model that the dataset ships (see `nvm.py`): per image,
+   its focal length and radial distortion, principal point at the image centre. Its pixels are
+   those of the dataset's 1920x1080 frames (or of the `FixedK` header when the model has one),
+   so a downscaled copy of the images scales the focal with them. A frame that the model lacks
+   gets the PoseNet convention below, with a warning;
+3. the PoseNet convention: f = 1670.48 px at 1920 px wide, principal point at the image centre.
+Every camera is rescaled to the image size, read from the header of the first image (the
+frames of a Cambridge scene share one size). Frames keep their file order, train first.
 """
 
 from __future__ import annotations
 
 import json
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -28,6 +35,7 @@ import numpy as np
 from lens_core.cameras import Intrinsics, check_poses, matrix_to_quaternion, quaternion_to_matrix
 from lens_core.datasets.errors import SceneFormatError
 from lens_core.datasets.images import ImageFiles
+from lens_core.datasets.nvm import image_key, opencv_distortion, read_nvm_cameras
 from lens_core.datasets.reading import checked_image_size, parse_number, read_lines
 from lens_core.datasets.scene import SPLITS, Scene
 
@@ -35,12 +43,15 @@ FORMAT = "cambridge"
 
 SPLIT_FILES = tuple((split, f"dataset_{split}.txt") for split in SPLITS)
 INTRINSICS_FILE = "intrinsics.json"
+NVM_FILE = "reconstruction.nvm"
 HEADER_LINES = ("Visual Landmark Dataset V1", "ImageFile, Camera Position [X Y Z W P Q R]", "")
 """The 3 header lines of the Cambridge Landmarks pose files."""
 # PoseNet-convention focal length of the Cambridge Landmarks images: DEFAULT_FOCAL_PX pixels
 # at DEFAULT_FOCAL_WIDTH pixels wide (the frames are 1920x1080).
 DEFAULT_FOCAL_PX = 1670.48
 DEFAULT_FOCAL_WIDTH = 1920
+NVM_IMAGE_SIZE = (1920, 1080)
+"""(width, height) of the frames that Cambridge Landmarks' `reconstruction.nvm` was computed from."""
 
 
 def detect(path: Path) -> bool:
@@ -75,11 +86,10 @@ def read(path: Path) -> Scene:
     if not names:
         raise SceneFormatError(root, "no frames in dataset_train.txt / dataset_test.txt")
     image_paths = [root / name for name in names]
-    intrinsics = read_intrinsics(root, image_paths[0])
     return Scene(
         name=root.name,
         poses=np.stack(poses),  # (N, 4, 4)
-        intrinsics=(intrinsics,) * len(names),
+        intrinsics=read_intrinsics(root, image_paths[0], names),
         split=split,
         images=ImageFiles(image_paths),
         image_names=names,
@@ -126,13 +136,59 @@ def pose_to_cambridge(c2w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return c2w[:, :3, 3], matrix_to_quaternion(np.swapaxes(c2w[:, :3, :3], -1, -2))
 
 
-def read_intrinsics(root: Path, first_image: Path) -> Intrinsics:
-    """The scene's camera at the size of its first image (see the module docstring)."""
+def read_intrinsics(root: Path, first_image: Path, names: Sequence[str]) -> tuple[Intrinsics, ...]:
+    """One camera per frame, at the size of the first image (see the module docstring for the sources)."""
     width, height = checked_image_size(first_image)
-    json_path = root / INTRINSICS_FILE
-    if not json_path.is_file():
-        focal = DEFAULT_FOCAL_PX * width / DEFAULT_FOCAL_WIDTH
-        return Intrinsics(width, height, fx=focal, fy=focal, cx=width / 2, cy=height / 2)
+    if (root / INTRINSICS_FILE).is_file():
+        return (read_intrinsics_json(root / INTRINSICS_FILE, width, height),) * len(names)
+    default = _posenet_camera(width, height)
+    if not (root / NVM_FILE).is_file():
+        return (default,) * len(names)
+    return nvm_intrinsics(root / NVM_FILE, names, width, height, default)
+
+
+def _posenet_camera(width: int, height: int) -> Intrinsics:
+    focal = DEFAULT_FOCAL_PX * width / DEFAULT_FOCAL_WIDTH
+    return Intrinsics(width, height, fx=focal, fy=focal, cx=width / 2, cy=height / 2)
+
+
+def nvm_intrinsics(
+    nvm_path: Path, names: Sequence[str], width: int, height: int, default: Intrinsics
+) -> tuple[Intrinsics, ...]:
+    """Per-frame cameras from a VisualSFM model, rescaled from the model's frame size to (width, height)."""
+    cameras, fixed_k = read_nvm_cameras(nvm_path)
+    by_key = {image_key(camera.name): camera for camera in cameras}
+    if fixed_k is None:
+        model_width, model_height = NVM_IMAGE_SIZE
+    else:
+        model_width, model_height = 2 * fixed_k[1], 2 * fixed_k[3]
+    half_diagonal = 0.5 * float(np.hypot(model_width, model_height))
+    out, missing = [], []
+    for name in names:
+        camera = by_key.get(image_key(name))
+        if camera is None:
+            missing.append(name)
+            out.append(default)
+            continue
+        try:
+            distortion = opencv_distortion(camera.radial_k, camera.focal_px, half_diagonal)
+        except ValueError as exc:
+            raise SceneFormatError(nvm_path, f"camera {camera.name}: {exc}") from None
+        model_camera = Intrinsics(
+            round(model_width), round(model_height), fx=camera.focal_px, fy=camera.focal_px,
+            cx=model_width / 2, cy=model_height / 2, distortion=distortion,
+        )
+        out.append(model_camera.resized(width, height))
+    if missing:
+        warnings.warn(
+            f"{nvm_path}: {len(missing)} of {len(names)} frames are not in the model (first: {missing[0]}); "
+            f"they use the PoseNet default focal length", stacklevel=3,
+        )
+    return tuple(out)
+
+
+def read_intrinsics_json(json_path: Path, width: int, height: int) -> Intrinsics:
+    """The camera of `intrinsics.json`, rescaled to (width, height)."""
     text = "\n".join(read_lines(json_path))
     try:
         data = json.loads(text)

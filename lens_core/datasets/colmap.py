@@ -425,3 +425,11 @@ def read(path: Path, *, image_folder: str | Path | None = None) -> Scene:
         metric_scale=None,
         root=root,
     )
+
+
+def read_downscaled(path: Path, factor: int) -> Scene | None:
+    """The model's images read from the `images_{factor}` folder beside `images/` (nerfstudio's and LLFF's
+    layout for pre-shrunk copies), or None without one."""
+    _, _, root = find_model(Path(path))
+    folder = f"images_{factor}"
+    return read(path, image_folder=folder) if (root / folder).is_dir() else None

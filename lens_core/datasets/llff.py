@@ -12,8 +12,9 @@ columns into OpenGL [right, up, back] = [R[:, 1], -R[:, 0], R[:, 2]]; flipping y
 that gives ours.)
 
 Images are read from `images/` (or the folder named by `image_folder`, for example
-`images_4`); the focal length is scaled by the actual image size over the (h, w) in the
-file, and the principal point is the image centre. Split: every 8th image, counting from
+`images_4`, which `read_downscaled` picks for `load_scene(..., downscale=4)`); the focal
+length is scaled by the actual image size over the (h, w) in the file, and the principal
+point is the image centre. Split: every 8th image, counting from
 the first (sorted by name), is "test", the rest "train" (NeRF's `llffhold=8`). The near/far
 bounds are checked but not kept: `Scene` has no field for them. `metric_scale` is None
 (COLMAP scale).
@@ -140,3 +141,11 @@ def read(path: Path, *, image_folder: str = "images") -> Scene:
         metric_scale=None,
         root=root,
     )
+
+
+def read_downscaled(path: Path, factor: int) -> Scene | None:
+    """The scene read from its `images_{factor}` folder (LLFF's pre-shrunk copies), or None without one."""
+    path = Path(path)
+    root = path.parent if path.is_file() else path
+    folder = f"images_{factor}"
+    return read(path, image_folder=folder) if (root / folder).is_dir() else None

@@ -13,6 +13,11 @@ SIMPLE_PINHOLE, SIMPLE_RADIAL or RADIAL; fisheye and equirectangular cameras rai
 SceneFormatError. nerfstudio's `applied_transform` (the transform it already applied to its
 COLMAP world) is ignored: the frames' poses are taken as they are.
 
+Downscaled copies: `read_downscaled(path, factor)` reads nerfstudio's `images_{factor}/`
+folders (its `downscale_factor`: every `file_path` under `images/` has a shrunk copy of the
+same name under `images_{factor}/`), keeps the original names (the split lists use them) and
+scales each camera to its copy's size; without a complete copy it answers None.
+
 Splits: nerfstudio's top-level `train_filenames` / `val_filenames` / `test_filenames`; when
 any is present every frame must be in exactly one. Without them, every frame is "train".
 
@@ -29,6 +34,7 @@ syntax errors; other errors name the field, e.g. `frames[3].transform_matrix`.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -267,6 +273,24 @@ def read(path: Path) -> Scene:
         metric_scale=_metric_scale(json_path, meta),
         root=root,
     )
+
+
+def read_downscaled(path: Path, factor: int) -> Scene | None:
+    """The scene with its images from `images_{factor}/` (see the module docstring), or None without them."""
+    scene = read(path)
+    root = scene.root
+    shrunk = []
+    for name in scene.image_names:
+        parts = PurePosixPath(name).parts
+        if len(parts) < 2 or parts[0] != "images" or not (root / f"images_{factor}" / Path(*parts[1:])).is_file():
+            return None
+        shrunk.append(root / f"images_{factor}" / Path(*parts[1:]))
+    try:
+        sizes = [image_size(file) for file in shrunk]
+    except OSError as exc:
+        raise SceneFormatError(root / f"images_{factor}", f"cannot read image header: {exc}") from None
+    intrinsics = tuple(camera.resized(*size) for camera, size in zip(scene.intrinsics, sizes, strict=True))
+    return dataclasses.replace(scene, intrinsics=intrinsics, images=ImageFiles(shrunk))
 
 
 # ------------------------------------------------------------------- writing

@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -10,7 +11,14 @@ import numpy as np
 
 from lens_core.cameras import Intrinsics, camera_centres, check_poses
 from lens_core.datasets.errors import SceneError
-from lens_core.datasets.images import ImageSource
+from lens_core.datasets.images import (
+    ImageFiles,
+    ImageSource,
+    SceneImageError,
+    check_image_file,
+    downscale_images,
+    downscaled_size,
+)
 
 SPLITS = ("train", "val", "test")
 
@@ -97,6 +105,34 @@ class Scene:
     def split_scene(self, split: str) -> Scene:
         """The frames of one split as a scene."""
         return self.select(self.indices(split))
+
+    def downscaled(self, factor: int) -> Scene:
+        """The scene with every image shrunk by an integer `factor` as it loads, and its cameras with them."""
+        if int(factor) != factor or factor < 1:
+            raise SceneError(f"downscale: must be a positive integer, got {factor!r}")
+        if factor == 1:
+            return self
+        intrinsics = tuple(k.resized(*downscaled_size(k.width, k.height, factor)) for k in self.intrinsics)
+        return dataclasses.replace(self, intrinsics=intrinsics, images=downscale_images(self.images, factor))
+
+    def check_images(self, on_image: Callable[[int], None] | None = None) -> list[SceneImageError]:
+        """Decode every image (files fully, other sources by loading them) and return the failures, in order.
+
+        `on_image(index)` is called after each image, for progress bars.
+        """
+        failures = []
+        paths = self.images.paths if isinstance(self.images, ImageFiles) else None
+        for index in range(len(self)):
+            try:
+                if paths is not None:
+                    check_image_file(paths[index])
+                else:
+                    self.images.load(index)
+            except SceneImageError as exc:
+                failures.append(exc)
+            if on_image is not None:
+                on_image(index)
+        return failures
 
     @property
     def camera_centres(self) -> np.ndarray:
