@@ -119,8 +119,8 @@ def test_intrinsics_json_still_overrides_the_model(cambridge: Path) -> None:
 
 
 def test_fixed_k_header_gives_the_models_frame_size(cambridge: Path) -> None:
-    # FixedK fx cx fy cy = 800 320 800 240: the model's frames were 640x480, so on 16x9 files (a 16:9 crop of
-    # nothing in particular, scaled per axis) f_x = 1600 * 16 / 640 = 40 and f_y = 1600 * 9 / 480 = 30.
+    # FixedK fx cx fy cy = 800 320 800 240: the model's frames were 640x480 (twice the principal point), so on
+    # the 16x9 files each axis scales on its own: f_x = 1600 * 16 / 640 = 40 and f_y = 1600 * 9 / 480 = 30.
     text = NVM_TEXT.replace("NVM_V3\n", "NVM_V3 FixedK 800 320 800 240\n", 1)
     (cambridge / "reconstruction.nvm").write_text(text)
     cameras, fixed_k = read_nvm_cameras(cambridge / "reconstruction.nvm")
