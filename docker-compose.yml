@@ -51,7 +51,7 @@ x-infra-ready: &infra-ready
 x-worker-depends: &worker-depends
   <<: *infra-ready
   api:
-    condition: service_healthy  # the API migrates the job store's schema at start-up
+    condition: service_healthy  # the API is healthy once `migrate` has brought the schema to the newest revision
 
 x-worker-image: &worker-image
   image: lens-farm/worker:${IMAGE_TAG:-0.1.0}
@@ -136,6 +136,18 @@ services:
       seaweedfs:
         condition: service_healthy
 
+  migrate:  # one-shot: the job store's schema to the newest Alembic revision (`lens admin migrate`)
+    image: lens-farm/api:${IMAGE_TAG:-0.1.0}
+    build:
+      context: .
+      dockerfile: deploy/api.Dockerfile
+    command: ["lens", "admin", "migrate"]
+    environment: *lens-env
+    restart: "no"
+    depends_on:
+      postgres:
+        condition: service_healthy
+
   api:
     image: lens-farm/api:${IMAGE_TAG:-0.1.0}
     build:
@@ -143,7 +155,9 @@ services:
       dockerfile: deploy/api.Dockerfile
     command: ["uvicorn", "--factory", "services.api.main:create_app", "--host", "0.0.0.0", "--port", "8000",
               "--timeout-graceful-shutdown", "30"]
-    environment: *lens-env
+    environment:
+      <<: *lens-env
+      LENS_MIGRATE_ON_START: "false"  # `migrate` did it; the API refuses a schema that is not the newest
     restart: unless-stopped
     ports:
       - "${API_PORT:-8000}:8000"
@@ -154,7 +168,10 @@ services:
       timeout: 10s
       retries: 3
       start_period: 30s
-    depends_on: *infra-ready
+    depends_on:
+      <<: *infra-ready
+      migrate:
+        condition: service_completed_successfully
 
   gpu-worker-0:
     <<: *gpu-worker

@@ -20,7 +20,8 @@ COPY services services
 COPY workers workers
 RUN pip install . \
  && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
- && python -c "import services.api.main, services.cli"
+ && python -c "import services.api.main, services.cli" \
+ && lens admin migrate history
 
 FROM ${PYTHON_IMAGE} AS runtime
 RUN groupadd --system --gid 10001 lens \

@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     """Prefix of every Redis key the farm's queues use, to share one Redis between farms (workers must match)."""
     broker_timeout_s: float = Field(2.0, gt=0)
     """How long a send to the broker may wait for a connection before the API answers 503."""
+    migrate_on_start: bool = True
+    """Upgrade the job store's schema when the API starts (the embedded default). Deployments that run
+    `lens admin migrate` as a one-shot step first set false: the API then refuses to start on an older schema."""
     api_threads: int = Field(4, ge=1, le=256)
     """Threads running the API's blocking handlers (database and broker calls), per process."""
     api_key_cache_s: float = Field(2.0, ge=0, le=300)

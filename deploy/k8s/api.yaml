@@ -1,5 +1,6 @@
 # The API: stateless, scale with replicas. Liveness is /healthz (the process answers), readiness /readyz (database,
-# broker and store answer). It migrates the job store's schema at start-up, before it reports ready.
+# broker and store answer). The lens-migrate Job migrates the job store's schema; the API only checks that it is the
+# newest revision at start-up (LENS_MIGRATE_ON_START=false in config.yaml) and refuses to start otherwise.
 apiVersion: apps/v1
 kind: Deployment
 metadata:

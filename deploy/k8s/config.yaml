@@ -11,6 +11,7 @@ data:
   LENS_STORAGE_URL: s3://lens-farm/farm
   LENS_S3_ENDPOINT_URL: http://seaweedfs-s3.lens.svc.cluster.local:8333
   LENS_DATA_DIR: /var/lib/lens
+  LENS_MIGRATE_ON_START: "false"  # the lens-migrate Job migrates; the API refuses an older schema
 ---
 # Knobs only workers and the trainer read. REDIS_ADDRESS is for KEDA's redis triggers (gpu-worker.yaml); keep it the
 # host:port of LENS_BROKER_URL (secrets.yaml).

@@ -8,6 +8,7 @@ resources:
   - namespace.yaml
   - config.yaml
   - secrets.yaml
+  - migrate-job.yaml
   - api.yaml
   - gpu-worker.yaml
   - cpu-worker.yaml

@@ -18,11 +18,13 @@ from services.api.limits import BodyLimitMiddleware, RouteLimit
 from services.api.metrics import MetricsMiddleware
 from services.api.routes import artifacts, dashboard, health, jobs, scenes
 from services.api.schemas.scenes import SceneFromUri
+from services.db.session import check_current
 from services.settings import Settings, load_settings
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """The API for `settings` (default: from the `LENS_` environment). The schema is migrated at start-up."""
+    """The API for `settings` (default: from the `LENS_` environment). The schema is migrated at start-up, or
+    only checked to be current with `LENS_MIGRATE_ON_START=false`."""
     settings = settings or load_settings()
     services = AppServices.open(settings)
 
@@ -30,7 +32,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Few threads serve the blocking handlers: with the GIL, more only adds switching and unfair queueing.
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads
-        await run_in_threadpool(services.db.migrate)
+        if settings.migrate_on_start:
+            await run_in_threadpool(services.db.migrate)
+        else:
+            await run_in_threadpool(check_current, services.db.engine)
         try:
             yield
         finally:

@@ -1,12 +1,12 @@
-"""The job store: SQLAlchemy models and the database handle (schema created or migrated on start)."""
+"""The job store: SQLAlchemy models and the database handle (schema migrated by Alembic at start-up or by
+`lens admin migrate`)."""
 
 from __future__ import annotations
 
 from services.db.models import ApiKey, Base, Job, JobStage, RenderChunk, Scene, new_id, utcnow
-from services.db.session import MIGRATIONS, Database, SchemaTooNewError, migrate
+from services.db.session import Database, SchemaNotCurrentError, SchemaTooNewError, downgrade, head_revision, migrate
 
 __all__ = [
-    "MIGRATIONS",
     "ApiKey",
     "Base",
     "Database",
@@ -14,7 +14,10 @@ __all__ = [
     "JobStage",
     "RenderChunk",
     "Scene",
+    "SchemaNotCurrentError",
     "SchemaTooNewError",
+    "downgrade",
+    "head_revision",
     "migrate",
     "new_id",
     "utcnow",

@@ -56,16 +56,6 @@ class Base(DeclarativeBase):
     type_annotation_map = {datetime: UTCDateTime, dict[str, Any]: JSON, list[Any]: JSON}
 
 
-class SchemaVersion(Base):
-    """One row per applied schema migration."""
-
-    __tablename__ = "lens_schema"
-
-    version: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=False)
-    description: Mapped[str] = mapped_column(String(200))
-    applied_at: Mapped[datetime] = mapped_column(default=utcnow)
-
-
 class ApiKey(Base):
     """An API key; only its HMAC-SHA256 is stored."""
 

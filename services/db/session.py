@@ -1,55 +1,82 @@
-"""Engine, session factory and schema migration of the job store (SQLite by default, PostgreSQL when deployed)."""
+"""Engine, session factory and schema migrations of the job store (SQLite by default, PostgreSQL when deployed).
+
+The schema is Alembic's (`services/db/migrations`). `migrate` upgrades a database to the newest revision, under
+an advisory lock on PostgreSQL so that API processes starting together migrate once; `lens admin migrate` runs
+the same from the command line (and as a one-shot service in compose and a Job in Kubernetes).
+"""
 
 from __future__ import annotations
 
+import io
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 
-from sqlalchemy import Connection, DateTime, Engine, create_engine, event, inspect, select, text
+from alembic import command
+from alembic.config import Config
+from alembic.runtime.migration import MigrationContext
+from alembic.script import ScriptDirectory
+from alembic.util import CommandError
+from sqlalchemy import Connection, DateTime, Engine, create_engine, event, inspect, text
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 from sqlalchemy.pool import QueuePool
 
-from services.db.models import Base, SchemaVersion
-
+MIGRATIONS_FOLDER = Path(__file__).resolve().parent / "migrations"
+LEGACY_SCHEMA_TABLE = "lens_schema"
+"""The table of the hand-written schema steps that Alembic replaced (versions 1 and 2 = revision 0001)."""
+LEGACY_BASELINE = "0001"
 _PG_MIGRATION_LOCK = 0x4C454E53  # "LENS": the advisory lock that serialises migrations across API processes
-
-
-@dataclass(frozen=True)
-class Migration:
-    """One schema step. `apply` runs inside the migration transaction."""
-
-    version: int
-    description: str
-    apply: Callable[[Connection], None]
-
-
-def _initial_schema(connection: Connection) -> None:
-    Base.metadata.create_all(connection)
-
-
-def _render_chunk_heartbeat(connection: Connection) -> None:
-    """`render_chunks.heartbeat_at`, the lease of a running chunk (a version-1 database lacks it; a new one has
-    it from the initial schema, which is built from the current models)."""
-    if "heartbeat_at" in {column["name"] for column in inspect(connection).get_columns("render_chunks")}:
-        return
-    column_type = DateTime(timezone=True).compile(dialect=connection.dialect)
-    connection.execute(text(f"ALTER TABLE render_chunks ADD COLUMN heartbeat_at {column_type}"))
-
-
-MIGRATIONS: tuple[Migration, ...] = (
-    Migration(1, "initial schema", _initial_schema),
-    Migration(2, "render chunk heartbeat (lease)", _render_chunk_heartbeat),
-)
-"""Every schema version in order; append, never edit."""
 
 
 class SchemaTooNewError(RuntimeError):
     """The database was migrated by newer code than this."""
+
+
+class SchemaNotCurrentError(RuntimeError):
+    """The database is behind this code's newest revision (and the process was told not to migrate it)."""
+
+
+def alembic_config(connection: Connection | None = None, url: str | None = None, output=None) -> Config:
+    """An Alembic config for the job store's migrations, bound to a connection (or, offline, a URL); `output`
+    receives what Alembic prints (the SQL of an offline run)."""
+    output = output if output is not None else io.StringIO()
+    config = Config(stdout=output, output_buffer=output)
+    config.set_main_option("script_location", str(MIGRATIONS_FOLDER))
+    config.attributes["connection"] = connection
+    config.attributes["url"] = url
+    return config
+
+
+def head_revision() -> str:
+    """The newest revision this code knows."""
+    return ScriptDirectory.from_config(alembic_config()).get_current_head()
+
+
+def current_revision(connection: Connection) -> str | None:
+    """The revision recorded in the database (None for an empty one; the legacy baseline for a database of the
+    hand-written steps)."""
+    if inspect(connection).has_table(LEGACY_SCHEMA_TABLE) and not inspect(connection).has_table("alembic_version"):
+        return LEGACY_BASELINE
+    return MigrationContext.configure(connection).get_current_revision()
+
+
+def adopt_legacy_schema(connection: Connection) -> bool:
+    """Stamp a database of the hand-written steps at the baseline revision (adding the version-2 column a
+    version-1 database lacks) and drop their table. Returns whether there was one to adopt."""
+    tables = set(inspect(connection).get_table_names())
+    if LEGACY_SCHEMA_TABLE not in tables or "alembic_version" in tables:
+        return False
+    if "render_chunks" in tables:
+        columns = {column["name"] for column in inspect(connection).get_columns("render_chunks")}
+        if "heartbeat_at" not in columns:
+            column_type = DateTime(timezone=True).compile(dialect=connection.dialect)
+            connection.execute(text(f"ALTER TABLE render_chunks ADD COLUMN heartbeat_at {column_type}"))
+    command.stamp(alembic_config(connection), LEGACY_BASELINE)
+    connection.execute(text(f"DROP TABLE {LEGACY_SCHEMA_TABLE}"))
+    return True
 
 
 def create_db_engine(url: str) -> Engine:
@@ -86,19 +113,12 @@ def _sqlite_pragmas(dbapi_connection, connection_record) -> None:
     cursor.close()
 
 
-def current_version(connection: Connection) -> int:
-    """The schema version recorded in the database (0 for an empty one)."""
-    if not inspect(connection).has_table(SchemaVersion.__tablename__):
-        return 0
-    versions = connection.execute(select(SchemaVersion.version)).scalars().all()
-    return max(versions, default=0)
-
-
-def migrate(engine: Engine, migrations: tuple[Migration, ...] = MIGRATIONS, attempts: int = 5) -> int:
-    """Create or upgrade the schema to the latest version; safe when several processes start at once."""
+def migrate(engine: Engine, revision: str = "head", attempts: int = 5) -> str:
+    """Upgrade the schema to `revision` (the newest by default); safe when several processes start at once.
+    Returns the revision the database is at."""
     for attempt in range(attempts):
         try:
-            return _migrate_once(engine, migrations)
+            return _run_locked(engine, lambda connection: _upgrade(connection, revision))
         except OperationalError:
             # SQLite has no advisory lock: two processes creating the same tables race; the loser retries.
             if engine.dialect.name != "sqlite" or attempt == attempts - 1:
@@ -107,24 +127,58 @@ def migrate(engine: Engine, migrations: tuple[Migration, ...] = MIGRATIONS, atte
     raise AssertionError("unreachable")
 
 
-def _migrate_once(engine: Engine, migrations: tuple[Migration, ...]) -> int:
-    latest = migrations[-1].version
+def downgrade(engine: Engine, revision: str) -> str | None:
+    """Downgrade the schema to `revision` ("base" empties the database of the farm's tables)."""
+    def step(connection: Connection) -> str | None:
+        _check_known(connection)
+        adopt_legacy_schema(connection)
+        command.downgrade(alembic_config(connection), revision)
+        return MigrationContext.configure(connection).get_current_revision()
+
+    return _run_locked(engine, step)
+
+
+def check_current(engine: Engine) -> str:
+    """The database's revision when it is the newest this code knows; else SchemaNotCurrentError or
+    SchemaTooNewError, saying what to run."""
+    with engine.connect() as connection:
+        _check_known(connection)
+        current, head = current_revision(connection), head_revision()
+    if current != head:
+        raise SchemaNotCurrentError(
+            f"job store schema is at revision {current or 'none (empty)'}, this code needs {head}: "
+            "run `lens admin migrate`"
+        )
+    return current
+
+
+def _run_locked(engine: Engine, step):
     with engine.begin() as connection:
         if engine.dialect.name == "postgresql":
             connection.execute(text("SELECT pg_advisory_xact_lock(:key)"), {"key": _PG_MIGRATION_LOCK})
-        SchemaVersion.__table__.create(connection, checkfirst=True)
-        version = current_version(connection)
-        if version > latest:
-            raise SchemaTooNewError(f"database schema version {version} is newer than this code's ({latest})")
-        for migration in migrations:
-            if migration.version > version:
-                migration.apply(connection)
-                connection.execute(
-                    SchemaVersion.__table__.insert().values(
-                        version=migration.version, description=migration.description
-                    )
-                )
-    return latest
+        return step(connection)
+
+
+def _check_known(connection: Connection) -> None:
+    current = current_revision(connection)
+    if current is None:
+        return
+    try:
+        known = ScriptDirectory.from_config(alembic_config()).get_revision(current) is not None
+    except CommandError:
+        known = False
+    if not known:
+        raise SchemaTooNewError(
+            f"database schema revision {current} is not one this code knows (newest: {head_revision()}); "
+            "it was migrated by newer code"
+        )
+
+
+def _upgrade(connection: Connection, revision: str) -> str:
+    _check_known(connection)
+    adopt_legacy_schema(connection)
+    command.upgrade(alembic_config(connection), revision)
+    return MigrationContext.configure(connection).get_current_revision()
 
 
 class Database:
@@ -135,7 +189,8 @@ class Database:
         self.engine = create_db_engine(url)
         self.sessions = sessionmaker(self.engine, expire_on_commit=False)
 
-    def migrate(self) -> int:
+    def migrate(self) -> str:
+        """Upgrade the schema to the newest revision; returns it."""
         return migrate(self.engine)
 
     @contextmanager

@@ -1,17 +1,21 @@
-"""The job store schema: created on first start, migrated idempotently, refused when newer than the code."""
+"""The job store schema (Alembic): created on first start, upgraded and downgraded on SQLite and PostgreSQL, equal
+to the models, adopted from the earlier hand-written steps, refused when newer than the code."""
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
+import subprocess
+import sys
 
 import pytest
+from alembic.autogenerate import compare_metadata
+from alembic.runtime.migration import MigrationContext
 from farm_servers import ScratchPostgres
-from sqlalchemy import inspect, select, text
+from sqlalchemy import create_engine, inspect, select, text
 
-from services.db import MIGRATIONS, Database, Job, JobStage, RenderChunk, SchemaTooNewError, utcnow
-from services.db.session import Migration, migrate
+from services.db import Base, Database, Job, JobStage, RenderChunk, SchemaTooNewError, downgrade, head_revision, utcnow
+from services.db.session import SchemaNotCurrentError, check_current, migrate
 
-TABLES = {"lens_schema", "api_keys", "scenes", "jobs", "job_stages", "render_chunks"}
+TABLES = {"alembic_version", "api_keys", "scenes", "jobs", "job_stages", "render_chunks"}
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -26,33 +30,104 @@ def database_url(request, tmp_path):
 
 def test_schema_is_created_then_left_alone(database_url):
     db = Database(database_url)
-    assert db.migrate() == MIGRATIONS[-1].version
+    assert db.migrate() == head_revision() == "0001"
     assert TABLES <= set(inspect(db.engine).get_table_names())
-    # Several processes starting at once: each migration runs once.
-    with ThreadPoolExecutor(4) as pool:
-        assert list(pool.map(lambda _: Database(database_url).migrate(), range(4))) == [MIGRATIONS[-1].version] * 4
+    # Several API processes starting at once (Alembic's context is per process): each ends at the head.
+    starts = [
+        subprocess.Popen(
+            [sys.executable, "-c", f"from services.db import Database; print(Database({database_url!r}).migrate())"],
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        for _ in range(4)
+    ]
+    assert [start.communicate(timeout=120)[0].strip() for start in starts] == ["0001"] * 4
     with db.engine.connect() as connection:
-        versions = connection.execute(text("SELECT version FROM lens_schema ORDER BY version")).scalars().all()
-    assert versions == [migration.version for migration in MIGRATIONS]
+        assert connection.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == ["0001"]
     db.dispose()
 
 
-def test_a_later_migration_is_applied_once(database_url):
+def test_upgrade_to_head_and_back_to_base(database_url):
+    db = Database(database_url)
+    assert db.migrate() == "0001"
+    assert downgrade(db.engine, "base") is None
+    # Back at base only Alembic's bookkeeping table is left; then up again to a working store.
+    assert set(inspect(db.engine).get_table_names()) == {"alembic_version"}
+    assert db.migrate() == "0001"
+    with db.session() as session:
+        session.add(Job(kind="render", request={}, request_hash="h"))
+    db.dispose()
+
+
+def test_the_migrations_build_exactly_the_models(database_url):
+    # Alembic's autogenerate compares the migrated database with the models: no table, column, type, index
+    # or constraint may differ, so a model change without a revision fails here.
     db = Database(database_url)
     db.migrate()
-
-    def add_column(connection) -> None:
-        connection.execute(text("ALTER TABLE jobs ADD COLUMN note VARCHAR(20)"))
-
-    newer = MIGRATIONS[-1].version + 1
-    later = (*MIGRATIONS, Migration(newer, "jobs.note", add_column))
-    assert migrate(db.engine, later) == newer
-    assert migrate(db.engine, later) == newer
-    assert "note" in {column["name"] for column in inspect(db.engine).get_columns("jobs")}
-    # Code that knows only the older versions refuses the newer database instead of corrupting it.
-    with pytest.raises(SchemaTooNewError, match=f"version {newer}"):
-        migrate(db.engine)
+    with db.engine.connect() as connection:
+        context = MigrationContext.configure(connection, opts={"compare_type": True})
+        assert compare_metadata(context, Base.metadata) == []
     db.dispose()
+
+
+def test_a_newer_database_is_refused_and_a_behind_one_named(database_url):
+    db = Database(database_url)
+    assert check_current_raises(db, SchemaNotCurrentError, "run `lens admin migrate`")
+    db.migrate()
+    assert check_current(db.engine) == "0001"
+    with db.engine.begin() as connection:  # as if newer code had migrated it
+        connection.execute(text("UPDATE alembic_version SET version_num = '0999'"))
+    with pytest.raises(SchemaTooNewError, match="revision 0999 is not one this code knows"):
+        db.migrate()
+    assert check_current_raises(db, SchemaTooNewError, "0999")
+    db.dispose()
+
+
+def check_current_raises(db: Database, error: type[Exception], text_in_message: str) -> bool:
+    with pytest.raises(error, match=text_in_message.replace("`", ".")):
+        check_current(db.engine)
+    return True
+
+
+def test_a_database_of_the_hand_written_steps_is_adopted(database_url):
+    engine = create_engine(database_url)
+    with engine.begin() as connection:  # version 2 of the earlier steps: today's tables plus their own table
+        Base.metadata.create_all(connection)
+        connection.execute(text("CREATE TABLE lens_schema (version INTEGER PRIMARY KEY, description VARCHAR(200))"))
+        connection.execute(text("INSERT INTO lens_schema VALUES (1, 'initial schema'), (2, 'chunk heartbeat')"))
+        connection.execute(
+            text(
+                "INSERT INTO api_keys (id, name, prefix, key_hash, created_at) "
+                "VALUES ('k1', 'ops', 'lens_ab', 'h', CURRENT_TIMESTAMP)"
+            )
+        )
+    assert migrate(engine) == "0001"
+    tables = set(inspect(engine).get_table_names())
+    assert "lens_schema" not in tables and TABLES <= tables
+    with engine.connect() as connection:  # the data survived the adoption
+        assert connection.execute(text("SELECT name FROM api_keys")).scalars().all() == ["ops"]
+    engine.dispose()
+
+
+def test_lens_admin_migrate_command(tmp_path):
+    env = {"LENS_DATA_DIR": str(tmp_path), "PATH": "/usr/bin:/bin"}
+    lens = [sys.executable, "-m", "services.cli", "admin", "migrate"]
+
+    def run(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run([*lens, *args], env=env, capture_output=True, text=True, timeout=120)
+
+    behind = run("current")
+    assert behind.returncode == 1 and "database: none (empty)" in behind.stdout and "code:     0001" in behind.stdout
+    assert run().stdout.strip() == "job store schema at revision 0001"
+    assert run("current").returncode == 0
+    down = run("downgrade", "base")
+    assert down.returncode == 0 and "base (empty)" in down.stdout
+    unknown = run("upgrade", "0042")
+    assert unknown.returncode == 1 and "Error: revision: Can't locate revision identified by '0042'" in unknown.stderr
+    assert "Traceback" not in unknown.stderr
+    sql = run("upgrade", "--sql")
+    assert sql.returncode == 0 and "CREATE TABLE render_chunks" in sql.stdout
+    assert "0001  Initial schema" in run("history").stdout
 
 
 def test_render_ledger_rows_and_cascade(database_url):
@@ -80,3 +155,13 @@ def test_render_ledger_rows_and_cascade(database_url):
         assert session.scalars(select(RenderChunk).where(RenderChunk.job_id == job_id)).all() == []
         assert session.scalars(select(JobStage).where(JobStage.job_id == job_id)).all() == []
     db.dispose()
+
+
+def test_an_api_told_not_to_migrate_refuses_a_schema_that_is_behind(tmp_path):
+    env = {"LENS_DATA_DIR": str(tmp_path), "LENS_MIGRATE_ON_START": "false", "PATH": "/usr/bin:/bin"}
+    uvicorn = [sys.executable, "-m", "uvicorn", "--factory", "services.api.main:create_app", "--port", "0"]
+    started = subprocess.run(uvicorn, env=env, capture_output=True, text=True, timeout=120)
+    # uvicorn reports the failed lifespan and exits 3; the reason names the revisions and the command to run.
+    assert started.returncode != 0
+    reason = "job store schema is at revision none (empty), this code needs 0001: run `lens admin migrate`"
+    assert reason in started.stderr

@@ -22,7 +22,8 @@ from compose_launcher import (  # noqa: E402
 )
 from deploy_files import HEARTBEAT_PATH, REPO_ROOT, by_kind, healthcheck_argv  # noqa: E402
 
-DEFAULT_SERVICES = {"postgres", "redis", "seaweedfs", "create-bucket", "api", "gpu-worker-0", "cpu-worker", "trainer"}
+DEFAULT_SERVICES = {"postgres", "redis", "seaweedfs", "create-bucket", "migrate", "api", "gpu-worker-0", "cpu-worker",
+                    "trainer"}
 PROFILED_SERVICES = {"gpu-worker-1": "multi-gpu", "flower": "monitoring"}
 WORKERS = ("gpu-worker-0", "gpu-worker-1", "cpu-worker", "trainer")
 REQUIRED_SECRETS = ("LENS_SECRET_KEY", "POSTGRES_PASSWORD", "REDIS_PASSWORD", "S3_ACCESS_KEY", "S3_SECRET_KEY")
@@ -54,9 +55,11 @@ def test_compose_config_passes_and_lists_the_services():
 
 def test_normalised_model_has_every_service_and_the_application_ones_are_built_here(config):
     assert set(config["services"]) == DEFAULT_SERVICES | set(PROFILED_SERVICES)
-    assert application_services(config) == sorted(["api", "cpu-worker", "create-bucket", *WORKERS[:2], "trainer"])
+    assert application_services(config) == sorted(["api", "cpu-worker", "create-bucket", "migrate", *WORKERS[:2],
+                                                    "trainer"])
     dockerfiles = {name: config["services"][name]["build"]["dockerfile"] for name in application_services(config)}
     assert dockerfiles == {"api": "deploy/api.Dockerfile", "create-bucket": "deploy/api.Dockerfile",
+                           "migrate": "deploy/api.Dockerfile",
                            "gpu-worker-0": "deploy/worker.Dockerfile", "gpu-worker-1": "deploy/worker.Dockerfile",
                            "cpu-worker": "deploy/worker.Dockerfile", "trainer": "deploy/trainer.Dockerfile"}
     for dockerfile in set(dockerfiles.values()):
@@ -124,8 +127,18 @@ def test_the_bucket_job_runs_once_the_store_is_healthy_and_everything_waits_for_
         depends = services[name]["depends_on"]
         assert depends["create-bucket"]["condition"] == "service_completed_successfully", name
         assert depends["postgres"]["condition"] == depends["redis"]["condition"] == "service_healthy", name
-    for name in WORKERS:  # the API migrates the job store's schema before it reports healthy
+    for name in WORKERS:  # the API is healthy only on the newest schema, which `migrate` brought it to
         assert services[name]["depends_on"]["api"]["condition"] == "service_healthy"
+
+
+def test_a_one_shot_migration_runs_before_the_api_which_only_checks_the_schema(config):
+    services = config["services"]
+    migrate = services["migrate"]
+    assert migrate["command"] == ["lens", "admin", "migrate"] and migrate["restart"] == "no"
+    assert migrate["depends_on"]["postgres"]["condition"] == "service_healthy"
+    assert migrate["environment"]["LENS_DATABASE_URL"] == services["api"]["environment"]["LENS_DATABASE_URL"]
+    assert services["api"]["depends_on"]["migrate"]["condition"] == "service_completed_successfully"
+    assert services["api"]["environment"]["LENS_MIGRATE_ON_START"] == "false"
 
 
 def test_every_service_healthy_dependency_has_a_healthcheck(config):

@@ -58,10 +58,15 @@ def test_the_compose_api_and_bucket_job_come_up_natively(tmp_path):
     launcher = ComposeLauncher(tmp_path, LocalEndpoints(redis.url, f"sqlite:///{tmp_path / 'lens.db'}",
                                                         moto.endpoint_url))
     try:
-        launcher.up(["api"])  # depends on create-bucket (service_completed_successfully)
+        launcher.up(["api"])  # depends on create-bucket and migrate (service_completed_successfully)
         bucket_job, api = launcher.service("create-bucket"), launcher.service("api")
         assert bucket_job.exit_code() == 0
         assert "bucket 'lens-farm' created at" in bucket_job.log.read_text()
+        # The one-shot migration brought the schema to the newest revision; the API only checked it.
+        migrate_job = launcher.service("migrate")
+        assert migrate_job.exit_code() == 0
+        assert "job store schema at revision 0001" in migrate_job.log.read_text()
+        assert api.env["LENS_MIGRATE_ON_START"] == "false"
         assert api.healthy and api.exit_code() is None  # its compose health check (GET /readyz) passed
         ready = httpx.get(f"{api.base_url}/readyz", timeout=10).json()
         assert ready["status"] == "ready" and all(check["ok"] for check in ready["checks"].values())

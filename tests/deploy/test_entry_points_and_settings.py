@@ -38,7 +38,7 @@ API_SETTINGS = {f"LENS_{name.upper()}" for name in Settings.model_fields}
 WORKER_SETTINGS = {f"LENS_{name.upper()}" for name in WorkerSettings.model_fields}
 DEPLOY_TEXT_FILES = [COMPOSE_FILE, REPO_ROOT / ".env.example", REPO_ROOT / "docs" / "deploy.md",
                      *sorted(K8S_DIR.glob("*.yaml")), *DOCKERFILES.values(), REPO_ROOT / "deploy" / "create_bucket.py"]
-API_IMAGE_SERVICES = ("api", "create-bucket")
+API_IMAGE_SERVICES = ("api", "create-bucket", "migrate")
 
 
 @pytest.fixture(scope="module")
@@ -93,6 +93,7 @@ def test_every_compose_command_and_healthcheck_is_a_real_entry_point(config):
     assert resolved == {
         "api": "uvicorn --factory services.api.main:create_app",
         "create-bucket": "python deploy/create_bucket.py",
+        "migrate": "lens admin",
         "gpu-worker-0": "lens worker",
         "gpu-worker-1": "lens worker",
         "cpu-worker": "lens worker",

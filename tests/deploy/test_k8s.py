@@ -64,7 +64,8 @@ def test_every_builtin_resource_passes_the_strict_kubernetes_schema():
     assert validated == {
         ("Namespace", "lens"), ("ConfigMap", "lens-config"), ("ConfigMap", "lens-worker-config"),
         ("Secret", "lens-api-secret"), ("Secret", "lens-database"), ("Secret", "lens-broker"), ("Secret", "lens-s3"),
-        ("Deployment", "lens-api"), ("Service", "lens-api"), *(("Deployment", name) for name in WORKER_DEPLOYMENTS),
+        ("Job", "lens-migrate"), ("Deployment", "lens-api"), ("Service", "lens-api"),
+        *(("Deployment", name) for name in WORKER_DEPLOYMENTS),
     }
     assert {res["kind"] for _, res in k8s_resources()} - {kind for kind, _ in validated} == CUSTOM_KINDS
 
@@ -284,3 +285,14 @@ def test_manifests_carry_no_default_credentials():
         for key, value in data.items():
             secrets = re.findall(r"REPLACE_ME", value)
             assert secrets, f"{name}.{key} holds a value, not the REPLACE_ME placeholder"
+
+
+def test_a_migration_job_brings_the_schema_to_the_newest_revision_and_the_api_only_checks_it():
+    (job,) = by_kind("Job").values()
+    (container,) = job["spec"]["template"]["spec"]["containers"]
+    assert container["command"] == ["lens", "admin", "migrate"] and container["image"].startswith("lens-farm/api:")
+    assert job["spec"]["template"]["spec"]["restartPolicy"] == "OnFailure"
+    api = containers(by_kind("Deployment")["lens-api"])[0]
+    database_ref = {v["name"]: v["valueFrom"]["secretKeyRef"] for v in container["env"]}["LENS_DATABASE_URL"]
+    assert database_ref == {v["name"]: v["valueFrom"]["secretKeyRef"] for v in api["env"]}["LENS_DATABASE_URL"]
+    assert config_data()["LENS_MIGRATE_ON_START"] == "false"
