@@ -6,8 +6,9 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, Request, Security
 from fastapi.concurrency import run_in_threadpool
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from services.api.auth import find_key, hash_key
@@ -78,6 +79,12 @@ DispatcherDep = Annotated[Dispatcher, Depends(get_dispatcher)]
 SessionDep = Annotated[Session, Depends(get_session)]
 
 _UNAUTHORIZED_HEADERS = {"WWW-Authenticate": "Bearer"}
+BEARER = HTTPBearer(
+    auto_error=False, scheme_name="bearerAuth", description="An API key (`lens admin create-key`), sent as "
+    "`Authorization: Bearer <key>`.",
+)
+"""The OpenAPI security scheme of every route that needs a key (Swagger's Authorize button, generated clients);
+`current_api_key` checks the header itself, with the farm's own error bodies."""
 
 
 def _lookup_key(services: AppServices, token: str) -> AuthenticatedKey | None:
@@ -86,7 +93,11 @@ def _lookup_key(services: AppServices, token: str) -> AuthenticatedKey | None:
         return None if row is None else AuthenticatedKey(id=row.id, name=row.name)
 
 
-async def current_api_key(request: Request, services: ServicesDep) -> AuthenticatedKey:
+async def current_api_key(
+    request: Request,
+    services: ServicesDep,
+    _documented: Annotated[HTTPAuthorizationCredentials | None, Security(BEARER)] = None,
+) -> AuthenticatedKey:
     """The API key of `Authorization: Bearer <key>`; 401 when missing, malformed, unknown or revoked.
 
     A key the job store confirmed less than `LENS_API_KEY_CACHE_S` ago is taken from the app's `ApiKeyCache`

@@ -24,6 +24,7 @@ _CODE_OF_STATUS = {
     409: "conflict",
     413: "content_too_large",
     415: "unsupported_media_type",
+    416: "range_not_satisfiable",
     422: "validation_error",
     503: "unavailable",
 }
@@ -46,12 +47,26 @@ class ErrorResponse(BaseModel):
     detail: list[ValidationIssue] | None = Field(None, description="Every validation problem (422 only).")
 
 
-ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
-    status: {"model": ErrorResponse, "description": code.replace("_", " ")}
-    for status, code in _CODE_OF_STATUS.items()
-    if status in (401, 404, 409, 413, 422)
+_WHEN = {
+    401: "No valid API key: `Authorization: Bearer <key>` missing, malformed, unknown or revoked.",
+    404: "No such resource (the error names it).",
+    409: "The resource's state forbids this now (the error says which state).",
+    413: "The request body exceeds a limit (the error names it).",
+    415: "The request's content type is not one this route takes.",
+    416: "The byte range starts past the end; `Content-Range: bytes */size`.",
+    422: "A field or parameter is invalid: `error.field` names it, `detail` lists every problem.",
+    503: "The database, broker or object store does not answer; retry after `Retry-After` seconds when given.",
 }
-"""OpenAPI `responses` for routes that can fail in the usual ways."""
+
+
+def error_responses(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI `responses` for the error statuses a route can answer, each with the error body's schema; the
+    schemathesis suite checks that a route answers no status it does not declare."""
+    return {status: {"model": ErrorResponse, "description": _WHEN[status]} for status in statuses}
+
+
+ERROR_RESPONSES = error_responses(401, 404, 409, 413, 422)
+"""The statuses most routes had declared; prefer `error_responses(...)` with the statuses of the route."""
 
 
 class ApiError(Exception):

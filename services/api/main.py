@@ -9,6 +9,7 @@ from typing import Any
 import anyio.to_thread
 from fastapi import FastAPI
 from fastapi.concurrency import run_in_threadpool
+from fastapi.routing import APIRoute
 from pydantic import BaseModel
 
 from lens_core import __version__
@@ -16,7 +17,7 @@ from services.api.deps import AppServices
 from services.api.errors import install_error_handlers
 from services.api.limits import BodyLimitMiddleware, RouteLimit
 from services.api.metrics import MetricsMiddleware
-from services.api.routes import artifacts, dashboard, health, jobs, scenes
+from services.api.routes import artifacts, dashboard, docs, health, jobs, scenes
 from services.api.schemas.scenes import SceneFromUri
 from services.db.session import check_current
 from services.settings import Settings, load_settings
@@ -47,6 +48,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         description="Scenes and jobs of the LENS rendering farm. Every route but the health probes needs "
         "`Authorization: Bearer <api key>` (create one with `lens admin create-key`). The dashboard is at `/`.",
         lifespan=lifespan,
+        docs_url=None,  # served by routes/docs.py from this process, not from a CDN
+        redoc_url=None,
+        generate_unique_id_function=operation_id,
     )
     app.state.services = services
     install_error_handlers(app)
@@ -61,12 +65,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(artifacts.router)
     app.include_router(dashboard.router)
+    app.include_router(docs.router)
     _document_schemas(app, (SceneFromUri,))
     return app
 
 
+ERROR_SCHEMA_REF = "#/components/schemas/ErrorResponse"
+
+
+def operation_id(route: APIRoute) -> str:
+    """OpenAPI operationId = the handler's name (`create_job`, `get_scene`, ...): stable across FastAPI versions and
+    what generated clients name their methods; tests/api/test_api_openapi.py keeps the list."""
+    return route.name
+
+
 def _document_schemas(app: FastAPI, models: tuple[type[BaseModel], ...]) -> None:
-    """Add schemas that routes reference only through `openapi_extra` (the JSON form of POST /v1/scenes)."""
+    """Add schemas that routes reference only through `openapi_extra` (the JSON form of POST /v1/scenes), and
+    document error bodies as JSON on routes whose success is another media type (FastAPI files them under the
+    route's own type, e.g. text/plain for /metrics)."""
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -77,7 +93,18 @@ def _document_schemas(app: FastAPI, models: tuple[type[BaseModel], ...]) -> None
                 schema = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 schemas.update(schema.pop("$defs", {}))
                 schemas[model.__name__] = schema
+            for operation in (op for ops in spec["paths"].values() for op in ops.values()):
+                for status, response in operation.get("responses", {}).items():
+                    if status[0] in "45":
+                        _error_body_as_json(response)
             app.openapi_schema = spec
         return app.openapi_schema
 
     app.openapi = openapi
+
+
+def _error_body_as_json(response: dict[str, Any]) -> None:
+    content = response.get("content", {})
+    for media_type in [m for m in content if m != "application/json"]:
+        if content[media_type].get("schema") == {"$ref": ERROR_SCHEMA_REF}:
+            content.setdefault("application/json", content.pop(media_type))

@@ -1,6 +1,6 @@
 """schemathesis against the API's own OpenAPI document, served by a real uvicorn: at least 1,000 generated
 requests (valid and invalid bodies, parameters and headers, with the API key), and not one answer is a 5xx.
-Every 4xx names its problem in the error body."""
+Every 4xx names its problem in the error body, and every status is one the route documents."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ inputs (the health probes have none) run fewer, and so the total is counted and 
 def run_operation(operation, mode: GenerationMode, base_url: str, key: str, problems: list) -> int:
     """Send up to EXAMPLES_PER_MODE cases of `operation`; the number sent."""
     sent = 0
+    documented = set(operation.definition.raw["responses"])
 
     @settings(max_examples=EXAMPLES_PER_MODE, deadline=None, derandomize=True, database=None,
               phases=[Phase.explicit, Phase.generate], suppress_health_check=list(HealthCheck))
@@ -29,6 +30,9 @@ def run_operation(operation, mode: GenerationMode, base_url: str, key: str, prob
         nonlocal sent
         response = case.call(base_url=base_url, headers={"Authorization": f"Bearer {key}"}, timeout=30)
         sent += 1
+        if str(response.status_code) not in documented:  # the OpenAPI document lists what each route answers
+            problems.append((operation.label, mode.value, response.status_code, "status not in the route's "
+                             f"documented responses {sorted(documented)}", case.as_curl_command()))
         if response.status_code >= 500:
             problems.append((operation.label, mode.value, response.status_code, case.as_curl_command(), response.text))
         elif response.status_code >= 400 and "application/json" in response.headers.get("content-type", ""):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import mimetypes
 import re
 from collections.abc import Iterator
-from datetime import UTC, timedelta
+from datetime import timedelta, timezone
 from email.utils import format_datetime
 from typing import Annotated
 
@@ -13,20 +13,20 @@ from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
-from services.api.errors import ERROR_RESPONSES, ApiError, ErrorResponse, FieldError, not_found
+from services.api.errors import ApiError, FieldError, error_responses, not_found
 from services.api.schemas.artifacts import ArtifactList, ArtifactPublic
 from services.api.schemas.common import IdPath
 from services.db import Job, utcnow
 from services.storage import InvalidKey, ObjectInfo, ObjectNotFound, StorageError, validate_key
 from services.storage.keys import JOBS, artifact_kind, job_prefix
 
-router = APIRouter(prefix="/v1", tags=["artifacts"], responses={401: ERROR_RESPONSES[401]})
+router = APIRouter(prefix="/v1", tags=["artifacts"])
 
 DEFAULT_ARTIFACT_PAGE = 1000
 MAX_ARTIFACT_PAGE = 10_000
 
 
-@router.get("/jobs/{job_id}/artifacts", response_model=ArtifactList, responses=ERROR_RESPONSES)
+@router.get("/jobs/{job_id}/artifacts", response_model=ArtifactList, responses=error_responses(401, 404, 422, 503))
 def list_artifacts(
     job_id: IdPath,
     request: Request,
@@ -71,11 +71,10 @@ def list_artifacts(
     "/artifacts/{key:path}",
     response_class=StreamingResponse,
     responses={
-        **ERROR_RESPONSES,
+        **error_responses(401, 404, 416, 422, 503),
         200: {"content": {"application/octet-stream": {}}},
         206: {"description": "The byte range asked for (`Range: bytes=start-end`).",
               "content": {"application/octet-stream": {}}},
-        416: {"model": ErrorResponse, "description": "The range starts past the end; `Content-Range: bytes */size`."},
     },
 )
 def download_artifact(
@@ -164,7 +163,7 @@ def object_validators(info: ObjectInfo) -> dict[str, str]:
     """ETag (size and modification time, which change whenever the object is rewritten) and Last-Modified."""
     if info.modified is None:
         return {}
-    stamp = info.modified.astimezone(UTC)
+    stamp = info.modified.astimezone(timezone.utc)
     micros = int(stamp.timestamp() * 1_000_000)
     return {"ETag": f'"{info.size:x}-{micros:x}"', "Last-Modified": format_datetime(stamp, usegmt=True)}
 

@@ -18,7 +18,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
-from services.api.errors import ERROR_RESPONSES, ApiError, FieldError, not_found
+from services.api.errors import ApiError, FieldError, error_responses, not_found
 from services.api.responses import ModelResponse
 from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_OFFSET, MAX_PAGE_SIZE, IdPath
 from services.api.schemas.jobs import (
@@ -51,7 +51,7 @@ from services.db import Job, JobStage, RenderChunk, Scene, new_id, utcnow
 from services.dispatch import DispatchError
 from services.settings import Settings
 
-router = APIRouter(prefix="/v1", tags=["jobs"], responses={401: ERROR_RESPONSES[401]})
+router = APIRouter(prefix="/v1", tags=["jobs"])
 
 _CHECKPOINT_KINDS = (JobKind.nerf_train, JobKind.pipeline)
 _POSES_KINDS = (JobKind.poses, JobKind.pipeline)
@@ -307,7 +307,7 @@ def _replay(services: ServicesDep, session: Session, job: Job, request_hash: str
     return _accepted(job, replayed=True)
 
 
-@router.post("/jobs", status_code=202, response_model=JobPublic, responses=ERROR_RESPONSES)
+@router.post("/jobs", status_code=202, response_model=JobPublic, responses=error_responses(401, 413, 422, 503))
 def create_job(
     body: Annotated[JobCreate, Body()],
     services: ServicesDep,
@@ -337,7 +337,7 @@ def create_job(
     return _accepted(job)
 
 
-@router.get("/jobs", response_model=JobList, responses=ERROR_RESPONSES)
+@router.get("/jobs", response_model=JobList, responses=error_responses(401, 422))
 def list_jobs(
     session: SessionDep,
     api_key: ApiKeyDep,
@@ -360,7 +360,7 @@ def list_jobs(
     return JobList(items=[job_summary(row) for row in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/jobs/{job_id}", response_model=JobPublic, responses=ERROR_RESPONSES)
+@router.get("/jobs/{job_id}", response_model=JobPublic, responses=error_responses(401, 404, 422))
 def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ModelResponse:
     """A job: state, progress, stage, timings, error, attempts."""
     # Plain rows, not ORM objects: this is what pollers hit, and the identity map would only cost CPU here.
@@ -373,7 +373,7 @@ def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ModelRes
     return ModelResponse(job_public(job, stages))
 
 
-@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, responses=ERROR_RESPONSES)
+@router.post("/jobs/{job_id}/cancel", response_model=JobPublic, responses=error_responses(401, 404, 409, 422))
 def cancel_job(job_id: IdPath, services: ServicesDep, session: SessionDep, api_key: ApiKeyDep) -> JobPublic:
     """Cancel a queued or running job (running work stops at its next check); 409 once it has finished."""
     job = session.get(Job, job_id, with_for_update=True)

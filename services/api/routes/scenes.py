@@ -21,8 +21,8 @@ from starlette.datastructures import UploadFile
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
 from services.api.errors import (
-    ERROR_RESPONSES,
     ApiError,
+    error_responses,
     not_found,
     validation_error_response,
     validation_issues,
@@ -52,7 +52,7 @@ from services.storage import ObjectNotFound, StorageError
 from services.storage.keys import scene_archive_key, scene_manifest_key, scene_prefix
 from services.storage.manifest import write_manifest
 
-router = APIRouter(prefix="/v1", tags=["scenes"], responses={401: ERROR_RESPONSES[401]})
+router = APIRouter(prefix="/v1", tags=["scenes"])
 
 _MAX_FORM_FIELDS = 4
 _MAX_FORM_TEXT_BYTES = 4096
@@ -244,7 +244,7 @@ async def _read_json_body(request: Request, limit: int) -> bytes:
     "/scenes",
     status_code=201,
     response_model=ScenePublic,
-    responses={**ERROR_RESPONSES, 415: {"description": "neither multipart/form-data nor application/json"}},
+    responses=error_responses(401, 413, 415, 422, 503),
     openapi_extra=_UPLOAD_OPENAPI,
 )
 async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyDep) -> JSONResponse:
@@ -266,7 +266,7 @@ async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyD
     return JSONResponse(public.model_dump(mode="json"), status_code=201, headers={"Location": f"/v1/scenes/{scene.id}"})
 
 
-@router.get("/scenes", response_model=SceneList, responses=ERROR_RESPONSES)
+@router.get("/scenes", response_model=SceneList, responses=error_responses(401, 422))
 def list_scenes(
     session: SessionDep,
     api_key: ApiKeyDep,
@@ -283,7 +283,7 @@ def list_scenes(
     return SceneList(items=[scene_public(row) for row in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/scenes/{scene_id}", response_model=ScenePublic, responses=ERROR_RESPONSES)
+@router.get("/scenes/{scene_id}", response_model=ScenePublic, responses=error_responses(401, 404, 422))
 def get_scene(scene_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ScenePublic:
     """A scene: format, frames, split sizes, bounds and validation status."""
     scene = session.get(Scene, scene_id)
@@ -301,7 +301,7 @@ def _active_jobs_using(session: Session, scene: Scene) -> list[str]:
     return list(session.scalars(query.limit(10)))
 
 
-@router.delete("/scenes/{scene_id}", status_code=204, responses=ERROR_RESPONSES)
+@router.delete("/scenes/{scene_id}", status_code=204, responses=error_responses(401, 404, 409, 422))
 def delete_scene(scene_id: IdPath, services: ServicesDep, session: SessionDep, api_key: ApiKeyDep) -> Response:
     """Delete a scene and its stored archive; 409 while a queued or running job uses it."""
     scene = session.get(Scene, scene_id)
