@@ -4,13 +4,15 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint bench services browser clean
+.PHONY: install demo test lint lock bench services browser clean
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml requirements/dev.txt
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11" >&2; exit 1; }
 	test -d $(VENV) || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
-	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	$(BIN)/python -m pip install --quiet -r requirements/dev.txt
+	$(BIN)/python -m pip install --quiet --no-deps -e .
+	$(BIN)/python -m pip check
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -32,6 +34,10 @@ browser:
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
+
+## Rewrite requirements/*.txt from pyproject.toml's ranges (pip-compile), keeping locked versions; UPGRADE=1 upgrades.
+lock: $(STAMP)
+	bash scripts/lock.sh
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache demo_output

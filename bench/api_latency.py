@@ -150,8 +150,8 @@ async def drive(
     clients, requests, warmup = args.clients, args.requests, args.warmup
     latencies: list[float] = []
     errors = 0
-    ready = asyncio.Barrier(clients + 1)
-    go = asyncio.Event()
+    warmed = 0
+    all_warm, go = asyncio.Event(), asyncio.Event()  # every client warmed up; then they start together
     # Paced: one Poisson arrival process at `rate` for the whole run, dealt to the clients in turn.
     rng = random.Random(0)
     arrivals, t = [], 0.0
@@ -161,11 +161,13 @@ async def drive(
     shares = [arrivals[i::clients] for i in range(clients)]
 
     async def client(offsets: list[float]) -> None:
-        nonlocal errors
+        nonlocal errors, warmed
         async with CLIENTS[args.client](base_url, "/v1/jobs", key, body) as http:
             for _ in range(warmup):
                 await http.post()
-            await ready.wait()
+            warmed += 1
+            if warmed == clients:
+                all_warm.set()
             await go.wait()
             for offset in offsets:
                 if rate is not None:
@@ -176,7 +178,7 @@ async def drive(
                 errors += status != 202
 
     tasks = [asyncio.create_task(client(share)) for share in shares]
-    await ready.wait()
+    await all_warm.wait()
     start = time.perf_counter()
     go.set()
     await asyncio.gather(*tasks)

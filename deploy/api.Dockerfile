@@ -14,11 +14,14 @@ RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY requirements/api.txt requirements/api.txt
 COPY lens_core lens_core
 COPY lens_client lens_client
 COPY services services
 COPY workers workers
-RUN pip install . \
+RUN pip install -r requirements/api.txt \
+ && pip install --no-deps . \
+ && pip check \
  && python -c "import importlib.util, sys; sys.exit(importlib.util.find_spec('torch') is not None)" \
  && python -c "import services.api.main, services.cli" \
  && lens admin migrate history

@@ -16,11 +16,14 @@ RUN python -m venv /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
 WORKDIR /src
 COPY pyproject.toml README.md ./
+COPY requirements/worker.txt requirements/worker.txt
 COPY lens_core lens_core
 COPY lens_client lens_client
 COPY services services
 COPY workers workers
-RUN pip install '.[worker]' \
+RUN pip install -r requirements/worker.txt \
+ && pip install --no-deps '.[worker]' \
+ && pip check \
  && python -c "import torch, torchvision, workers.trainer.tasks, workers.health; print('torch', torch.__version__, 'cuda', torch.version.cuda)"
 
 FROM ${PYTHON_IMAGE} AS runtime

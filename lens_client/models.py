@@ -8,10 +8,14 @@ notebook); fields the server adds later are ignored, so an older client keeps wo
 from __future__ import annotations
 
 from datetime import datetime
-from enum import StrEnum
 from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
+
+try:
+    from enum import StrEnum  # novermin (the fallback below serves 3.10)
+except ImportError:  # Python 3.10
+    from backports.strenum import StrEnum
 
 
 class _Response(BaseModel):

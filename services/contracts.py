@@ -6,9 +6,12 @@ names and validate their keyword arguments with the payload models here.
 
 from __future__ import annotations
 
-from enum import StrEnum
-
 from pydantic import BaseModel, ConfigDict, Field
+
+try:
+    from enum import StrEnum  # novermin (the fallback below serves 3.10)
+except ImportError:  # Python 3.10
+    from backports.strenum import StrEnum
 
 
 class Queue(StrEnum):

@@ -23,7 +23,6 @@ import time
 from collections.abc import Iterator
 from contextlib import AbstractContextManager, contextmanager, nullcontext
 from dataclasses import dataclass, field
-from enum import StrEnum
 from pathlib import Path
 
 from celery import Task
@@ -50,6 +49,11 @@ from workers import jobstate
 from workers.jobstate import ChunkClaim, JobRecord
 from workers.runtime import WorkerServices, process_name
 from workers.settings import WorkerSettings
+
+try:
+    from enum import StrEnum  # novermin (the fallback below serves 3.10)
+except ImportError:  # Python 3.10
+    from backports.strenum import StrEnum
 
 log = logging.getLogger("lens.workers")
 

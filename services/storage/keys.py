@@ -19,9 +19,12 @@ jobs/{job_id}/manifest.json                every artifact of the job, written la
 
 from __future__ import annotations
 
-from enum import StrEnum
-
 from services.storage.base import InvalidKey, validate_key
+
+try:
+    from enum import StrEnum  # novermin (the fallback below serves 3.10)
+except ImportError:  # Python 3.10
+    from backports.strenum import StrEnum
 
 SCENES = "scenes"
 JOBS = "jobs"

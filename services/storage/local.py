@@ -6,7 +6,7 @@ import hashlib
 import os
 import tempfile
 from collections.abc import Iterator
-from datetime import UTC, datetime
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import BinaryIO
 from urllib.parse import unquote, urlparse
@@ -84,7 +84,7 @@ class LocalStore:
         if not path.is_file():
             raise ObjectNotFound(key)
         stat = path.stat()
-        return ObjectInfo(key, stat.st_size, datetime.fromtimestamp(stat.st_mtime, UTC))
+        return ObjectInfo(key, stat.st_size, datetime.fromtimestamp(stat.st_mtime, timezone.utc))
 
     def exists(self, key: str) -> bool:
         return self._path(key).is_file()
@@ -165,4 +165,4 @@ def _file_chunks(path: Path, chunk_bytes: int) -> Iterator[bytes]:
 
 
 def _mtime(path: Path) -> datetime:
-    return datetime.fromtimestamp(path.stat().st_mtime, UTC)
+    return datetime.fromtimestamp(path.stat().st_mtime, timezone.utc)

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Sequence
-from datetime import UTC, datetime
+from datetime import datetime, timezone
 from typing import Any
 
 from services.storage.base import ObjectInfo, ObjectStore
@@ -20,7 +20,7 @@ def manifest_document(objects: Sequence[ObjectInfo], metadata: dict[str, Any] | 
     """The manifest JSON for `objects`, with free-form `metadata`."""
     return {
         "version": MANIFEST_VERSION,
-        "written_at": datetime.now(UTC).isoformat(),
+        "written_at": datetime.now(timezone.utc).isoformat(),
         "metadata": metadata or {},
         "objects": [{"key": info.key, "size": info.size, "sha256": info.sha256} for info in objects],
     }

@@ -1,0 +1,86 @@
+"""A typed Python client of the LENS farm API (httpx + pydantic; no torch, no server code).
+
+    from lens_client import LensClient
+    farm = LensClient("http://127.0.0.1:8000", api_key="lens_...")   # or $LENS_API_URL / $LENS_API_KEY
+    job = farm.wait_for_job(farm.create_job(body).id, timeout=600)
+"""
+
+from lens_client.client import DEFAULT_URL, KEY_ENV, URL_ENV, LensClient
+from lens_client.errors import (
+    ApiError,
+    BadRequest,
+    Conflict,
+    DownloadError,
+    Forbidden,
+    InvalidRequest,
+    JobFailed,
+    LensClientError,
+    NotFound,
+    PayloadTooLarge,
+    RangeNotSatisfiable,
+    ServerError,
+    ServiceUnavailable,
+    TransportError,
+    Unauthorized,
+    UnsupportedMediaType,
+    WaitTimeout,
+)
+from lens_client.models import (
+    TERMINAL_STATES,
+    Artifact,
+    ArtifactKind,
+    ArtifactList,
+    Job,
+    JobKind,
+    JobList,
+    JobState,
+    JobSummary,
+    Liveness,
+    Readiness,
+    Scene,
+    SceneList,
+    Stage,
+    ValidationStatus,
+)
+from lens_client.retry import NO_RETRY, RetryPolicy
+
+__all__ = [
+    "DEFAULT_URL",
+    "KEY_ENV",
+    "NO_RETRY",
+    "TERMINAL_STATES",
+    "URL_ENV",
+    "ApiError",
+    "Artifact",
+    "ArtifactKind",
+    "ArtifactList",
+    "BadRequest",
+    "Conflict",
+    "DownloadError",
+    "Forbidden",
+    "InvalidRequest",
+    "Job",
+    "JobFailed",
+    "JobKind",
+    "JobList",
+    "JobState",
+    "JobSummary",
+    "LensClient",
+    "LensClientError",
+    "Liveness",
+    "NotFound",
+    "PayloadTooLarge",
+    "RangeNotSatisfiable",
+    "Readiness",
+    "RetryPolicy",
+    "Scene",
+    "SceneList",
+    "ServerError",
+    "ServiceUnavailable",
+    "Stage",
+    "TransportError",
+    "Unauthorized",
+    "UnsupportedMediaType",
+    "ValidationStatus",
+    "WaitTimeout",
+]
