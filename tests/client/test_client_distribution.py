@@ -4,6 +4,7 @@ pulls httpx and pydantic and none of the farm's heavy dependencies, and it impor
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -21,7 +22,9 @@ def test_the_client_installs_alone_without_the_farms_dependencies(tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
-    install = subprocess.run([str(python), "-m", "pip", "install", "--quiet", str(REPO_ROOT / "lens_client")],
+    source = tmp_path / "lens_client"  # a copy: building writes build/ and *.egg-info beside the sources
+    shutil.copytree(REPO_ROOT / "lens_client", source, ignore=shutil.ignore_patterns("__pycache__"))
+    install = subprocess.run([str(python), "-m", "pip", "install", "--quiet", str(source)],
                              capture_output=True, text=True, timeout=600)
     assert install.returncode == 0, install.stderr[-3000:]
     listed = subprocess.run([str(python), "-m", "pip", "list", "--format", "json"], capture_output=True, text=True,
