@@ -9,27 +9,38 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+MIN_TILE_WIDTH = 160
+"""Contact sheets enlarge smaller images to at least this many pixels wide (16 renders of 40x30 made a
+166x126 picture nobody could read)."""
 
-def contact_sheet(images: Sequence[np.ndarray], columns: int = 8, gap: int = 2) -> np.ndarray:
+
+def contact_sheet(
+    images: Sequence[np.ndarray], columns: int = 8, gap: int = 2, min_tile_width: int = MIN_TILE_WIDTH
+) -> np.ndarray:
     """Tile float (H, W, 3) images in [0, 1] row by row into one uint8 image.
 
-    Images of other sizes are resized to the first one's size. The background is white.
+    Images of other sizes are resized to the first one's size. A first image narrower than `min_tile_width`
+    is enlarged by the smallest whole factor that reaches it, each pixel copied into a block (nearest
+    neighbour), so the sheet shows the renders' own pixels, only bigger. The background is white.
     """
     if not images:
         raise ValueError("images: at least one image is needed")
     if columns < 1:
         raise ValueError(f"columns: must be at least 1, got {columns}")
     height, width = images[0].shape[:2]
+    zoom = max(1, -(-min_tile_width // width))  # ceil(min_tile_width / width)
     rows = -(-len(images) // columns)
     cols = min(columns, len(images))
-    sheet = np.full((rows * height + (rows - 1) * gap, cols * width + (cols - 1) * gap, 3), 255, dtype=np.uint8)
+    tile_h, tile_w = height * zoom, width * zoom
+    sheet = np.full((rows * tile_h + (rows - 1) * gap, cols * tile_w + (cols - 1) * gap, 3), 255, dtype=np.uint8)
     for k, image in enumerate(images):
         tile = to_uint8(image)
         if tile.shape[:2] != (height, width):
             tile = np.asarray(Image.fromarray(tile).resize((width, height), Image.BILINEAR))
+        tile = tile.repeat(zoom, axis=0).repeat(zoom, axis=1)  # (tile_h, tile_w, 3)
         r, c = divmod(k, columns)
-        top, left = r * (height + gap), c * (width + gap)
-        sheet[top : top + height, left : left + width] = tile
+        top, left = r * (tile_h + gap), c * (tile_w + gap)
+        sheet[top : top + tile_h, left : left + tile_w] = tile
     return sheet
 
 
@@ -63,5 +74,5 @@ def png_contact_sheet(pngs: Sequence[bytes], columns: int = 4, tile_width: int =
         height = max(1, round(rgb.height * tile_width / rgb.width))
         tiles.append(np.asarray(rgb.resize((tile_width, height), Image.BILINEAR)))  # (h, tile_width, 3) uint8
     buffer = io.BytesIO()
-    Image.fromarray(contact_sheet(tiles, columns=columns, gap=gap)).save(buffer, format="PNG")
+    Image.fromarray(contact_sheet(tiles, columns=columns, gap=gap, min_tile_width=1)).save(buffer, format="PNG")
     return buffer.getvalue()

@@ -173,7 +173,8 @@ def save_plan(plan: LensPlan, folder: str | Path) -> PlanFiles:
         title += ", no density pruning"
     d_sigma = plan.config.cameras.scene_distances(plan.metric_scale).min_density_distance
     plot_top_down(plan.train_poses, plan.cameras.positions, None if plan.volume is None else plan.volume.points,
-                  plan.test_centres, height_margin=d_sigma or None, title=title, unit=unit, path=folder / TOP_DOWN_FILE)
+                  plan.test_centres, height_margin=d_sigma or None, title=title, unit=unit, path=folder / TOP_DOWN_FILE,
+                  virtual_poses=plan.cameras.poses)
     volume_path = slice_path = None
     if plan.volume is not None:
         volume_path = plan.volume.save(folder / VOLUME_FILE)

@@ -1,7 +1,8 @@
 """Pictures of the LENS camera placement (for the CLI, the API and the reports), as PNG.
 
 `plot_top_down` is in the style of the paper's figure 4: looking down on the scene, dense
-points in grey, training cameras green, test cameras blue and virtual cameras red.
+points in grey, training cameras green, test cameras blue and virtual cameras red, each with
+a short arrow along its viewing direction.
 `plot_density_slice` shows one horizontal slice of the density volume. Both draw with
 matplotlib's Agg canvas (no display, no pyplot state) and return the PNG bytes.
 """
@@ -21,6 +22,8 @@ from lens_core.plots import figure_png
 
 MAX_PLOTTED_POINTS = 150_000
 """Dense points drawn at most (every k-th point beyond that)."""
+MAX_HEADINGS = 300
+"""Heading arrows drawn at most per kind of camera (every k-th camera beyond that)."""
 GREY, GREEN, BLUE, RED = "#9a9a9a", "#1a9641", "#2b6fd6", "#d7191c"
 
 
@@ -99,6 +102,18 @@ def _thin(points: np.ndarray, limit: int = MAX_PLOTTED_POINTS) -> np.ndarray:
     return points[::step]
 
 
+def heading_arrows(frame: TopDownFrame, poses: np.ndarray, length: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 2) arrow tails at the camera centres and (N, 2) arrow vectors: each camera's optical axis (the third
+    column of its camera-to-world rotation, OpenCV) projected onto the screen and scaled to `length`; a camera
+    looking straight up or down gets a zero vector."""
+    poses = np.asarray(poses, dtype=np.float64).reshape(-1, 4, 4)
+    tails = frame.project(poses[:, :3, 3])
+    forward = frame.project(poses[:, :3, 2])  # (N, 2)
+    norm = np.linalg.norm(forward, axis=1, keepdims=True)
+    vectors = np.where(norm > 1e-6, forward / np.maximum(norm, 1e-12) * length, 0.0)
+    return tails, vectors
+
+
 def plot_top_down(
     train_poses: np.ndarray,
     virtual_positions: np.ndarray,
@@ -108,12 +123,17 @@ def plot_top_down(
     title: str = "LENS virtual cameras",
     unit: str = "scene units",
     path: str | Path | None = None,
+    virtual_poses: np.ndarray | None = None,
+    test_poses: np.ndarray | None = None,
 ) -> bytes:
     """Figure-4-style top-down view as PNG bytes (also written to `path` when given).
 
     Only dense points within the cameras' height range +- `height_margin` are drawn (the
     obstacles at camera height, not the ground or ceiling under and over them); None
-    means 5% of the training cameras' horizontal extent.
+    means 5% of the training cameras' horizontal extent. Each training camera, and each virtual and test camera
+    whose pose is given, carries a short arrow along its viewing direction: LENS copies and jitters the nearest
+    training camera's orientation, and the arrows show where that sends each view (at most MAX_HEADINGS arrows
+    per kind, evenly thinned).
     """
     frame = top_down_frame(train_poses)
     train_centres = np.asarray(train_poses, dtype=np.float64)[:, :3, 3]
@@ -137,6 +157,12 @@ def plot_top_down(
     if test_centres is not None and len(test_centres):
         test_xy = frame.project(test_centres)
         axes.scatter(test_xy[:, 0], test_xy[:, 1], s=9, c=BLUE, linewidths=0, label=f"test cameras ({len(test_xy)})")
+    length = 0.04 * float(np.max(np.ptp(np.concatenate([train_xy, virtual_xy]), axis=0), initial=0.0)) or 0.1
+    for poses, colour in ((virtual_poses, RED), (np.asarray(train_poses), GREEN), (test_poses, BLUE)):
+        if poses is not None and len(poses):
+            tails, vectors = heading_arrows(frame, _thin(np.asarray(poses), MAX_HEADINGS), length)
+            axes.quiver(tails[:, 0], tails[:, 1], vectors[:, 0], vectors[:, 1], color=colour, angles="xy",
+                        scale_units="xy", scale=1, width=0.0025, headwidth=3, headlength=3.5, alpha=0.8)
     axes.set_aspect("equal", adjustable="datalim")
     axes.set_xlabel(f"{frame.labels[0]} ({unit})")
     axes.set_ylabel(f"{frame.labels[1]} ({unit})")

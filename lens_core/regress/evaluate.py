@@ -132,22 +132,40 @@ def evaluate(regressor: PoseRegressor, scene: Scene, split: str | None = "test",
     return pose_errors(estimate.poses, frames.poses, metric_scale=metric_scale)
 
 
+ACCURACY_THRESHOLDS = ((0.25, 2.0), (0.5, 5.0))
+"""(metres, degrees) pairs whose share of frames the CDF plot reports: the fine and medium bands of the
+relocalization benchmarks (Sattler et al., CVPR 2018); a frame counts when both errors are within."""
+
+
+def threshold_summary(errors: PoseErrors) -> str:
+    """"12% within 0.25 m / 2 deg, 40% within 0.5 m / 5 deg": the share of frames inside each threshold pair."""
+    return ", ".join(f"{errors.fraction_within(t, r):.0%} within {t:g} m / {r:g} deg" for t, r in ACCURACY_THRESHOLDS)
+
+
 def plot_error_cdf(errors: PoseErrors | Mapping[str, PoseErrors], path: str | Path | None = None,
                    title: str = "", translation_unit: str = "m") -> bytes:
     """PNG of the cumulative distribution of translation and rotation errors (one curve per
-    entry of a mapping, e.g. {"real": ..., "real + synthetic": ...}); written to `path` if given."""
+    entry of a mapping, e.g. {"real": ..., "real + synthetic": ...}); written to `path` if given. In metres,
+    the legend gives each curve's share of frames within ACCURACY_THRESHOLDS, dotted on both axes."""
     curves = {"": errors} if isinstance(errors, PoseErrors) else dict(errors)
     if not curves:
         raise ValueError("errors: nothing to plot")
-    figure = Figure(figsize=(9, 3.6), dpi=100)
+    figure = Figure(figsize=(10, 4.2), dpi=110)
     FigureCanvasAgg(figure)
     axes = figure.subplots(1, 2)
+    metric = translation_unit == "m"
     for name, err in curves.items():
         for ax, values, unit in ((axes[0], err.translation_m, translation_unit), (axes[1], err.rotation_deg, "deg")):
             ordered = np.sort(np.asarray(values, dtype=np.float64))
             share = np.arange(1, ordered.size + 1) / ordered.size
             label = f"{name + ': ' if name else ''}median {np.median(ordered):.3g} {unit}"
+            if metric and ax is axes[0]:
+                label += "; " + threshold_summary(err)
             ax.step(ordered, share, where="post", label=label)
+    if metric:
+        for t, r in ACCURACY_THRESHOLDS:
+            axes[0].axvline(t, color="grey", linestyle=":", linewidth=0.8)
+            axes[1].axvline(r, color="grey", linestyle=":", linewidth=0.8)
     for ax, what, unit in ((axes[0], "translation error", translation_unit), (axes[1], "rotation error", "deg")):
         ax.set_xlabel(f"{what} ({unit})")
         ax.set_ylabel("fraction of frames")

@@ -82,3 +82,33 @@ def test_densest_slice_within_the_camera_heights():
     # With cameras spanning 1.0 to 1.5 the slab's slices win.
     index = densest_slice(volume, 2, np.array([1.0, 1.5]))
     assert 1.0 <= volume.grid.origin[2] + (index + 0.5) * volume.grid.spacing <= 1.3
+
+
+def test_heading_arrows_follow_the_optical_axis():
+    from lens_core.lens.plots import TopDownFrame, heading_arrows
+
+    frame = TopDownFrame(x_axis=np.array([1.0, 0, 0]), y_axis=np.array([0, 1.0, 0]), up=np.array([0, 0, 1.0]),
+                         labels=("x", "y"))
+    looking_along_y = np.eye(4)
+    # OpenCV camera axes as columns: x right = world x, y down = world -z, z forward = world +y.
+    looking_along_y[:3, :3] = np.array([[1.0, 0, 0], [0, 0, 1.0], [0, -1.0, 0]])
+    looking_along_y[:3, 3] = [1.0, 2.0, 3.0]
+    looking_down = np.eye(4)
+    looking_down[:3, :3] = np.diag([1.0, -1.0, -1.0])  # forward = world -z: nothing to draw from above
+    tails, vectors = heading_arrows(frame, np.stack([looking_along_y, looking_down]), length=0.5)
+    np.testing.assert_allclose(tails, [[1.0, 2.0], [0.0, 0.0]])
+    np.testing.assert_allclose(vectors, [[0.0, 0.5], [0.0, 0.0]], atol=1e-12)
+
+
+def test_virtual_and_test_headings_are_drawn_when_their_poses_are_given():
+    poses = ring_poses(12, radius=1.0)
+    field = AnalyticField(np.array([[0.0, 0.0, 1.5]]), np.array([1.5]), np.zeros((0, 3)), np.zeros((0, 3)))
+    volume = build_density_volume(field.sigma_fn, poses[:, :3, 3], DensityVolumeConfig(resolution=16), None, False)
+    cameras = generate_virtual_cameras(poses, volume, VirtualCameraConfig(max_train_distance=2.0), n=80, seed=0)
+    test_poses = ring_poses(8, radius=2.0)
+    plain = plot_top_down(poses, cameras.positions, None, test_poses[:, :3, 3])
+    with_headings = plot_top_down(poses, cameras.positions, None, test_poses[:, :3, 3],
+                                  virtual_poses=cameras.poses, test_poses=test_poses)
+    # 80 red and 8 blue arrows add ink of those colours; the dots alone stay as they were.
+    assert pixels_near(with_headings, RED) > pixels_near(plain, RED) + 80
+    assert pixels_near(with_headings, BLUE) > pixels_near(plain, BLUE) + 8
