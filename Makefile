@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint bench services browser clean
+.PHONY: install demo test lint bench services browser prometheus clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11" >&2; exit 1; }
@@ -19,8 +19,8 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/lens demo --out demo_output
 
-## Start Redis and PostgreSQL if they are down, install Chromium if missing, then run the whole test suite.
-test: $(STAMP) services browser
+## Start Redis and PostgreSQL if they are down, install Chromium and Prometheus if missing, then run the whole test suite.
+test: $(STAMP) services browser prometheus
 	$(BIN)/python -m pytest
 
 services:
@@ -29,6 +29,10 @@ services:
 ## Debian's Chromium for the dashboard's browser test (tests/dashboard).
 browser:
 	@bash scripts/ensure_browser.sh
+
+## Debian's Prometheus server for the monitoring test (tests/monitoring); the test runs the binary itself.
+prometheus:
+	@bash scripts/ensure_prometheus.sh
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -182,13 +182,19 @@ def revision_command(message: str) -> None:
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="uvicorn processes.")
 @click.option("--log-level", default="info", show_default=True)
 def serve(host: str, port: int, workers: int, log_level: str) -> None:
-    """Serve the farm API (settings from LENS_* variables)."""
+    """Serve the farm API (settings from LENS_* variables).
+
+    With several workers, /metrics sums every process's counts: they share PROMETHEUS_MULTIPROC_DIR (the
+    variable's folder, emptied at start, or a temporary one removed at exit)."""
     import uvicorn
 
+    from services.prometheus_env import multiprocess_mode
+
     _settings()  # fail fast, with a readable message, before uvicorn starts
-    uvicorn.run(
-        "services.api.main:create_app", factory=True, host=host, port=port, workers=workers, log_level=log_level
-    )
+    with multiprocess_mode(workers):
+        uvicorn.run(
+            "services.api.main:create_app", factory=True, host=host, port=port, workers=workers, log_level=log_level
+        )
 
 
 class LensGroup(click.Group):

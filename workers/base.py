@@ -124,7 +124,8 @@ def error_reason(exc: BaseException) -> str | None:
     return "worker_error"
 
 
-def _transient_reason(exc: BaseException) -> str:
+def transient_reason(exc: BaseException) -> str:
+    """The stable reason of a transient error (the store, the database or the broker unreachable)."""
     if isinstance(exc, StorageError):
         return "storage_unavailable"
     if isinstance(exc, OperationalError | DBAPIError):
@@ -290,6 +291,7 @@ class JobTask(Task):
             log.error("%s: dropped a message with bad arguments %r: %s", self.name, kwargs, exc)
             return None
         ctx = JobContext(self, self.services, payload, self.stage, worker=process_name(self.request.hostname))
+        started = time.perf_counter()
         try:
             if not self.begin(ctx):
                 return None
@@ -308,6 +310,8 @@ class JobTask(Task):
             self.failed(ctx, exc)
         except Exception as exc:
             self.error(ctx, exc)
+        finally:
+            self.services.metrics.task_duration.labels(self.name).observe(time.perf_counter() - started)
         return None
 
     # ---- hooks ----------------------------------------------------------------------------------------------------
@@ -369,15 +373,29 @@ class JobTask(Task):
         if next_stage is None:
             write_job_manifest(ctx.store, ctx.job)
             with ctx.session() as session:
-                won = jobstate.finish_stage(session, ctx.job_id, self.stage, None, utcnow())
+                now = utcnow()
+                won = jobstate.finish_stage(session, ctx.job_id, self.stage, None, now)
                 if won:
-                    jobstate.succeed_job(session, ctx.job_id, utcnow())
+                    jobstate.succeed_job(session, ctx.job_id, now)
+                    self.record_stage_duration(ctx, session, now)
             ctx.info("job succeeded" if won else "stage already finished by another task")
             return
         with ctx.session() as session:
-            won = jobstate.finish_stage(session, ctx.job_id, self.stage, next_stage, utcnow())
+            now = utcnow()
+            won = jobstate.finish_stage(session, ctx.job_id, self.stage, next_stage, now)
+            if won:
+                self.record_stage_duration(ctx, session, now)
         if won:
             self.send_stage(ctx, next_stage)
+
+    def record_stage_duration(self, ctx: JobContext, session: Session, now) -> None:
+        """The stage this task just finished, start to end, into `lens_stage_duration_seconds`."""
+        if self.stage is None:
+            return
+        started = jobstate.stage_started_at(session, ctx.job_id, self.stage)
+        if started is not None:
+            seconds = max((now - started).total_seconds(), 0.0)
+            self.services.metrics.stage_duration.labels(self.stage).observe(seconds)
 
     def send_stage(self, ctx: JobContext, stage: str) -> None:
         ctx.info(f"next stage {stage}")
@@ -396,6 +414,8 @@ class JobTask(Task):
     def failed(self, ctx: JobContext, failure: JobFailure) -> None:
         with ctx.session() as session:
             recorded = jobstate.fail_job(session, ctx.job_id, self.stage, failure.reason, failure.message, utcnow())
+        if recorded:
+            self.services.metrics.stage_failures.labels(self.stage or "pipeline", failure.reason).inc()
         log.error("job %s %s failed (%s): %s%s", ctx.job_id, self.stage or self.name, failure.reason,
                   failure.message, "" if recorded else " (the job had already finished)")
 
@@ -409,7 +429,7 @@ class JobTask(Task):
                 delay = ctx.settings.retry_delay_s * 2**retries
                 log.warning("job %s %s: %s; retry %d in %.1f s", ctx.job_id, self.name, message, retries + 1, delay)
                 raise self.retry(countdown=delay, max_retries=ctx.settings.task_max_retries) from exc
-            reason = _transient_reason(exc)
+            reason = transient_reason(exc)
         self.failed(ctx, JobFailure(reason, message))
         if reason == "worker_error":
             raise exc

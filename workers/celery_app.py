@@ -12,6 +12,7 @@
   whose worker went silent for `LENS_CHUNK_LEASE_S` is handed to another worker by the reconciler
   (`workers.reconciler`), which every worker consuming `cpu` runs as a child process; it also sends again whatever the
   broker lost (a Redis restart without persistence), from the job store's state.
+- With `LENS_METRICS_PORT` set, each worker serves its Prometheus metrics on that port (`workers.metrics`).
 - Task names are the stable names of `services.contracts.TaskName`; only ids cross the broker, as JSON.
 """
 
@@ -23,6 +24,7 @@ from kombu import Queue as KombuQueue
 from services.contracts import TASK_QUEUES, Queue
 from services.dispatch import broker_transport_options
 from workers.heartbeat import HEARTBEAT_FILE_SETTING, HEARTBEAT_INTERVAL_SETTING, HeartbeatStep
+from workers.metrics import MetricsServerStep
 from workers.runtime import WorkerServices, configure_process
 from workers.settings import WorkerSettings, load_worker_settings
 
@@ -71,6 +73,7 @@ def create_app(settings: WorkerSettings | None = None) -> Celery:
     app.conf.update(celery_config(settings))
     app.lens_services = WorkerServices(settings)
     app.steps["consumer"].add(HeartbeatStep)
+    app.steps["worker"].add(MetricsServerStep)
 
     def child_started(**_) -> None:
         configure_process(settings)  # prefork children: torch threads before the first task

@@ -2,6 +2,7 @@
 
     lens worker --queues gpu --concurrency 1 --heartbeat-file /tmp/lens-worker.alive
     lens worker --healthcheck --heartbeat-file /tmp/lens-worker.alive     # exit 0 when fresh, 1 when stale
+    lens worker --queues cpu --metrics-port 9808                           # Prometheus metrics on :9808/metrics
     lens trainer                                                           # the trainer service on `train`
 
 Concurrency 1 runs tasks in the worker process itself (Celery's solo pool); more runs that many child processes
@@ -52,19 +53,29 @@ def _healthcheck(heartbeat_file: Path | None, max_age_s: float | None) -> None:
 
 
 def run_worker(queues: tuple[str, ...], concurrency: int, heartbeat_file: Path | None, name: str | None,
-               loglevel: str) -> None:
-    """Run a Celery worker consuming `queues` until it is stopped (SIGTERM: finish the current task, then exit)."""
-    from workers.celery_app import create_app
+               loglevel: str, metrics_port: int | None = None) -> None:
+    """Run a Celery worker consuming `queues` until it is stopped (SIGTERM: finish the current task, then exit).
 
-    app = create_app(_settings())
-    if heartbeat_file is not None:
-        app.conf[HEARTBEAT_FILE_SETTING] = str(heartbeat_file.resolve())
-    node = name or f"{'-'.join(queues)}-{os.getpid()}@%h"
-    app.worker_main([
-        "worker", "--queues", ",".join(queues), "--concurrency", str(concurrency),
-        "--pool", "solo" if concurrency == 1 else "prefork", "--hostname", node, "--loglevel", loglevel,
-        "--without-gossip", "--without-mingle",
-    ])
+    metrics_port: serve Prometheus metrics there (overrides LENS_METRICS_PORT; 0 turns them off). A prefork
+    worker exporting metrics runs in multiprocess mode (`services.prometheus.multiprocess_mode`), set up here
+    before anything imports prometheus_client."""
+    from services.prometheus_env import multiprocess_mode
+
+    settings = _settings()
+    if metrics_port is not None:
+        settings = settings.model_copy(update={"metrics_port": metrics_port})
+    with multiprocess_mode(concurrency if settings.metrics_port else 1):
+        from workers.celery_app import create_app
+
+        app = create_app(settings)
+        if heartbeat_file is not None:
+            app.conf[HEARTBEAT_FILE_SETTING] = str(heartbeat_file.resolve())
+        node = name or f"{'-'.join(queues)}-{os.getpid()}@%h"
+        app.worker_main([
+            "worker", "--queues", ",".join(queues), "--concurrency", str(concurrency),
+            "--pool", "solo" if concurrency == 1 else "prefork", "--hostname", node, "--loglevel", loglevel,
+            "--without-gossip", "--without-mingle",
+        ])
 
 
 def _common(function):
@@ -81,6 +92,8 @@ def _common(function):
                      help="Do not run: exit 0 when --heartbeat-file is fresh, 1 when stale or missing."),
         click.option("--max-age", "max_age_s", type=float, default=None,
                      help="Health check limit, seconds [default: LENS_HEARTBEAT_MAX_AGE_S]."),
+        click.option("--metrics-port", type=click.IntRange(0, 65535), default=None,
+                     help="Serve Prometheus metrics on this port, 0 for none [default: LENS_METRICS_PORT]."),
     ]
     for option in reversed(options):
         function = option(function)
@@ -92,18 +105,19 @@ def _common(function):
               help=f"Comma-separated queues to consume, of {', '.join(QUEUE_NAMES)}.")
 @_common
 def worker(queues: str, concurrency: int, heartbeat_file: Path | None, name: str | None, loglevel: str,
-           healthcheck: bool, max_age_s: float | None) -> None:
+           healthcheck: bool, max_age_s: float | None, metrics_port: int | None) -> None:
     """Run a farm worker on QUEUES (settings from LENS_* variables)."""
     if healthcheck:
         _healthcheck(heartbeat_file, max_age_s)
-    run_worker(_queues(queues), concurrency, heartbeat_file, name, loglevel)
+    run_worker(_queues(queues), concurrency, heartbeat_file, name, loglevel, metrics_port)
 
 
 @click.command()
 @_common
 def trainer(concurrency: int, heartbeat_file: Path | None, name: str | None, loglevel: str, healthcheck: bool,
-            max_age_s: float | None) -> None:
+            max_age_s: float | None, metrics_port: int | None) -> None:
     """Run the trainer service: CoordiNet training jobs from the `train` queue."""
     if healthcheck:
         _healthcheck(heartbeat_file, max_age_s)
-    run_worker((Queue.train.value,), concurrency, heartbeat_file, name or f"trainer-{os.getpid()}@%h", loglevel)
+    run_worker((Queue.train.value,), concurrency, heartbeat_file, name or f"trainer-{os.getpid()}@%h", loglevel,
+               metrics_port)

@@ -170,6 +170,11 @@ def finish_stage(session: Session, job_id: str, stage: str | None, next_stage: s
     return result.rowcount == 1
 
 
+def stage_started_at(session: Session, job_id: str, stage: str) -> datetime | None:
+    """When `stage` of the job started (None before it did)."""
+    return session.scalar(select(JobStage.started_at).where(JobStage.job_id == job_id, JobStage.name == stage))
+
+
 def succeed_job(session: Session, job_id: str, now: datetime) -> bool:
     result = session.execute(
         update(Job)

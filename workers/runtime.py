@@ -15,6 +15,7 @@ from lens_core.heap import keep_buffers_in_heap
 from services.db import Database
 from services.storage import ObjectStore, open_store
 from workers.files import LocalFiles
+from workers.metrics import WorkerMetrics
 from workers.render_cache import RenderCache
 from workers.settings import WorkerSettings
 
@@ -36,6 +37,8 @@ class WorkerServices:
 
     def __init__(self, settings: WorkerSettings) -> None:
         self.settings = settings
+        self.metrics = WorkerMetrics()
+        """This worker's Prometheus metrics (per process in a prefork pool: see `workers.metrics`)."""
         self._handles: _ProcessHandles | None = None
 
     def _open(self) -> _ProcessHandles:

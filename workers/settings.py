@@ -53,6 +53,11 @@ class WorkerSettings(Settings):
     """How often the reconciler in each worker consuming `cpu` re-sends lost work, seconds; 0 turns it off."""
     reconcile_grace_s: float = Field(30.0, ge=0)
     """Work that has had no message in the broker for this long since it was last sent is sent again, seconds."""
+    metrics_port: int = Field(0, ge=0, le=65535)
+    """Port of this worker's Prometheus metrics (`workers.metrics`; `lens worker --metrics-port`); 0 turns them
+    off. Workers on one host each need their own."""
+    metrics_addr: str = "0.0.0.0"
+    """Address the metrics port listens on (`127.0.0.1` to keep it on the host)."""
     fault_injection: str = ""
     """Test-only faults (`workers.faults`): `ACTION:JOB_ID:CHUNK_INDEX,...`; refused unless LENS_ENV=development."""
 

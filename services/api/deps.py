@@ -6,6 +6,7 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Annotated
 
+import redis
 from fastapi import Depends, Request
 from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
@@ -13,9 +14,10 @@ from sqlalchemy.orm import Session
 from services.api.auth import find_key, hash_key
 from services.api.errors import ApiError
 from services.api.keycache import ApiKeyCache, AuthenticatedKey
-from services.api.metrics import HttpMetrics
+from services.api.metrics import HttpMetrics, JobStoreCollector
 from services.db import Database
 from services.dispatch import Dispatcher
+from services.prometheus import QueueDepthCollector
 from services.settings import Settings
 from services.storage import ObjectStore, open_store
 
@@ -30,19 +32,30 @@ class AppServices:
     dispatcher: Dispatcher
     metrics: HttpMetrics
     key_cache: ApiKeyCache
+    scrape_collectors: tuple
+    """What `/metrics` reads at scrape time: the job store's counts and the broker's queues."""
+    broker_redis: redis.Redis
+    """A Redis client on the broker, for queue depths (short timeouts: a scrape never hangs on it)."""
 
     @classmethod
     def open(cls, settings: Settings) -> AppServices:
+        db = Database(settings.resolved_database_url)
+        broker_redis = redis.Redis.from_url(settings.broker_url, socket_timeout=settings.broker_timeout_s,
+                                            socket_connect_timeout=settings.broker_timeout_s)
         return cls(
             settings=settings,
-            db=Database(settings.resolved_database_url),
+            db=db,
             store=open_store(settings.resolved_storage_url, settings.s3_endpoint_url, settings.s3_region),
             dispatcher=Dispatcher(settings.broker_url, settings.broker_timeout_s, settings.broker_key_prefix),
             metrics=HttpMetrics(),
             key_cache=ApiKeyCache(settings.api_key_cache_s),
+            scrape_collectors=(JobStoreCollector(db),
+                               QueueDepthCollector(broker_redis, settings.broker_key_prefix)),
+            broker_redis=broker_redis,
         )
 
     def close(self) -> None:
+        self.broker_redis.close()
         self.dispatcher.close()
         self.db.dispose()
 

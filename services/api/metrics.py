@@ -1,88 +1,75 @@
-"""Prometheus metrics in the text exposition format: request counts and latency histograms, jobs by state.
+"""The API's Prometheus metrics (`prometheus_client`): requests by route template and status with latency
+histograms, and, read at scrape time, jobs by kind and state, scenes by validation status and the broker's queues.
 
-A small registry of our own (no client library): counters and histograms live on the app, not in module state.
+Labels are bounded: the route is the template that matched (`/v1/jobs/{job_id}`, or `unmatched` for a 404 on no
+route), the method one of the HTTP methods the API serves (anything else is `other`). Under several uvicorn
+workers every process writes its values to `PROMETHEUS_MULTIPROC_DIR` and a scrape sums them
+(`services.prometheus`); the scrape-time families are read once per scrape, by the process that answers it.
 """
 
 from __future__ import annotations
 
-import bisect
-import threading
 import time
-from collections.abc import Iterable
-from dataclasses import dataclass, field
+from collections.abc import Iterator
 
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client.core import GaugeMetricFamily
+from sqlalchemy import func, select
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from services.db import Database, Job, Scene
+from services.prometheus import CONTENT_TYPE
+
 LATENCY_BUCKETS_S = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0)
-CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
+KNOWN_METHODS = frozenset({"GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"})
+UNMATCHED_ROUTE = "unmatched"
 
-
-@dataclass
-class _Histogram:
-    buckets: list[int] = field(default_factory=lambda: [0] * len(LATENCY_BUCKETS_S))
-    count: int = 0
-    total_s: float = 0.0
-
-    def observe(self, seconds: float) -> None:
-        index = bisect.bisect_left(LATENCY_BUCKETS_S, seconds)
-        if index < len(self.buckets):
-            self.buckets[index] += 1
-        self.count += 1
-        self.total_s += seconds
+__all__ = ["CONTENT_TYPE", "HttpMetrics", "JobStoreCollector", "MetricsMiddleware"]
 
 
 class HttpMetrics:
-    """Request counters per (method, route, status) and latency histograms per (method, route)."""
+    """Request counters per (method, route, status) and latency histograms per (method, route), in `registry`."""
 
-    def __init__(self) -> None:
-        self._lock = threading.Lock()
-        self._requests: dict[tuple[str, str, int], int] = {}
-        self._latency: dict[tuple[str, str], _Histogram] = {}
+    def __init__(self, registry: CollectorRegistry | None = None) -> None:
+        self.registry = registry if registry is not None else CollectorRegistry()
+        self.requests = Counter("lens_http_requests", "HTTP requests handled, by method, route template and status.",
+                                ["method", "route", "status"], registry=self.registry)
+        self.latency = Histogram("lens_http_request_duration_seconds",
+                                 "HTTP request latency, by method and route template.", ["method", "route"],
+                                 buckets=LATENCY_BUCKETS_S, registry=self.registry)
 
     def observe(self, method: str, route: str, status: int, seconds: float) -> None:
-        with self._lock:
-            key = (method, route, status)
-            self._requests[key] = self._requests.get(key, 0) + 1
-            self._latency.setdefault((method, route), _Histogram()).observe(seconds)
-
-    def render(self) -> list[str]:
-        with self._lock:
-            lines = [
-                "# HELP lens_http_requests_total HTTP requests handled, by method, route template and status.",
-                "# TYPE lens_http_requests_total counter",
-            ]
-            for (method, route, status), count in sorted(self._requests.items()):
-                lines.append(f"lens_http_requests_total{_labels(method=method, route=route, status=status)} {count}")
-            lines += [
-                "# HELP lens_http_request_duration_seconds HTTP request latency, by method and route template.",
-                "# TYPE lens_http_request_duration_seconds histogram",
-            ]
-            for (method, route), histogram in sorted(self._latency.items()):
-                cumulative = 0
-                for bound, count in zip(LATENCY_BUCKETS_S, histogram.buckets, strict=True):
-                    cumulative += count
-                    labels = _labels(method=method, route=route, le=repr(bound))
-                    lines.append(f"lens_http_request_duration_seconds_bucket{labels} {cumulative}")
-                labels = _labels(method=method, route=route, le="+Inf")
-                lines.append(f"lens_http_request_duration_seconds_bucket{labels} {histogram.count}")
-                labels = _labels(method=method, route=route)
-                lines.append(f"lens_http_request_duration_seconds_sum{labels} {histogram.total_s!r}")
-                lines.append(f"lens_http_request_duration_seconds_count{labels} {histogram.count}")
-        return lines
+        method = method if method in KNOWN_METHODS else "other"
+        self.requests.labels(method, route, str(status)).inc()
+        self.latency.labels(method, route).observe(seconds)
 
 
-def gauge_lines(name: str, help_text: str, samples: Iterable[tuple[dict[str, str], int]]) -> list[str]:
-    """Text exposition of one gauge family."""
-    lines = [f"# HELP {name} {help_text}", f"# TYPE {name} gauge"]
-    lines += [f"{name}{_labels(**labels)} {value}" for labels, value in samples]
-    return lines
+class JobStoreCollector:
+    """`lens_jobs{kind, state}` and `lens_scenes{validation}`: two GROUP BY counts per scrape (the jobs one is
+    served by the index `ix_jobs_state_kind`)."""
 
+    def __init__(self, db: Database) -> None:
+        self.db = db
 
-def _labels(**labels: object) -> str:
-    def escape(value: object) -> str:
-        return str(value).replace("\\", "\\\\").replace("\n", "\\n").replace('"', '\\"')
+    @staticmethod
+    def _families() -> tuple[GaugeMetricFamily, GaugeMetricFamily]:
+        return (GaugeMetricFamily("lens_jobs", "Jobs in the job store, by kind and state.", labels=["kind", "state"]),
+                GaugeMetricFamily("lens_scenes", "Scenes, by validation status.", labels=["validation"]))
 
-    return "{" + ",".join(f'{name}="{escape(value)}"' for name, value in labels.items()) + "}"
+    def describe(self) -> list[GaugeMetricFamily]:
+        return list(self._families())
+
+    def collect(self) -> Iterator[GaugeMetricFamily]:
+        jobs_family, scenes_family = self._families()
+        with self.db.sessions() as session:
+            jobs = session.execute(select(Job.kind, Job.state, func.count()).group_by(Job.kind, Job.state)).all()
+            scenes = session.execute(
+                select(Scene.validation_status, func.count()).group_by(Scene.validation_status)).all()
+        for kind, state, count in jobs:
+            jobs_family.add_metric([kind, state], count)
+        for validation, count in scenes:
+            scenes_family.add_metric([validation], count)
+        yield from (jobs_family, scenes_family)
 
 
 class MetricsMiddleware:
@@ -109,5 +96,5 @@ class MetricsMiddleware:
             await self.app(scope, receive, send_and_record)
         finally:
             route = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
+            template = getattr(route, "path", None) or UNMATCHED_ROUTE
             self.metrics.observe(scope["method"], template, status, time.perf_counter() - start)

@@ -8,6 +8,8 @@ import sys
 
 import pytest
 from farm_servers import REPO_ROOT
+from prometheus_client import CONTENT_TYPE_LATEST
+from prometheus_client.parser import text_string_to_metric_families
 from pydantic import ValidationError
 
 from services.settings import DEFAULT_SECRET, Settings
@@ -36,16 +38,20 @@ def test_readyz_is_503_when_the_broker_is_down(no_broker_api):
 
 
 def _sample(text: str, name: str, **labels: str) -> float:
-    wanted = ",".join(f'{key}="{value}"' for key, value in labels.items())
-    match = re.search(rf"^{re.escape(name)}{{{re.escape(wanted)}}} (\S+)$", text, re.MULTILINE)
-    return float(match.group(1)) if match else 0.0
+    """The value of sample `name` with exactly `labels` in a text exposition (parsed by prometheus_client), 0 when
+    there is none."""
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and sample.labels == labels:
+                return sample.value
+    return 0.0
 
 
 def test_metrics_count_requests_and_jobs(api):
     labels = {"method": "GET", "route": "/v1/jobs/{job_id}", "status": "404"}
     before = api.client.get("/metrics")
     assert before.status_code == 200
-    assert before.headers["content-type"].startswith("text/plain; version=0.0.4")
+    assert before.headers["content-type"] == CONTENT_TYPE_LATEST  # prometheus_client's text exposition
     for _ in range(3):
         api.client.get("/v1/jobs/nope")
     after = api.client.get("/metrics").text

@@ -43,7 +43,7 @@ from services.storage.keys import (
 )
 from services.storage.manifest import write_manifest
 from workers import faults, jobstate
-from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason
+from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason, transient_reason
 from workers.job_requests import checkpoint_location, poses_location, render_settings
 from workers.leases import LeaseKeeper
 
@@ -251,6 +251,7 @@ class ChunkTask(JobTask):
         with ctx.session() as session:
             jobstate.end_chunk(session, ctx.job_id, ctx.payload.chunk_index, JobState.failed, utcnow(),
                                failure.message, worker=self.owner(ctx))
+        ctx.services.metrics.chunk_failures.labels(failure.reason).inc()
         super().failed(ctx, failure)
 
     def owner(self, ctx: JobContext) -> str | None:
@@ -272,6 +273,7 @@ class ChunkTask(JobTask):
                 ctx.info(f"{self.describe(ctx)} attempt {ctx.chunk.attempts} failed ({message}) after it was "
                          "handed to another worker")
                 return
+            ctx.services.metrics.chunk_failures.labels(reason or transient_reason(exc)).inc()
             delay = ctx.settings.retry_delay_s * 2 ** (ctx.chunk.attempts - 1)
             ctx.info(f"{self.describe(ctx)} attempt {ctx.chunk.attempts} failed ({message}); retry in {delay:.1f} s")
             raise self.retry(countdown=delay, max_retries=None) from exc
@@ -283,7 +285,7 @@ class ChunkTask(JobTask):
 def render_chunk(ctx: JobContext) -> Outcome:
     """Render the chunk's views that are not stored yet, counting each one (and seeing a cancel) as it lands."""
     began = time.time()
-    chunk, store = ctx.chunk, ctx.store
+    chunk, store, metrics = ctx.chunk, ctx.store, ctx.services.metrics
     faults.before_chunk(ctx.settings, ctx.job_id, chunk.index)
     timer = time.perf_counter()
     query = ctx.services.queries.get(render_query_key(ctx.job_id))
@@ -306,6 +308,8 @@ def render_chunk(ctx: JobContext) -> Outcome:
         store_s += time.perf_counter() - timer
         timer = time.perf_counter()
         rendered += 1
+        camera = query.intrinsics[index]
+        metrics.view_rendered(camera.width, camera.height)
         ctx.advance_chunk()  # lease + progress + the cancel flag, one transaction
         bookkeeping_s += time.perf_counter() - timer
     sent_at = ctx.task.request.get(SENT_AT_HEADER)
@@ -317,6 +321,7 @@ def render_chunk(ctx: JobContext) -> Outcome:
         "bookkeeping_s": bookkeeping_s,
     }
     store.put_bytes(chunk_report_key(ctx.job_id, chunk.index), json.dumps(report).encode(), "application/json")
+    metrics.chunk_duration.observe(report["views_done_at"] - began)
     ctx.info(f"{ctx.task.describe(ctx)}: {rendered} rendered, {len(keys) - rendered} already stored, "
              f"{render_s:.2f} s rendering")
     return Outcome.continues

@@ -7,14 +7,13 @@ from collections.abc import Callable
 
 from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
-from fastapi.responses import JSONResponse, PlainTextResponse
+from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel
-from sqlalchemy import func, select
 
 from services.api.deps import ApiKeyDep, ServicesDep
 from services.api.errors import ERROR_RESPONSES
-from services.api.metrics import CONTENT_TYPE, gauge_lines
-from services.db import Job, Scene
+from services.api.metrics import CONTENT_TYPE
+from services.prometheus import exposition
 
 router = APIRouter()
 
@@ -62,22 +61,15 @@ def readyz(services: ServicesDep) -> JSONResponse:
     return JSONResponse(body.model_dump(mode="json"), status_code=200 if ready else 503)
 
 
-def _store_gauges(services: ServicesDep) -> list[str]:
-    with services.db.sessions() as session:
-        jobs = session.execute(select(Job.kind, Job.state, func.count()).group_by(Job.kind, Job.state)).all()
-        scenes = session.execute(select(Scene.validation_status, func.count()).group_by(Scene.validation_status)).all()
-    return gauge_lines(
-        "lens_jobs", "Jobs in the job store, by kind and state.", [({"kind": k, "state": s}, n) for k, s, n in jobs]
-    ) + gauge_lines("lens_scenes", "Scenes, by validation status.", [({"validation": v}, n) for v, n in scenes])
-
-
 @router.get(
     "/metrics",
     response_class=PlainTextResponse,
     responses={401: ERROR_RESPONSES[401]},
     tags=["health"],
 )
-async def metrics(services: ServicesDep, key: ApiKeyDep) -> PlainTextResponse:
-    """Prometheus metrics (needs an API key: configure the scrape job with `authorization: credentials`)."""
-    lines = services.metrics.render() + await run_in_threadpool(_store_gauges, services)
-    return PlainTextResponse("\n".join(lines) + "\n", media_type=CONTENT_TYPE)
+async def metrics(services: ServicesDep, key: ApiKeyDep) -> Response:
+    """Prometheus metrics (needs an API key: configure the scrape job with `authorization: credentials`): requests
+    by route and status, latency histograms, jobs by kind and state, scenes, queue depths. Under several uvicorn
+    workers (`lens serve --workers N`) every process's counts are summed, whichever process answers."""
+    body = await run_in_threadpool(exposition, services.metrics.registry, services.scrape_collectors)
+    return Response(body, media_type=CONTENT_TYPE)
