@@ -44,6 +44,15 @@ from lens_client.errors import (
     WaitTimeout,
     error_for,
 )
+from lens_client.events import (
+    EVENT_STREAM,
+    NO_STREAM_STATUSES,
+    EventsUnavailable,
+    apply_event,
+    decode,
+    is_terminal,
+    parse_stream,
+)
 from lens_client.models import (
     Artifact,
     ArtifactList,
@@ -277,24 +286,90 @@ class LensClient:
         return Job.model_validate_json(response.content)
 
     def wait_for_job(self, job_id: str, timeout: float | None = None, poll: float = 1.0,
-                     on_update: Callable[[Job], None] | None = None, raise_on_failure: bool = False) -> Job:
-        """Poll the job every `poll` seconds until it succeeds, fails or is cancelled, and return it.
+                     on_update: Callable[[Job], None] | None = None, raise_on_failure: bool = False,
+                     on_event: Callable[[dict[str, Any]], None] | None = None, stream: bool = True) -> Job:
+        """Follow the job until it succeeds, fails or is cancelled, and return it.
 
-        `on_update` sees every poll (for progress bars). `WaitTimeout` after `timeout` seconds (None: no limit);
-        with `raise_on_failure`, a failed or cancelled job raises `JobFailed`.
+        It follows `GET /v1/jobs/{id}/events` (server-sent events; a dropped connection resumes with
+        `Last-Event-ID`) and polls every `poll` seconds instead where the stream is unavailable (an older server,
+        a proxy that strips it) or with `stream=False`. `on_update` sees the job after every event or poll (for
+        progress bars), `on_event` every event. `WaitTimeout` after `timeout` seconds (None: no limit); with
+        `raise_on_failure`, a failed or cancelled job raises `JobFailed`.
         """
         deadline = None if timeout is None else time.monotonic() + timeout
-        while True:
-            job = self.get_job(job_id)
-            if on_update is not None:
-                on_update(job)
-            if job.finished:
-                if raise_on_failure and job.state != JobState.succeeded:
-                    raise JobFailed(job)
-                return job
+        job = self.get_job(job_id)
+        if on_update is not None:
+            on_update(job)
+        if not job.finished and stream:
+            try:
+                job = self._follow_events(job, deadline, timeout, on_update, on_event)
+            except EventsUnavailable:
+                pass
+        while not job.finished:
             if deadline is not None and time.monotonic() + poll > deadline:
                 raise WaitTimeout(f"job {job_id}", timeout or 0.0, job)
             time.sleep(poll)
+            job = self.get_job(job_id)
+            if on_update is not None:
+                on_update(job)
+        if raise_on_failure and job.state != JobState.succeeded:
+            raise JobFailed(job)
+        return job
+
+    def iter_events(self, job_id: str, last_event_id: str | None = None,
+                    read_timeout_s: float | None = None) -> Iterator[dict[str, Any] | None]:
+        """The job's events over one connection of `GET /v1/jobs/{id}/events`, after `last_event_id`; None for
+        each heartbeat. Ends when the server closes the stream (after the terminal `state` event).
+
+        `EventsUnavailable` when the server has no stream (404 from an older server or a proxy, 405, 406, 501, a
+        5xx, an answer that is not text/event-stream); other errors raise as `ApiError`, the API's own 404 of an
+        unknown job (told apart by its message) as `NotFound`."""
+        headers = {"Accept": EVENT_STREAM, **({"Last-Event-ID": last_event_id} if last_event_id else {})}
+        timeout = httpx.Timeout(self._http.timeout.connect, read=read_timeout_s or self._http.timeout.read)
+        url = self._url(f"/v1/jobs/{_segment(job_id)}/events")
+        with self._http.stream("GET", url, headers=headers, timeout=timeout) as response:
+            content_type = response.headers.get("content-type", "")
+            if (response.status_code in NO_STREAM_STATUSES and not _names_the_job(response)) \
+                    or response.status_code >= 500:
+                raise EventsUnavailable(f"{response.status_code} from {url}")
+            if response.is_error:
+                response.read()
+                raise error_for(response)
+            if not content_type.startswith(EVENT_STREAM):
+                raise EventsUnavailable(f"{url} answered {content_type or 'no content type'}, not an event stream")
+            for message in parse_stream(response.iter_lines()):
+                yield None if message.data is None else decode(message)
+
+    def _follow_events(self, job: Job, deadline: float | None, timeout: float | None,
+                       on_update: Callable[[Job], None] | None,
+                       on_event: Callable[[dict[str, Any]], None] | None) -> Job:
+        """Follow the stream to the job's end, reconnecting after the last event seen; the final job record."""
+        last_id, failures = None, 0
+        while True:
+            remaining = None if deadline is None else deadline - time.monotonic()
+            if remaining is not None and remaining <= 0:
+                raise WaitTimeout(f"job {job.id}", timeout or 0.0, job)
+            read_timeout = None if remaining is None else max(min(remaining, self._http.timeout.read or remaining),
+                                                               0.05)
+            try:
+                for event in self.iter_events(job.id, last_id, read_timeout):
+                    if event is not None:
+                        last_id, failures = event["id"], 0
+                        job = apply_event(job, event)
+                        if on_event is not None:
+                            on_event(event)
+                        if on_update is not None:
+                            on_update(job)
+                        if is_terminal(event):
+                            return self.get_job(job.id)
+                    if deadline is not None and time.monotonic() > deadline:
+                        raise WaitTimeout(f"job {job.id}", timeout or 0.0, job)
+            except httpx.TransportError:
+                pass  # dropped or timed out: resume after `last_id` (the deadline is checked above)
+            failures += 1
+            if failures >= self.retry.attempts:
+                raise EventsUnavailable(f"the event stream of job {job.id} broke {failures} times")
+            time.sleep(self.retry.delay(failures))
 
     # ---- artifacts ---------------------------------------------------------------------------------------------
 
@@ -371,6 +446,19 @@ class LensClient:
             partial.discard()
             raise DownloadError(f"{partial.dest.name}: {size} bytes received, the artifact has {total}")
         return "again" if total is not None and size < total else "done"
+
+
+def _names_the_job(response: httpx.Response) -> bool:
+    """Whether a 404 is the API's own `not_found` of the job (the route exists), not a missing route."""
+    if response.status_code != 404:
+        return False
+    response.read()
+    try:
+        body = response.json()
+    except ValueError:
+        return False
+    message = body.get("error", {}).get("message", "") if isinstance(body, dict) else ""
+    return isinstance(message, str) and message.startswith("no job with id")
 
 
 def _segment(value: str) -> str:

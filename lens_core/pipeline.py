@@ -21,6 +21,7 @@ from lens_core.contact_sheet import contact_sheet, save_png
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
+from lens_core.events import EVENTS_FILE, EventLog, ProgressFn, nerf_budget_progress, output_items
 from lens_core.lens.plan import LensPlan, plan_virtual_views, save_plan
 from lens_core.lens.presets import lens_preset
 from lens_core.nerf.config import NerfConfig
@@ -33,6 +34,10 @@ from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
 
 SYNTHETIC_FOLDER = "lens_views"
+EVENT_STAGES = {"scene": "scene", "nerf": "nerf_train", "lens": "poses", "render": "render",
+                "regress": "train_regressor"}
+"""Stage names in events.jsonl: the farm's pipeline stages (services.contracts.PIPELINE_STAGES), so one reader
+follows a farm job and an embedded run alike."""
 
 
 @dataclass(frozen=True)
@@ -124,7 +129,8 @@ def scene_stage(scene: Scene, out: Path, progress: bool | None) -> tuple[Scene, 
     return _timed("scene", run)
 
 
-def nerf_stage(scene: Scene, out: Path, config: PipelineConfig) -> tuple[Trainer, StageRecord]:
+def nerf_stage(scene: Scene, out: Path, config: PipelineConfig,
+               on_progress: ProgressFn | None = None) -> tuple[Trainer, StageRecord]:
     """Train NeRF-W on the training frames within the time budget; evaluate on held-out ones."""
 
     def run():
@@ -135,7 +141,10 @@ def nerf_stage(scene: Scene, out: Path, config: PipelineConfig) -> tuple[Trainer
             )
         )
         trainer = Trainer(scene, nerf_config, out=out / "nerf", device=config.device, progress=config.progress)
-        result = trainer.fit()
+        result = trainer.fit(on_step=None if on_progress is None else nerf_budget_progress(nerf_config.train,
+                                                                                           on_progress))
+        if on_progress is not None:
+            on_progress(result.steps, result.steps)
         numbers = {"steps": result.steps, "train_rays_per_s": round(result.rays_per_second, 1)}
         if result.eval is not None:
             numbers["test_psnr_db"] = round(result.eval.psnr_db, 2)
@@ -160,7 +169,8 @@ def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig
     return _timed("lens", run)
 
 
-def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineConfig) -> tuple[Path, StageRecord]:
+def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineConfig,
+                 on_progress: ProgressFn | None = None) -> tuple[Path, StageRecord]:
     """Render every virtual view with the NeRF into a loadable synthetic dataset (transforms.json)."""
 
     def run():
@@ -179,6 +189,8 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
                 save_png(view.rgb, folder / name)
                 if k < 16:
                     thumbnails.append(view.rgb)
+                if on_progress is not None:
+                    on_progress(k + 1, len(query))
         manifest = write_transforms_json(folder / "transforms.json", query.names, query.poses, query.intrinsics,
                                          metric_scale=query.metric_scale)
         sheet = save_png(contact_sheet(thumbnails, columns=4), out / "lens_views_preview.png")
@@ -187,7 +199,8 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
     return _timed("render", run)
 
 
-def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: PipelineConfig) -> tuple[dict, StageRecord]:
+def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: PipelineConfig,
+                  on_progress: ProgressFn | None = None) -> tuple[dict, StageRecord]:
     """CoordiNet on real only, then on real + LENS views (LENS sec. 3.5), with equal budgets."""
 
     def run():
@@ -198,9 +211,13 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
         regress_config = base.replace(model=model, train=train)
         synthetic = load_scene(synthetic_dataset)
         errors = {}
-        for label, folder, extra in (("real", "regress_real", ()), ("real + LENS", "regress_lens", (synthetic,))):
+        runs = (("real", "regress_real", ()), ("real + LENS", "regress_lens", (synthetic,)))
+        for run_index, (label, folder, extra) in enumerate(runs):
+            # Both regressors as one count: run k's step s of n is k * n + s of len(runs) * n.
+            on_step = None if on_progress is None else (
+                lambda step, total, k=run_index: on_progress(k * total + step, len(runs) * total))
             trained = train_regressor(scene, extra, regress_config, out / folder, device=config.device,
-                                      progress=config.progress)
+                                      progress=config.progress, on_step=on_step)
             errors[label] = trained.test_errors
         cdf = out / "error_cdf.png"
         plot_error_cdf(errors, path=cdf, title=f"{scene.name}: CoordiNet test errors")
@@ -224,17 +241,49 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
     return _timed("regress", run)
 
 
-def run_pipeline(scene: Scene, out: Path, config: PipelineConfig) -> PipelineReport:
-    """NeRF-W, virtual cameras, their renders and CoordiNet for `scene`; returns the written report."""
+def run_pipeline(scene: Scene, out: Path, config: PipelineConfig, events: EventLog | None = None) -> PipelineReport:
+    """NeRF-W, virtual cameras, their renders and CoordiNet for `scene`; returns the written report.
+
+    Progress goes to `events` (default: `<out>/events.jsonl` and a bar per stage on stderr, see lens_core.events)."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    trainer, nerf_record = nerf_stage(scene, out, config)
-    plan, lens_record = lens_stage(scene, trainer, out, config)
-    dataset, render_record = render_stage(plan, trainer, out, config)
-    _, regress_record = regress_stage(scene, dataset.parent, out, config)
-    report = PipelineReport(stages=(nerf_record, lens_record, render_record, regress_record), out=out)
-    report.write()
+    own = events is None
+    log = events or EventLog(out / EVENTS_FILE, tuple(EVENT_STAGES[s] for s in ("nerf", "lens", "render", "regress")),
+                             progress=config.progress)
+    inner = dataclasses.replace(config, progress=False)  # the stage bars replace the steps' own
+    try:
+        if own:
+            log.state("running")
+        trainer, nerf_record = _logged(log, "nerf", out, lambda on: nerf_stage(scene, out, inner, on))
+        plan, lens_record = _logged(log, "lens", out, lambda on: lens_stage(scene, trainer, out, inner), total=1)
+        dataset, render_record = _logged(log, "render", out, lambda on: render_stage(plan, trainer, out, inner, on))
+        _, regress_record = _logged(log, "regress", out,
+                                    lambda on: regress_stage(scene, dataset.parent, out, inner, on))
+        report = PipelineReport(stages=(nerf_record, lens_record, render_record, regress_record), out=out)
+        report.write()
+        if own:
+            log.state("succeeded")
+    except BaseException as exc:
+        if own:
+            log.failed(exc)
+        raise
+    finally:
+        if own:
+            log.close()
     return report
+
+
+def _logged(log: EventLog, name: str, out: Path, run: Callable[[ProgressFn], tuple[object, StageRecord]],
+            total: int = 0) -> tuple[object, StageRecord]:
+    """Run one stage between its `stage` events, its progress to `log`, then announce its outputs."""
+    stage = EVENT_STAGES[name]
+    with log.stage(stage, total):
+        result, record = run(lambda done, count: log.step(stage, done, count))
+        if total:
+            log.step(stage, total, total)
+    items, size = output_items(out, record.outputs)
+    log.artifacts(stage, items, views=int(record.numbers.get("views", 0)), size=size)
+    return result, record
 
 
 def _is_indoor(scene: Scene) -> bool:
@@ -273,15 +322,24 @@ class DemoConfig:
 
 
 def run_demo(config: DemoConfig) -> PipelineReport:
-    """Run the pipeline on a freshly generated toy world."""
+    """Run the pipeline on a freshly generated toy world; events to `<out>/events.jsonl` (lens_core.events)."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     seed = config.pipeline.seed
-    world_scene = make_scene(config.world, n_train=config.n_train, n_test=config.n_test, width=config.width,
-                             height=config.height, seed=seed, test_heading=config.test_heading)
-    scene, scene_record = scene_stage(world_scene, out, config.pipeline.progress)
-    pipeline_config = dataclasses.replace(config.pipeline, lens_preset=config.pipeline.lens_preset or config.world)
-    pipeline = run_pipeline(scene, out, pipeline_config)
-    report = PipelineReport(stages=(scene_record, *pipeline.stages), out=out)
-    report.write()
+    stages = tuple(EVENT_STAGES.values())
+    with EventLog(out / EVENTS_FILE, stages, progress=config.pipeline.progress) as log:
+        log.state("running")
+        try:
+            world_scene = make_scene(config.world, n_train=config.n_train, n_test=config.n_test, width=config.width,
+                                     height=config.height, seed=seed, test_heading=config.test_heading)
+            scene, scene_record = _logged(log, "scene", out, lambda on: scene_stage(world_scene, out, False), total=1)
+            pipeline_config = dataclasses.replace(config.pipeline,
+                                                  lens_preset=config.pipeline.lens_preset or config.world)
+            pipeline = run_pipeline(scene, out, pipeline_config, events=log)
+            report = PipelineReport(stages=(scene_record, *pipeline.stages), out=out)
+            report.write()
+        except BaseException as exc:
+            log.failed(exc)
+            raise
+        log.state("succeeded")
     return report

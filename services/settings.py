@@ -37,6 +37,10 @@ class Settings(BaseSettings):
     """Region used to sign S3 requests."""
     presign_expiry_s: int = Field(3600, ge=1, le=7 * 24 * 3600)
     """Lifetime of presigned artifact URLs, seconds."""
+    events_poll_s: float = Field(0.5, gt=0, le=60)
+    """How often a job's event stream (`GET /v1/jobs/{id}/events`) reads the job store, seconds."""
+    events_heartbeat_s: float = Field(15.0, gt=0, le=300)
+    """Silence after which the event stream sends a keep-alive comment (proxies close idle streams), seconds."""
     broker_url: str = "redis://127.0.0.1:6379/0"
     """Celery broker (Redis URL)."""
     broker_key_prefix: str = ""

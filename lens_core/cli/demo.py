@@ -21,17 +21,22 @@ from lens_core.heap import keep_buffers_in_heap
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for the world and every random step.")
 @click.option("--nerf-seconds", type=click.FloatRange(min=1), default=None,
               help="Wall-time budget for NeRF-W training (default: the demo preset's).")
-def demo(out: Path, world: str, test_heading: str, seed: int, nerf_seconds: float | None) -> None:
+@click.option("--progress/--no-progress", default=None,
+              help="A progress bar per stage with ETA on stderr [default: when stderr is a terminal].")
+def demo(out: Path, world: str, test_heading: str, seed: int, nerf_seconds: float | None,
+         progress: bool | None) -> None:
     """Run the LENS pipeline on a procedural toy world: local files only, no services.
 
-    Writes the scene, every stage's outputs and report.md under --out.
+    Writes the scene, every stage's outputs and report.md under --out, and every event (state, stage, progress,
+    artifacts; the farm's event shape) to --out/events.jsonl as it happens: `tail -f` it to follow a run.
     """
     from lens_core.pipeline import DemoConfig, run_demo  # torch is imported only when the demo runs
 
     keep_buffers_in_heap()  # renders and training reuse their large buffers (lens_core.heap)
 
     pipeline = DemoConfig().pipeline
-    pipeline = dataclasses.replace(pipeline, seed=seed, nerf_seconds=nerf_seconds or pipeline.nerf_seconds)
+    pipeline = dataclasses.replace(pipeline, seed=seed, nerf_seconds=nerf_seconds or pipeline.nerf_seconds,
+                                   progress=progress)
     report = run_demo(DemoConfig(out=out, world=world, test_heading=test_heading, pipeline=pipeline))
     click.echo(report.to_markdown())
     click.echo(f"report: {out / 'report.md'}")

@@ -27,11 +27,15 @@ from lens_core.heap import keep_buffers_in_heap
 @click.option("--regress-epochs", type=click.IntRange(min=1), default=20, show_default=True,
               help="CoordiNet epochs for each of the two regressors.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for every random step.")
+@click.option("--progress/--no-progress", default=None,
+              help="A progress bar per stage with ETA on stderr [default: when stderr is a terminal].")
 def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_seconds: float, lens_preset: str | None,
-             ratio: float | None, resolution: int | None, regress_epochs: int, seed: int) -> None:
+             ratio: float | None, resolution: int | None, regress_epochs: int, seed: int,
+             progress: bool | None) -> None:
     """Train NeRF-W on SCENE, place and render LENS views, then CoordiNet on real vs real + LENS.
 
-    Writes report.md (a table of every stage) and the error CDF plot under --out.
+    Writes report.md (a table of every stage) and the error CDF plot under --out, and every event (state, stage,
+    progress, artifacts; the farm's event shape) to --out/events.jsonl as it happens.
     """
     from lens_core.pipeline import PipelineConfig, run_pipeline  # torch is imported only when this runs
 
@@ -43,7 +47,7 @@ def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_seconds: float,
         raise click.ClickException(str(exc)) from None
     overrides = {k: v for k, v in (("views_per_image", ratio), ("resolution", resolution)) if v is not None}
     config = PipelineConfig(nerf_preset=nerf_preset, nerf_seconds=nerf_seconds, lens_preset=lens_preset,
-                            lens_overrides=overrides, regress_epochs=regress_epochs, seed=seed)
+                            lens_overrides=overrides, regress_epochs=regress_epochs, seed=seed, progress=progress)
     report = run_pipeline(scene, out, config)
     click.echo(report.to_markdown())
     click.echo(f"report: {out / 'report.md'}")

@@ -233,10 +233,11 @@ class Trainer:
             group["lr"] = lr
 
     # ---- the loop -----------------------------------------------------------------------
-    def fit(self, final_eval: bool = True) -> TrainResult:
+    def fit(self, final_eval: bool = True, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
         """Train, checkpoint and evaluate as configured; returns a summary.
 
-        final_eval=False skips the held-out evaluation at the end (result.eval is then None).
+        final_eval=False skips the held-out evaluation at the end (result.eval is then None). on_step(step,
+        elapsed_s) after every step (progress reports).
         """
         tc = self.config.train
         start_rays, session_time = self.rays_trained, 0.0
@@ -248,6 +249,8 @@ class Trainer:
             self.elapsed += spent
             session_time += spent
             bar.update(1)
+            if on_step is not None:
+                on_step(self.step, self.elapsed)
             bar.set_postfix(loss=f"{float(loss.total.detach()):.4f}", psnr=f"{psnr(float(loss.mse)):.2f}")
             if tc.eval_every and self.step % tc.eval_every == 0 and self.step < tc.iterations:
                 self._record(self.evaluate())

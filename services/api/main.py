@@ -16,7 +16,7 @@ from services.api.deps import AppServices
 from services.api.errors import install_error_handlers
 from services.api.limits import BodyLimitMiddleware, RouteLimit
 from services.api.metrics import MetricsMiddleware
-from services.api.routes import artifacts, dashboard, health, jobs, scenes
+from services.api.routes import artifacts, dashboard, events, health, jobs, scenes
 from services.api.schemas.scenes import SceneFromUri
 from services.db.session import check_current
 from services.settings import Settings, load_settings
@@ -59,6 +59,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(jobs.router)
+    app.include_router(events.router)
     app.include_router(artifacts.router)
     app.include_router(dashboard.router)
     _document_schemas(app, (SceneFromUri,))

@@ -94,7 +94,7 @@ def status(job_id: str | None, state: str | None, kind: str | None, scene_id: st
 
 
 class JobProgress:
-    """tqdm bars that follow a job as it is polled: one bar per stage ("[2/4] poses")."""
+    """tqdm bars that follow a job as its events come (or as it is polled): one bar per stage ("[2/4] poses")."""
 
     def __init__(self, enabled: bool) -> None:
         self.enabled = enabled
@@ -158,7 +158,8 @@ def wait_options(function):
         click.option("--timeout", type=click.FloatRange(min=0), default=None,
                      help="Give up after this many seconds (exit 124) [default: wait as long as it takes]."),
         click.option("--poll", type=click.FloatRange(min=0.05), default=1.0, show_default=True,
-                     help="Seconds between polls of the job."),
+                     help="Seconds between polls where the server has no event stream (the job's events are "
+                          "followed otherwise)."),
         progress_option,
     ]
     for option in reversed(options):
@@ -173,6 +174,9 @@ def wait_options(function):
 def wait(job_id: str, timeout: float | None, poll: float, progress: bool | None, url: str, api_key: str | None,
          as_json: bool) -> None:
     """Wait for JOB_ID to finish, with a progress bar per stage.
+
+    Follows the job's server-sent events (GET /v1/jobs/{id}/events), resuming a dropped connection where it
+    broke; polls every --poll seconds where the stream is unavailable (an older server, a proxy that strips it).
 
     Exit status: 0 when the job succeeded, 1 when it failed or was cancelled, 124 when --timeout ran out.
     """

@@ -187,6 +187,8 @@ class FinishedJob:
     id: str
     scene_id: str
     wall_s: float
+    events: tuple[dict, ...] = ()
+    """Every event `wait_for_job` received while the job ran (GET /v1/jobs/{id}/events)."""
 
 
 def finished_pipeline(request: pytest.FixtureRequest, farm: MiniFarm, scene_id: str) -> FinishedJob:
@@ -194,11 +196,13 @@ def finished_pipeline(request: pytest.FixtureRequest, farm: MiniFarm, scene_id: 
     stash = request.config.stash
     if _PIPELINE not in stash:
         started = time.monotonic()
+        events: list[dict] = []
         with farm.client() as client:
             job = client.create_job(pipeline_body(scene_id))
-            job = client.wait_for_job(job.id, timeout=PIPELINE_TIMEOUT_S, poll=0.2)
+            # wait_for_job follows the job's event stream (it polls only where the stream is unavailable).
+            job = client.wait_for_job(job.id, timeout=PIPELINE_TIMEOUT_S, poll=0.2, on_event=events.append)
         assert job.state == "succeeded", f"{job}\n{farm.logs()}"
-        stash[_PIPELINE] = FinishedJob(job.id, scene_id, time.monotonic() - started)
+        stash[_PIPELINE] = FinishedJob(job.id, scene_id, time.monotonic() - started, tuple(events))
     return stash[_PIPELINE]
 
 

@@ -160,8 +160,89 @@
       page.timers.forEach(clearTimeout);
       page.urls.forEach((u) => URL.revokeObjectURL(u));
     }
-    page = { alive: true, timers: [], urls: [] };
+    if (page) page.aborts.forEach((controller) => controller.abort());
+    page = { alive: true, timers: [], urls: [], aborts: [] };
     return page;
+  }
+
+  const sleep = (ms) => new Promise((resolve) => setTimeout(resolve, ms));
+
+  // Follow a job's server-sent events (GET /v1/jobs/{id}/events). fetch, not EventSource: EventSource cannot send
+  // the API key. `onEvent(event)` sees every event; a dropped stream resumes with Last-Event-ID. Resolves true when
+  // the job's terminal event came (or the page was left), false when the stream is unavailable (an older server,
+  // a proxy that strips it, a stream that keeps breaking): the caller polls instead.
+  async function followEvents(owner, jobId, onEvent) {
+    let lastId = null;
+    let failures = 0;
+    while (owner.alive && failures < 3) {
+      const controller = new AbortController();
+      owner.aborts.push(controller);
+      const headers = { Accept: "text/event-stream", ...(lastId ? { "Last-Event-ID": lastId } : {}) };
+      let response;
+      try {
+        response = await authorizedFetch(`/v1/jobs/${encodeURIComponent(jobId)}/events`,
+          { headers, signal: controller.signal });
+      } catch (err) {
+        if (!owner.alive || (err instanceof ApiFailure && err.status === 401)) return true;
+        if (err instanceof ApiFailure && [404, 405, 406, 501].includes(err.status)) return false;
+        failures += 1;
+        await sleep(1000 * failures);
+        continue;
+      }
+      if (!(response.headers.get("content-type") || "").startsWith("text/event-stream")) return false;
+      const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
+      let buffer = "";
+      let data = [];
+      let id = null;
+      try {
+        for (;;) {
+          const { value, done } = await reader.read();
+          if (done) break;
+          buffer += value;
+          let newline;
+          while ((newline = buffer.indexOf("\n")) >= 0) {
+            const line = buffer.slice(0, newline).replace(/\r$/, "");
+            buffer = buffer.slice(newline + 1);
+            if (line === "") {
+              if (data.length) {
+                const event = JSON.parse(data.join("\n"));
+                lastId = id ?? event.id;
+                failures = 0;
+                onEvent(event);
+                if (event.type === "state" && TERMINAL.has(event.state)) return true;
+              }
+              data = [];
+              continue;
+            }
+            if (line.startsWith(":")) continue;
+            const colon = line.indexOf(":");
+            const field = colon < 0 ? line : line.slice(0, colon);
+            const text = colon < 0 ? "" : line.slice(colon + 1).replace(/^ /, "");
+            if (field === "data") data.push(text);
+            else if (field === "id") id = text;
+          }
+        }
+      } catch (_) { /* the stream broke: resume after lastId */ }
+      if (!owner.alive) return true;
+      failures += 1;
+      await sleep(1000 * failures);
+    }
+    return !owner.alive;
+  }
+
+  // `step` at most once at a time: calls while it runs make one more run afterwards (events come faster than
+  // a page refresh).
+  function coalesced(step) {
+    let running = null;
+    let again = false;
+    const run = async () => {
+      if (running) { again = true; return running; }
+      running = (async () => {
+        do { again = false; await step(); } while (again);
+      })();
+      try { await running; } finally { running = null; }
+    };
+    return run;
   }
 
   // Run `step` now and then every `ms` while the page is shown; errors show in `status` and polling goes on.
@@ -346,7 +427,7 @@
           el("td", {}, el("button", { type: "button", onclick: () => downloadArtifact(a, owner), text: "download" }))))));
     }
 
-    poll(owner, POLL_MS, async () => {
+    const refresh = async () => {
       const job = await api(`/v1/jobs/${encodeURIComponent(jobId)}`);
       title.textContent = `${job.kind} job ${job.id}`;
       summary.replaceChildren(jobFacts(job, owner, onCancel));
@@ -360,7 +441,29 @@
       if (changed || (!TERMINAL.has(job.state) && ticks % ARTIFACT_EVERY === 0)) await refreshArtifacts();
       ticks += 1;
       return !TERMINAL.has(job.state);
-    }, status);
+    };
+
+    // Pushed: every event of the job's stream refreshes the page (one refresh at a time); polled every POLL_MS
+    // where the stream is unavailable. `data-live` on the summary says which (events | polling | done).
+    (async () => {
+      let running = true;
+      try { running = await refresh(); } catch (err) { status.textContent = `could not refresh: ${err.message}`; }
+      if (!running || !owner.alive) { summary.dataset.live = "done"; return; }
+      summary.dataset.live = "events";
+      const update = coalesced(async () => {
+        try { await refresh(); status.textContent = ""; } catch (err) {
+          status.textContent = `could not refresh: ${err.message}`;
+        }
+      });
+      if (await followEvents(owner, jobId, update)) {
+        await update();
+        summary.dataset.live = "done";
+        return;
+      }
+      if (!owner.alive) return;
+      summary.dataset.live = "polling";
+      poll(owner, POLL_MS, refresh, status);
+    })();
   }
 
   function renderScene(view, sceneId) {

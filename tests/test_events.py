@@ -1,0 +1,71 @@
+"""lens_core.events: the JSONL event log of embedded runs (one flushed line per event) and its progress bars
+(on a terminal only, unless asked for)."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import pytest
+
+from lens_core.events import COMMON_FIELDS, EVENT_FIELDS, EventLog, read_events
+
+
+class Terminal(io.StringIO):
+    """A stream that says it is a terminal, as stderr does in an interactive shell."""
+
+    def isatty(self) -> bool:
+        return True
+
+
+def test_each_event_is_on_disk_as_soon_as_it_is_emitted(tmp_path):
+    path = tmp_path / "events.jsonl"
+    with EventLog(path, ("scene", "nerf_train"), progress=False) as log:
+        log.state("running")
+        log.start_stage("scene", total=2)
+        # Read by another file handle while the log is still open: flushed, one object a line.
+        lines = path.read_text().splitlines()
+        assert [json.loads(line)["type"] for line in lines] == ["state", "stage"]
+        log.step("scene", 1, 2)
+        log.end_stage("scene")
+        log.artifacts("scene", [{"key": "scene/x.json", "name": "scene", "kind": "file", "size": 3}], size=3)
+    events = read_events(path)
+    for event in events:
+        assert set(event) == set(COMMON_FIELDS) | set(EVENT_FIELDS[event["type"]])
+    # end_stage completes the progress as the farm's finish_stage does: 1/2 told, then 2/2.
+    assert [(e["done"], e["total"], e["fraction"]) for e in events if e["type"] == "progress"] == [
+        (1, 2, 0.5), (2, 2, 1.0)]
+    assert [e["position"] for e in events if e["type"] == "stage"] == [0, 0]
+    assert events[-1]["count"] == 1 and events[-1]["bytes"] == 3
+
+
+def test_progress_events_are_paced_by_whole_percent(tmp_path):
+    with EventLog(tmp_path / "events.jsonl", ("render",), progress=False) as log:
+        log.start_stage("render", total=1000)
+        for done in range(1, 1001):
+            log.step("render", done, 1000)
+    progress = [e for e in read_events(tmp_path / "events.jsonl") if e["type"] == "progress"]
+    # done = 1 (the first, 0%), then the first done of each whole percent 1..100 (10, 20, ..., 1000): 1 + 100.
+    assert len(progress) == 101
+    assert [e["done"] for e in progress[:3]] == [1, 10, 20] and progress[-1]["done"] == 1000
+
+
+@pytest.mark.parametrize(("progress", "terminal", "shown"), [
+    (None, False, False),  # piped (CI, nohup, docker logs): quiet
+    (None, True, True),  # a terminal: bars
+    (True, False, True),  # --progress: bars even when piped
+    (False, True, False),  # --no-progress
+])
+def test_bars_show_on_a_terminal_or_when_asked(tmp_path, progress, terminal, shown):
+    stream = Terminal() if terminal else io.StringIO()
+    with EventLog(tmp_path / "events.jsonl", ("nerf_train", "render"), progress=progress, stream=stream) as log:
+        log.start_stage("render", total=4)
+        for done in range(1, 5):
+            log.step("render", done, 4)
+    text = stream.getvalue()
+    if shown:
+        # tqdm's bar: the stage title with its position, the count and [elapsed<remaining] (the ETA).
+        assert "[2/2] render" in text and "4/4 [" in text and "<" in text
+    else:
+        assert text == ""
+    assert len(read_events(tmp_path / "events.jsonl")) == 1 + 4  # stage running + 4 progress, either way
