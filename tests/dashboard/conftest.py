@@ -7,4 +7,4 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "client"))
 
-from minifarm import farm, pipeline_job, scene_id  # noqa: E402, F401  (pytest fixtures, found by name)
+from minifarm import farm, idle, pipeline_job, scene_id  # noqa: E402, F401  (pytest fixtures, found by name)

@@ -146,3 +146,28 @@ def test_dashboard_in_headless_chromium(farm, pipeline_job, browser_page):
     page.wait_for_selector("#login:not([hidden])")
     assert page.evaluate("sessionStorage.getItem('lens.apiKey')") is None
     assert problems == []
+
+
+def test_the_job_page_follows_the_event_stream(idle, browser_page):
+    # On the API with no worker the job stays queued, so the page is surely following it when it is cancelled.
+    page, problems = browser_page
+    requests = []
+    page.on("request", lambda request: requests.append(request.url))
+    job_id = idle.queued_job()
+    page.goto(f"{idle.url}/")
+    page.fill("#api-key", idle.key)
+    page.click("#login button[type=submit]")
+    page.goto(f"{idle.url}/#/jobs/{job_id}")
+    page.wait_for_selector('#summary[data-live="events"]', timeout=WAIT_MS)
+    assert page.locator("#summary .state-queued").count() >= 1
+    reads = sum(url.endswith(f"/v1/jobs/{job_id}") for url in requests)
+    with idle.client() as client:
+        client.cancel_job(job_id)
+    # The stream's `state cancelled` event refreshes the page (no timer runs while the stream is open) and ends it.
+    page.wait_for_selector('#summary[data-live="done"]', timeout=WAIT_MS)
+    assert page.locator("#summary .state-cancelled").count() >= 1
+    assert sum(url.endswith(f"/v1/jobs/{job_id}/events") for url in requests) == 1
+    # One read before the stream, then one per event (the cancel: stage cancelled is not sent for a stage that
+    # never ran, so `state cancelled` only) and the last one: far fewer than 1 s polls would make over the wait.
+    assert sum(url.endswith(f"/v1/jobs/{job_id}") for url in requests) - reads <= 3
+    assert not problems, problems
