@@ -3,7 +3,7 @@
 #   cp .env.example .env && $EDITOR .env        # every secret is required; nothing has a default
 #   docker compose up -d --build                # one GPU: gpu-worker-0 only
 #   docker compose --profile multi-gpu up -d    # two GPUs: gpu-worker-0 and gpu-worker-1
-#   docker compose --profile monitoring up -d   # adds Flower on 127.0.0.1:5555
+#   docker compose --profile monitoring up -d   # adds Prometheus (127.0.0.1:9090), Grafana (127.0.0.1:3000), Flower
 #   docker compose exec api lens admin create-key --name me
 #
 # One service per GPU: `docker compose up --scale` copies a service with the same device reservation, so it cannot
@@ -32,6 +32,7 @@ x-worker-env: &worker-env
   LENS_HEARTBEAT_INTERVAL_S: "5"
   LENS_HEARTBEAT_MAX_AGE_S: "60"
   LENS_TORCH_THREADS: "1"
+  LENS_METRICS_PORT: "9808"  # each worker's Prometheus metrics (the `prometheus` service scrapes them)
 
 x-worker-healthcheck: &worker-healthcheck
   test: ["CMD", "python", "-m", "workers.health", "/tmp/lens-worker.alive", "--max-age", "60"]
@@ -245,7 +246,55 @@ services:
       redis:
         condition: service_healthy
 
+  # Profile monitoring: Prometheus scrapes the API and every worker (deploy/prometheus/prometheus.yml); Grafana shows
+  # the provisioned LENS dashboard (deploy/grafana). Both on the host's loopback only (ssh -L 3000:127.0.0.1:3000).
+  prometheus:
+    image: prom/prometheus:v3.5.0
+    profiles: [monitoring]
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus",
+              "--storage.tsdb.retention.time=${PROMETHEUS_RETENTION:-15d}"]
+    configs:
+      - source: prometheus-config
+        target: /etc/prometheus/prometheus.yml
+      - source: prometheus-api-key
+        target: /etc/prometheus/lens-api-key
+    volumes:
+      - prometheus-data:/prometheus
+    ports:
+      - "127.0.0.1:${PROMETHEUS_PORT:-9090}:9090"
+    restart: unless-stopped
+    healthcheck:
+      test: ["CMD", "wget", "-q", "-O", "/dev/null", "http://127.0.0.1:9090/-/ready"]
+      interval: 10s
+      timeout: 5s
+      retries: 10
+
+  grafana:
+    image: grafana/grafana:12.1.1
+    profiles: [monitoring]
+    environment:
+      GF_SECURITY_ADMIN_USER: admin
+      GF_SECURITY_ADMIN_PASSWORD: ${GRAFANA_ADMIN_PASSWORD:?set GRAFANA_ADMIN_PASSWORD in .env}
+      GF_USERS_ALLOW_SIGN_UP: "false"
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /etc/grafana/dashboards/lens-farm.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/etc/grafana/dashboards:ro
+      - grafana-data:/var/lib/grafana
+    ports:
+      - "127.0.0.1:${GRAFANA_PORT:-3000}:3000"
+    restart: unless-stopped
+    depends_on:
+      prometheus:
+        condition: service_healthy
+
 configs:
+  prometheus-config:
+    file: ./deploy/prometheus/prometheus.yml
+  prometheus-api-key:
+    # An API key for the scrape (`docker compose exec api lens admin create-key --name prometheus`); until it is
+    # set the lens-api target answers 401 (up == 0) while the workers are scraped.
+    content: ${LENS_METRICS_API_KEY:-no-key-set}
   seaweedfs-s3:
     content: |
       {
@@ -263,3 +312,5 @@ volumes:
   postgres-data:
   redis-data:
   seaweedfs-data:
+  prometheus-data:
+  grafana-data:

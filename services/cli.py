@@ -181,7 +181,10 @@ def revision_command(message: str) -> None:
 @click.option("--port", default=8000, show_default=True, type=int)
 @click.option("--workers", default=1, show_default=True, type=click.IntRange(1, 64), help="uvicorn processes.")
 @click.option("--log-level", default="info", show_default=True)
-def serve(host: str, port: int, workers: int, log_level: str) -> None:
+@click.option("--timeout-worker-healthcheck", default=30, show_default=True, type=click.IntRange(1, 3600),
+              help="Seconds a uvicorn process may take to answer the supervisor's ping before it is replaced "
+              "(uvicorn's 5 s replaces processes still importing on a loaded machine, again and again).")
+def serve(host: str, port: int, workers: int, log_level: str, timeout_worker_healthcheck: int) -> None:
     """Serve the farm API (settings from LENS_* variables).
 
     With several workers, /metrics sums every process's counts: they share PROMETHEUS_MULTIPROC_DIR (the
@@ -193,7 +196,8 @@ def serve(host: str, port: int, workers: int, log_level: str) -> None:
     _settings()  # fail fast, with a readable message, before uvicorn starts
     with multiprocess_mode(workers):
         uvicorn.run(
-            "services.api.main:create_app", factory=True, host=host, port=port, workers=workers, log_level=log_level
+            "services.api.main:create_app", factory=True, host=host, port=port, workers=workers, log_level=log_level,
+            timeout_worker_healthcheck=timeout_worker_healthcheck,
         )
 
 

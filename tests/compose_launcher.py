@@ -10,7 +10,8 @@ container would see its network and volumes:
 - endpoints: LENS_BROKER_URL, LENS_DATABASE_URL and LENS_S3_ENDPOINT_URL must name the compose services redis,
   postgres and seaweedfs; they become the test's Redis, database and moto URLs (`LocalEndpoints`);
 - container paths (`/var/lib/lens`, `/tmp`) in arguments, variables and health checks become a folder per service;
-- the container port a service publishes becomes a free loopback port (`--host 0.0.0.0` becomes 127.0.0.1);
+- the container port a service publishes becomes a free loopback port (`--host 0.0.0.0` becomes 127.0.0.1), and
+  so does a worker's metrics port (`LENS_METRICS_PORT`, on 127.0.0.1);
 - `lens`, `uvicorn` and `python` are this virtualenv's.
 
 Start order follows `depends_on`: a dependency on an infrastructure service is met by the test's own process; on an
@@ -49,6 +50,7 @@ TEST_ENV_FILE = {
     "REDIS_PASSWORD": "compose-test-redis",
     "S3_ACCESS_KEY": "testing",
     "S3_SECRET_KEY": "testing",
+    "GRAFANA_ADMIN_PASSWORD": "compose-test-grafana",
 }
 """What the tests put in the `.env` file: the secrets docker-compose.yml requires (moto accepts any keys)."""
 
@@ -235,6 +237,9 @@ class ComposeLauncher:
                 raise AssertionError(f"{name}: {variable}={compose_env[variable]!r} should name the compose service "
                                      f"{service!r}")
             env[variable] = self.endpoints.for_variable(variable)
+        if env.get("LENS_METRICS_PORT", "0") != "0":  # each container has the port to itself; here, one per service
+            env["LENS_METRICS_PORT"] = str(free_port())
+            env["LENS_METRICS_ADDR"] = "127.0.0.1"
         env.update(self.overrides)
         return env
 

@@ -27,4 +27,5 @@ data:
   LENS_HEARTBEAT_INTERVAL_S: "5"
   LENS_HEARTBEAT_MAX_AGE_S: "60"
   LENS_TORCH_THREADS: "1"
+  LENS_METRICS_PORT: "9808"  # each worker's Prometheus metrics (the containers' `metrics` port, monitoring.yaml)
   REDIS_ADDRESS: redis.lens.svc.cluster.local:6379

@@ -26,6 +26,7 @@ spec:
         app.kubernetes.io/name: lens-cpu-worker
         app.kubernetes.io/component: cpu-worker
         app.kubernetes.io/part-of: lens-farm
+        lens.farm/metrics: worker  # selected by the lens-worker-metrics Service (monitoring.yaml)
     spec:
       terminationGracePeriodSeconds: 600
       securityContext:
@@ -39,6 +40,9 @@ spec:
         - name: cpu-worker
           image: lens-farm/worker:0.1.0
           command: ["lens", "worker", "--queues", "cpu", "--concurrency", "1", "--name", "cpu-worker@%h", "--heartbeat-file", "/tmp/lens-worker.alive"]
+          ports:
+            - name: metrics
+              containerPort: 9808  # LENS_METRICS_PORT (config.yaml)
           envFrom:
             - configMapRef:
                 name: lens-config

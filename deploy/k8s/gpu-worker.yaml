@@ -29,6 +29,7 @@ spec:
         app.kubernetes.io/name: lens-gpu-worker
         app.kubernetes.io/component: gpu-worker
         app.kubernetes.io/part-of: lens-farm
+        lens.farm/metrics: worker  # selected by the lens-worker-metrics Service (monitoring.yaml)
     spec:
       terminationGracePeriodSeconds: 900
       securityContext:
@@ -46,6 +47,9 @@ spec:
         - name: gpu-worker
           image: lens-farm/worker:0.1.0
           command: ["lens", "worker", "--queues", "gpu", "--concurrency", "1", "--name", "gpu-worker@%h", "--heartbeat-file", "/tmp/lens-worker.alive"]
+          ports:
+            - name: metrics
+              containerPort: 9808  # LENS_METRICS_PORT (config.yaml)
           envFrom:
             - configMapRef:
                 name: lens-config

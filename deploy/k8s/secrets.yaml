@@ -46,3 +46,16 @@ type: Opaque
 stringData:
   AWS_ACCESS_KEY_ID: REPLACE_ME
   AWS_SECRET_ACCESS_KEY: REPLACE_ME
+---
+# The API key Prometheus sends to the API's /metrics (lens-api ServiceMonitor, monitoring.yaml). Create it once the
+# API runs: kubectl -n lens exec deploy/lens-api -- lens admin create-key --name prometheus
+apiVersion: v1
+kind: Secret
+metadata:
+  name: lens-metrics-key
+  namespace: lens
+  labels:
+    app.kubernetes.io/part-of: lens-farm
+type: Opaque
+stringData:
+  token: REPLACE_ME

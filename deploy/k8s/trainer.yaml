@@ -26,6 +26,7 @@ spec:
         app.kubernetes.io/name: lens-trainer
         app.kubernetes.io/component: trainer
         app.kubernetes.io/part-of: lens-farm
+        lens.farm/metrics: worker  # selected by the lens-worker-metrics Service (monitoring.yaml)
     spec:
       terminationGracePeriodSeconds: 900
       securityContext:
@@ -43,6 +44,9 @@ spec:
         - name: trainer
           image: lens-farm/trainer:0.1.0
           command: ["lens", "trainer", "--concurrency", "1", "--name", "trainer@%h", "--heartbeat-file", "/tmp/lens-worker.alive"]
+          ports:
+            - name: metrics
+              containerPort: 9808  # LENS_METRICS_PORT (config.yaml)
           envFrom:
             - configMapRef:
                 name: lens-config

@@ -12,7 +12,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import GaugeMetricFamily
 from sqlalchemy import func, select
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -37,11 +37,22 @@ class HttpMetrics:
         self.latency = Histogram("lens_http_request_duration_seconds",
                                  "HTTP request latency, by method and route template.", ["method", "route"],
                                  buckets=LATENCY_BUCKETS_S, registry=self.registry)
+        # livesum: the processes alive now, summed; a dead process's value is dropped at the next scrape.
+        self.in_progress = Gauge("lens_http_requests_in_progress", "HTTP requests being served, by method.",
+                                 ["method"], multiprocess_mode="livesum", registry=self.registry)
+
+    def started(self, method: str) -> None:
+        self.in_progress.labels(_method(method)).inc()
 
     def observe(self, method: str, route: str, status: int, seconds: float) -> None:
-        method = method if method in KNOWN_METHODS else "other"
+        method = _method(method)
+        self.in_progress.labels(method).dec()
         self.requests.labels(method, route, str(status)).inc()
         self.latency.labels(method, route).observe(seconds)
+
+
+def _method(method: str) -> str:
+    return method if method in KNOWN_METHODS else "other"
 
 
 class JobStoreCollector:
@@ -85,6 +96,7 @@ class MetricsMiddleware:
             return
         start = time.perf_counter()
         status = 500
+        self.metrics.started(scope["method"])
 
         async def send_and_record(message: Message) -> None:
             nonlocal status

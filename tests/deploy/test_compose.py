@@ -24,9 +24,11 @@ from deploy_files import HEARTBEAT_PATH, REPO_ROOT, by_kind, healthcheck_argv  #
 
 DEFAULT_SERVICES = {"postgres", "redis", "seaweedfs", "create-bucket", "migrate", "api", "gpu-worker-0", "cpu-worker",
                     "trainer"}
-PROFILED_SERVICES = {"gpu-worker-1": "multi-gpu", "flower": "monitoring"}
+PROFILED_SERVICES = {"gpu-worker-1": "multi-gpu", "flower": "monitoring", "prometheus": "monitoring",
+                     "grafana": "monitoring"}
 WORKERS = ("gpu-worker-0", "gpu-worker-1", "cpu-worker", "trainer")
-REQUIRED_SECRETS = ("LENS_SECRET_KEY", "POSTGRES_PASSWORD", "REDIS_PASSWORD", "S3_ACCESS_KEY", "S3_SECRET_KEY")
+REQUIRED_SECRETS = ("LENS_SECRET_KEY", "POSTGRES_PASSWORD", "REDIS_PASSWORD", "S3_ACCESS_KEY", "S3_SECRET_KEY",
+                    "GRAFANA_ADMIN_PASSWORD")
 
 
 @pytest.fixture(scope="module")

@@ -27,8 +27,9 @@ from deploy_files import (  # noqa: E402
 from services.contracts import BROKER_TRANSPORT_OPTIONS, MAX_PRIORITY, Queue  # noqa: E402
 
 KUBERNETES_VERSION = "1.37"
-CUSTOM_KINDS = {"ScaledObject", "TriggerAuthentication"}
-"""KEDA's custom resources: no schema in kubernetes-validate; checked field by field below."""
+CUSTOM_KINDS = {"ScaledObject", "TriggerAuthentication", "ServiceMonitor"}
+"""KEDA's and the Prometheus Operator's custom resources: no schema in kubernetes-validate; checked field by field
+below."""
 WORKER_DEPLOYMENTS = ("lens-gpu-worker", "lens-cpu-worker", "lens-trainer")
 GPU_DEPLOYMENTS = ("lens-gpu-worker", "lens-trainer")
 
@@ -64,6 +65,7 @@ def test_every_builtin_resource_passes_the_strict_kubernetes_schema():
     assert validated == {
         ("Namespace", "lens"), ("ConfigMap", "lens-config"), ("ConfigMap", "lens-worker-config"),
         ("Secret", "lens-api-secret"), ("Secret", "lens-database"), ("Secret", "lens-broker"), ("Secret", "lens-s3"),
+        ("Secret", "lens-metrics-key"), ("Service", "lens-worker-metrics"),
         ("Job", "lens-migrate"), ("Deployment", "lens-api"), ("Service", "lens-api"),
         *(("Deployment", name) for name in WORKER_DEPLOYMENTS),
     }
@@ -127,7 +129,7 @@ def test_every_process_gets_the_settings_it_needs():
 
 
 def test_the_api_service_selects_the_api_pods_on_their_named_port():
-    (service,) = by_kind("Service").values()
+    service = by_kind("Service")["lens-api"]
     deployment = by_kind("Deployment")["lens-api"]
     labels = deployment["spec"]["template"]["metadata"]["labels"]
     assert service["spec"]["selector"].items() <= labels.items()
@@ -296,3 +298,38 @@ def test_a_migration_job_brings_the_schema_to_the_newest_revision_and_the_api_on
     database_ref = {v["name"]: v["valueFrom"]["secretKeyRef"] for v in container["env"]}["LENS_DATABASE_URL"]
     assert database_ref == {v["name"]: v["valueFrom"]["secretKeyRef"] for v in api["env"]}["LENS_DATABASE_URL"]
     assert config_data()["LENS_MIGRATE_ON_START"] == "false"
+
+
+def _selected_pods(service: dict) -> list[str]:
+    """Deployments whose pods `service` selects."""
+    return sorted(name for name, deployment in by_kind("Deployment").items()
+                  if service["spec"]["selector"].items() <= deployment["spec"]["template"]["metadata"]["labels"].items())
+
+
+def test_service_monitors_reach_the_api_and_every_worker_on_named_ports():
+    services = by_kind("Service")
+    monitors = by_kind("ServiceMonitor")
+    assert set(monitors) == {"lens-api", "lens-workers"}
+    reached = {}
+    for name, monitor in monitors.items():
+        assert monitor["apiVersion"] == "monitoring.coreos.com/v1"
+        (service,) = [s for s in services.values()
+                      if monitor["spec"]["selector"]["matchLabels"].items() <= s["metadata"]["labels"].items()]
+        (endpoint,) = monitor["spec"]["endpoints"]
+        assert endpoint["path"] == "/metrics"
+        (port,) = [p for p in service["spec"]["ports"] if p["name"] == endpoint["port"]]
+        for deployment in _selected_pods(service):
+            (container,) = containers(by_kind("Deployment")[deployment])
+            assert port["targetPort"] in {p["name"] for p in container["ports"]}, deployment
+        reached[name] = _selected_pods(service)
+    assert reached == {"lens-api": ["lens-api"], "lens-workers": sorted(WORKER_DEPLOYMENTS)}
+    # The worker port is the one every worker serves its metrics on (LENS_METRICS_PORT).
+    workers = services["lens-worker-metrics"]
+    assert workers["spec"]["clusterIP"] == "None"  # headless: every pod is its own target
+    for name in WORKER_DEPLOYMENTS:
+        (container,) = containers(by_kind("Deployment")[name])
+        (metrics,) = [p for p in container["ports"] if p["name"] == "metrics"]
+        assert metrics["containerPort"] == int(config_data()["LENS_METRICS_PORT"])
+    # The API's /metrics needs a key: the monitor sends the lens-metrics-key Secret as a Bearer token.
+    auth = monitors["lens-api"]["spec"]["endpoints"][0]["authorization"]
+    assert auth["type"] == "Bearer" and auth["credentials"]["key"] in secret_data()[auth["credentials"]["name"]]
