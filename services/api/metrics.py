@@ -17,6 +17,7 @@ from prometheus_client.core import GaugeMetricFamily
 from sqlalchemy import func, select
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from services.contracts import JobKind, JobState, ValidationStatus
 from services.db import Database, Job, Scene
 from services.prometheus import CONTENT_TYPE
 
@@ -57,7 +58,8 @@ def _method(method: str) -> str:
 
 class JobStoreCollector:
     """`lens_jobs{kind, state}` and `lens_scenes{validation}`: two GROUP BY counts per scrape (the jobs one is
-    served by the index `ix_jobs_state_kind`)."""
+    served by the index `ix_jobs_state_kind`). Every kind x state and every validation status has a series, 0 when
+    no row has it, so a series does not vanish when its last job moves on."""
 
     def __init__(self, db: Database) -> None:
         self.db = db
@@ -76,9 +78,13 @@ class JobStoreCollector:
             jobs = session.execute(select(Job.kind, Job.state, func.count()).group_by(Job.kind, Job.state)).all()
             scenes = session.execute(
                 select(Scene.validation_status, func.count()).group_by(Scene.validation_status)).all()
-        for kind, state, count in jobs:
+        job_counts = {(kind.value, state.value): 0 for kind in JobKind for state in JobState}
+        job_counts.update({(kind, state): count for kind, state, count in jobs})
+        scene_counts = {status.value: 0 for status in ValidationStatus}
+        scene_counts.update(dict(scenes))
+        for (kind, state), count in sorted(job_counts.items()):
             jobs_family.add_metric([kind, state], count)
-        for validation, count in scenes:
+        for validation, count in sorted(scene_counts.items()):
             scenes_family.add_metric([validation], count)
         yield from (jobs_family, scenes_family)
 

@@ -302,8 +302,9 @@ def test_a_migration_job_brings_the_schema_to_the_newest_revision_and_the_api_on
 
 def _selected_pods(service: dict) -> list[str]:
     """Deployments whose pods `service` selects."""
+    selector = service["spec"]["selector"].items()
     return sorted(name for name, deployment in by_kind("Deployment").items()
-                  if service["spec"]["selector"].items() <= deployment["spec"]["template"]["metadata"]["labels"].items())
+                  if selector <= deployment["spec"]["template"]["metadata"]["labels"].items())
 
 
 def test_service_monitors_reach_the_api_and_every_worker_on_named_ports():

@@ -10,7 +10,8 @@ The scenario (`MonitoredRun`), so that every series the tests read has moved:
    until Prometheus has seen `lens_queue_depth{queue="cpu", priority="8"} == 1`;
 2. the worker starts and renders the job: 8 views of 24 x 18 in 4 chunks of 2;
 3. once Prometheus has seen `lens_views_rendered_total == 8`, a second job of the same size runs (16 views in all),
-   and a third fails at its first chunk (its checkpoint has metadata and no weights: reason `input_missing`).
+   and a third fails at its first chunk (its checkpoint has metadata and no weights: lens_core's
+   NerfCheckpointError, a ValueError, so reason `invalid_input`, not retried).
 """
 
 from __future__ import annotations
@@ -145,7 +146,8 @@ def _run(workdir: Path, cleanups: list) -> MonitoredRun:
     second = _submit(client, _render_body(checkpoint_uri, poses))
     failed = _submit(client, _render_body(broken_uri, poses))
     _wait_job(client, second, "succeeded", 90, logs)
-    _wait_job(client, failed, "failed", 60, logs)
+    failed_job = _wait_job(client, failed, "failed", 60, logs)
+    assert failed_job["error"]["reason"] == "invalid_input", failed_job
     # Wait for a scrape of each exporter taken after the last task: the worker's task counters at their final
     # values (a task's duration is recorded after everything else it does), the job store's final counts.
     for promql, expected, what in (

@@ -7,7 +7,8 @@ at its first chunk.
 - render chunks rendered: 2 jobs x 8 / 2 = 8 (the failed job's chunk raises before it is timed);
 - render stages finished: 2; tasks lens.render_chunk run: 8 + 1 failed + 3 skipped = 12 (the failed job's other
   three chunks start, see the job failed, and stop);
-- the job store: 2 render jobs succeeded, 1 failed; failures: 1 chunk and 1 stage, both `input_missing`;
+- the job store: 2 render jobs succeeded, 1 failed; failures: 1 chunk and 1 stage, both `invalid_input` (the
+  missing weights raise lens_core's NerfCheckpointError, a ValueError, which is not retried);
 - POST /v1/jobs answered 202 three times.
 """
 
@@ -48,8 +49,8 @@ def test_durations_jobs_and_failures(monitored):
     assert prom.value('lens_task_duration_seconds_count{task="lens.render_chunk"}') == RENDER_CHUNK_TASKS == 12
     assert prom.value('lens_jobs{kind="render", state="succeeded"}') == 2
     assert prom.value('lens_jobs{kind="render", state="failed"}') == 1
-    assert prom.value('lens_render_chunk_failures_total{reason="input_missing"}') == 1
-    assert prom.value('lens_stage_failures_total{stage="render", reason="input_missing"}') == 1
+    assert prom.value('lens_render_chunk_failures_total{reason="invalid_input"}') == 1
+    assert prom.value('lens_stage_failures_total{stage="render", reason="invalid_input"}') == 1
     assert prom.value('lens_http_requests_total{method="POST", route="/v1/jobs", status="202"}') == 3
     # The chunk median is a real duration: above 0, below the whole test's run.
     p50 = prom.value("histogram_quantile(0.5, sum by (le) (rate(lens_render_chunk_duration_seconds_bucket[10m])))")
