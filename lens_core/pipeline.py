@@ -140,6 +140,8 @@ def nerf_stage(scene: Scene, out: Path, config: PipelineConfig,
                 base.train, max_seconds=config.nerf_seconds, seed=config.seed, downscale=config.nerf_downscale
             )
         )
+        if on_progress is not None:
+            on_progress(0, nerf_config.train.iterations)  # as the farm's nerf_train: the stage has begun
         trainer = Trainer(scene, nerf_config, out=out / "nerf", device=config.device, progress=config.progress)
         result = trainer.fit(on_step=None if on_progress is None else nerf_budget_progress(nerf_config.train,
                                                                                            on_progress))

@@ -143,7 +143,9 @@ def _stage_events(diff: _Diff, index: int, stage: Any, listing: dict[str, Any] |
         now = (stage.progress_done, stage.progress_total)
         if now != told:
             after = replace(diff.snapshot, position=index, done=now[0], total=now[1])
-            diff.emit(after, "progress", None, **progress_fields(stage.name, *now))
+            # The stage's end for a finished stage's last count; else the job row's last update.
+            at = stage.finished_at if state != JobState.running else None
+            diff.emit(after, "progress", at, **progress_fields(stage.name, *now))
     ended = state in (JobState.succeeded, JobState.failed, JobState.cancelled)
     if ended and (code == "r" or (code == "q" and state == JobState.failed)):
         code = CODES[state]
