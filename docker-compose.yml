@@ -294,7 +294,7 @@ configs:
   prometheus-api-key:
     # An API key for the scrape (`docker compose exec api lens admin create-key --name prometheus`); until it is
     # set the lens-api target answers 401 (up == 0) while the workers are scraped.
-    content: ${LENS_METRICS_API_KEY:-no-key-set}
+    content: ${PROMETHEUS_API_KEY:-no-key-set}
   seaweedfs-s3:
     content: |
       {

@@ -1,7 +1,7 @@
 # Prometheus for the compose `monitoring` profile (docker compose --profile monitoring up -d).
 #
 # lens-api: the API's /metrics needs an API key (`lens admin create-key --name prometheus`); compose writes
-# LENS_METRICS_API_KEY from .env to /etc/prometheus/lens-api-key. Without it the target shows up=0 (401).
+# PROMETHEUS_API_KEY from .env to /etc/prometheus/lens-api-key. Without it the target shows up=0 (401).
 # lens-workers: every worker serves its own metrics on LENS_METRICS_PORT (9808); DNS finds each container of a
 # service, so `--scale cpu-worker=3` gives three targets, and gpu-worker-1 (profile multi-gpu) none until it runs.
 global:

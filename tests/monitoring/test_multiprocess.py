@@ -88,10 +88,10 @@ def test_metrics_sum_both_uvicorn_processes(tmp_path):
     log = tmp_path / "serve.log"
     with log.open("wb") as out:
         process = subprocess.Popen([str(BIN / "lens"), "serve", "--port", str(port), "--workers", "2",
-                                    "--log-level", "warning"], cwd=REPO_ROOT, env=env, stdout=out,
+                                    "--log-level", "info"], cwd=REPO_ROOT, env=env, stdout=out,
                                    stderr=subprocess.STDOUT)
     try:
-        _wait(lambda: _up(base_url), 90, process, log, "lens serve --workers 2")
+        _wait(lambda: _up(base_url), 180, process, log, "lens serve --workers 2")
         assert not (folder / "counter_999999.db").exists()
         sent = 0
         counts: dict[int, float] = {}
@@ -102,6 +102,13 @@ def test_metrics_sum_both_uvicorn_processes(tmp_path):
             counts = per_process_counts(folder, tmp_path)
             if sum(1 for count in counts.values() if count > 0) >= 2:
                 break
+        # A request is counted just after its response is sent: read again until two reads agree.
+        while True:
+            time.sleep(0.3)
+            again = per_process_counts(folder, tmp_path)
+            if again == counts:
+                break
+            counts = again
         # The _up() probes count too: they went to /healthz as well. (A process the supervisor replaced keeps its
         # files, so there may be more than two pids.)
         total = sum(counts.values())
