@@ -116,7 +116,12 @@ class MetricsServerStep(bootsteps.StartStopStep):
 
     def start(self, parent) -> None:
         if self.port and self.server is None:
-            self.server, self.thread = start_http_server(self.port, self.addr, registry=self.view)
+            try:
+                self.server, self.thread = start_http_server(self.port, self.addr, registry=self.view)
+            except OSError as exc:
+                raise RuntimeError(f"LENS_METRICS_PORT={self.port}: cannot serve metrics on {self.addr}:{self.port}: "
+                                   f"{exc} (workers on one host each need their own port; 0 turns metrics off)"
+                                   ) from None
             log.info("metrics on http://%s:%d/metrics", self.addr, self.port)
 
     def stop(self, parent) -> None:

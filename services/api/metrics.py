@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import GaugeMetricFamily
 from sqlalchemy import func, select
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.contracts import JobKind, JobState, ValidationStatus
@@ -65,19 +66,27 @@ class JobStoreCollector:
         self.db = db
 
     @staticmethod
-    def _families() -> tuple[GaugeMetricFamily, GaugeMetricFamily]:
+    def _families() -> tuple[GaugeMetricFamily, GaugeMetricFamily, GaugeMetricFamily]:
         return (GaugeMetricFamily("lens_jobs", "Jobs in the job store, by kind and state.", labels=["kind", "state"]),
-                GaugeMetricFamily("lens_scenes", "Scenes, by validation status.", labels=["validation"]))
+                GaugeMetricFamily("lens_scenes", "Scenes, by validation status.", labels=["validation"]),
+                GaugeMetricFamily("lens_job_store_up", "1 when the job store answered this scrape, 0 when not."))
 
     def describe(self) -> list[GaugeMetricFamily]:
         return list(self._families())
 
     def collect(self) -> Iterator[GaugeMetricFamily]:
-        jobs_family, scenes_family = self._families()
-        with self.db.sessions() as session:
-            jobs = session.execute(select(Job.kind, Job.state, func.count()).group_by(Job.kind, Job.state)).all()
-            scenes = session.execute(
-                select(Scene.validation_status, func.count()).group_by(Scene.validation_status)).all()
+        jobs_family, scenes_family, up = self._families()
+        try:
+            with self.db.sessions() as session:
+                jobs = session.execute(select(Job.kind, Job.state, func.count()).group_by(Job.kind, Job.state)).all()
+                scenes = session.execute(
+                    select(Scene.validation_status, func.count()).group_by(Scene.validation_status)).all()
+        except SQLAlchemyError:  # the database is down: the scrape still answers, and says so
+            up.add_metric([], 0)
+            yield up
+            return
+        up.add_metric([], 1)
+        yield up
         job_counts = {(kind.value, state.value): 0 for kind in JobKind for state in JobState}
         job_counts.update({(kind, state): count for kind, state, count in jobs})
         scene_counts = {status.value: 0 for status in ValidationStatus}

@@ -70,6 +70,36 @@ def test_metrics_count_requests_and_jobs(api):
     assert _sample(after, "lens_jobs", kind="validate_scene", state="queued") == queued
 
 
+def test_metrics_count_queued_tasks_per_queue_and_job_priority(api, broker):
+    from services.contracts import JobPayload, TaskName
+    from services.dispatch import Dispatcher
+
+    # Kombu's Redis transport keeps one list per priority step: the queue's name for step 0, `name:N` above; the
+    # farm sends a job of priority p at step 9 - p. Sent: a NeRF training (gpu) at job priority 9, two at 4, a
+    # CoordiNet training (train) at 0. By hand: list gpu holds 1, gpu:5 holds 2, train:9 holds 1.
+    prefix = api.server.broker_key_prefix
+    dispatcher = Dispatcher(api.server.env["LENS_BROKER_URL"], 2.0, prefix)
+    try:
+        for index, (task, priority) in enumerate([(TaskName.nerf_train, 9), (TaskName.nerf_train, 4),
+                                                  (TaskName.nerf_train, 4), (TaskName.train_regressor, 0)]):
+            dispatcher.send(task, JobPayload(job_id=f"queued-{index}"), f"queued-{index}", priority)
+    finally:
+        dispatcher.close()
+    assert (broker.llen(prefix + "gpu"), broker.llen(prefix + "gpu:5"), broker.llen(prefix + "train:9")) == (1, 2, 1)
+    text = api.client.get("/metrics").text
+    depth = {(queue, priority): _sample(text, "lens_queue_depth", queue=queue, priority=str(priority))
+             for queue in ("gpu", "cpu", "train") for priority in range(10)}
+    assert {key: value for key, value in depth.items() if value} == {("gpu", 9): 1, ("gpu", 4): 2, ("train", 0): 1}
+    assert len(depth) == 30 and _sample(text, "lens_broker_up") == 1
+
+
+def test_metrics_still_answer_with_the_broker_down(no_broker_api):
+    response = no_broker_api.client.get("/metrics")
+    assert response.status_code == 200
+    assert _sample(response.text, "lens_broker_up") == 0 and _sample(response.text, "lens_job_store_up") == 1
+    assert "lens_queue_depth{" not in response.text  # no made-up zeros while the broker cannot be read
+
+
 def test_openapi_documents_the_routes(api):
     spec = api.anonymous.get("/openapi.json").json()
     paths = spec["paths"]

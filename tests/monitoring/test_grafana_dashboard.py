@@ -1,7 +1,7 @@
-"""The Grafana dashboard against the live farm of tests/monitoring/conftest.py: every metric a panel's PromQL names
-is one the exporters really expose (parsed from a live scrape of the API and the worker), every query is accepted
-by the real Prometheus and returns series after the scenario's jobs, and each legend names only labels its query
-keeps. The dashboard's structure and provisioning are checked in tests/deploy/test_monitoring_files.py."""
+"""The Grafana dashboard against the live farm of tests/monitoring/monitored_farm.py: every metric a panel's
+PromQL names is one the exporters really expose (parsed from a live scrape of the API and the worker), every query
+is accepted by the real Prometheus and returns series after the scenario's jobs, and each legend names only labels
+its query keeps. The dashboard's structure and provisioning are checked in tests/deploy/test_monitoring_files.py."""
 
 from __future__ import annotations
 

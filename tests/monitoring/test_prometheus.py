@@ -1,4 +1,4 @@
-"""A real Prometheus scraping a real farm (tests/monitoring/conftest.py): after the jobs, the series exist in
+"""A real Prometheus scraping a real farm (tests/monitoring/monitored_farm.py): after the jobs, the series exist in
 Prometheus with the values the scenario implies, and the ones that should move did.
 
 The expected numbers, from the scenario: two render jobs of 8 views at 24 x 18 in chunks of 2, and one that fails
@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import time
 
-from conftest import JOB_PRIORITY, RAYS_PER_VIEW, RENDER_CHUNK_TASKS, VIEWS, WORKER_NAME
+from monitored_farm import JOB_PRIORITY, RAYS_PER_VIEW, RENDER_CHUNK_TASKS, VIEWS, WORKER_NAME
 
 
 def test_views_per_second_exist_and_moved(monitored):
