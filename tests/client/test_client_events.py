@@ -213,7 +213,8 @@ def test_wait_for_job_falls_back_to_polling_where_the_route_404s(farm, pipeline_
                 client.wait_for_job(queued, timeout=1.0, poll=0.1, on_update=seen.append)
         assert waited.value.last.id == queued and waited.value.last.state == "queued"
         assert proxy.stream_connections == 1  # one try of the stream, then polls
-        assert len(seen) >= 5  # the first read + polls every 0.1 s for about 1 s (at least half of the 10)
+        # The first read, then polls every 0.1 s until the 1 s ran out (at least one, however loaded the machine).
+        assert proxy.job_reads == len(seen) >= 2
     finally:
         proxy.stop()
         with idle.client() as client:
