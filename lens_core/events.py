@@ -16,6 +16,7 @@ each as it happens) and drives one progress bar per stage with an ETA on stderr.
 from __future__ import annotations
 
 import json
+import signal
 import sys
 import time
 import uuid
@@ -82,6 +83,20 @@ def artifacts_fields(stage: str, items: list[dict[str, Any]], views: int, size: 
     all of them, views included; `error`: why the outputs could not be listed."""
     return {"stage": stage, "count": len(items) + views, "bytes": size, "views": views, "items": items,
             "error": error}
+
+
+class Terminated(Exception):
+    """The process was asked to stop (SIGTERM: `docker stop`, `kill`)."""
+
+
+def stop_on_sigterm() -> None:
+    """Make SIGTERM raise `Terminated` in the main thread, so a run ends its events with `state cancelled` (and
+    its files closed) instead of vanishing mid-line. For command-line entry points."""
+
+    def terminate(signum: int, frame: object) -> None:
+        raise Terminated("stopped by SIGTERM")
+
+    signal.signal(signal.SIGTERM, terminate)
 
 
 def show_bars(progress: bool | None, stream: IO[str] | None = None) -> bool:
@@ -192,10 +207,21 @@ class EventLog:
     def artifacts(self, stage: str, items: list[dict[str, Any]], views: int = 0, size: int = 0) -> None:
         self.emit("artifacts", **artifacts_fields(stage, items, views, size))
 
+    @contextmanager
+    def running(self) -> Iterator[EventLog]:
+        """`state running`, then `succeeded`, or `failed` / `cancelled` (Ctrl-C, SIGTERM) when the body raises."""
+        self.state("running")
+        try:
+            yield self
+        except BaseException as exc:
+            self.failed(exc)
+            raise
+        self.state("succeeded")
+
     def failed(self, exc: BaseException) -> None:
         """The run ended with `exc`: `cancelled` for an interrupt, else `failed` with the error's type and text."""
-        if isinstance(exc, KeyboardInterrupt):
-            self.state("cancelled", {"reason": "interrupted", "message": "interrupted"})
+        if isinstance(exc, KeyboardInterrupt | Terminated):
+            self.state("cancelled", {"reason": "interrupted", "message": str(exc) or "interrupted (Ctrl-C)"})
         else:
             self.state("failed", {"reason": type(exc).__name__, "message": str(exc)})
 

@@ -12,6 +12,7 @@ import dataclasses
 import json
 import time
 from collections.abc import Callable
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -252,26 +253,24 @@ def run_pipeline(scene: Scene, out: Path, config: PipelineConfig, events: EventL
     own = events is None
     log = events or EventLog(out / EVENTS_FILE, tuple(EVENT_STAGES[s] for s in ("nerf", "lens", "render", "regress")),
                              progress=config.progress)
-    inner = dataclasses.replace(config, progress=False)  # the stage bars replace the steps' own
     try:
-        if own:
-            log.state("running")
-        trainer, nerf_record = _logged(log, "nerf", out, lambda on: nerf_stage(scene, out, inner, on))
-        plan, lens_record = _logged(log, "lens", out, lambda on: lens_stage(scene, trainer, out, inner), total=1)
-        dataset, render_record = _logged(log, "render", out, lambda on: render_stage(plan, trainer, out, inner, on))
-        _, regress_record = _logged(log, "regress", out,
-                                    lambda on: regress_stage(scene, dataset.parent, out, inner, on))
-        report = PipelineReport(stages=(nerf_record, lens_record, render_record, regress_record), out=out)
-        report.write()
-        if own:
-            log.state("succeeded")
-    except BaseException as exc:
-        if own:
-            log.failed(exc)
-        raise
+        with log.running() if own else nullcontext():
+            report = _pipeline_stages(scene, out, config, log)
     finally:
         if own:
             log.close()
+    return report
+
+
+def _pipeline_stages(scene: Scene, out: Path, config: PipelineConfig, log: EventLog) -> PipelineReport:
+    """Every pipeline stage between its events."""
+    inner = dataclasses.replace(config, progress=False)  # the stage bars replace the steps' own
+    trainer, nerf_record = _logged(log, "nerf", out, lambda on: nerf_stage(scene, out, inner, on))
+    plan, lens_record = _logged(log, "lens", out, lambda on: lens_stage(scene, trainer, out, inner), total=1)
+    dataset, render_record = _logged(log, "render", out, lambda on: render_stage(plan, trainer, out, inner, on))
+    _, regress_record = _logged(log, "regress", out, lambda on: regress_stage(scene, dataset.parent, out, inner, on))
+    report = PipelineReport(stages=(nerf_record, lens_record, render_record, regress_record), out=out)
+    report.write()
     return report
 
 
@@ -329,19 +328,12 @@ def run_demo(config: DemoConfig) -> PipelineReport:
     out.mkdir(parents=True, exist_ok=True)
     seed = config.pipeline.seed
     stages = tuple(EVENT_STAGES.values())
-    with EventLog(out / EVENTS_FILE, stages, progress=config.pipeline.progress) as log:
-        log.state("running")
-        try:
-            world_scene = make_scene(config.world, n_train=config.n_train, n_test=config.n_test, width=config.width,
-                                     height=config.height, seed=seed, test_heading=config.test_heading)
-            scene, scene_record = _logged(log, "scene", out, lambda on: scene_stage(world_scene, out, False), total=1)
-            pipeline_config = dataclasses.replace(config.pipeline,
-                                                  lens_preset=config.pipeline.lens_preset or config.world)
-            pipeline = run_pipeline(scene, out, pipeline_config, events=log)
-            report = PipelineReport(stages=(scene_record, *pipeline.stages), out=out)
-            report.write()
-        except BaseException as exc:
-            log.failed(exc)
-            raise
-        log.state("succeeded")
+    with EventLog(out / EVENTS_FILE, stages, progress=config.pipeline.progress) as log, log.running():
+        world_scene = make_scene(config.world, n_train=config.n_train, n_test=config.n_test, width=config.width,
+                                 height=config.height, seed=seed, test_heading=config.test_heading)
+        scene, scene_record = _logged(log, "scene", out, lambda on: scene_stage(world_scene, out, False), total=1)
+        pipeline_config = dataclasses.replace(config.pipeline, lens_preset=config.pipeline.lens_preset or config.world)
+        pipeline = run_pipeline(scene, out, pipeline_config, events=log)
+        report = PipelineReport(stages=(scene_record, *pipeline.stages), out=out)
+        report.write()
     return report

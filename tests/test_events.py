@@ -69,3 +69,36 @@ def test_bars_show_on_a_terminal_or_when_asked(tmp_path, progress, terminal, sho
     else:
         assert text == ""
     assert len(read_events(tmp_path / "events.jsonl")) == 1 + 4  # stage running + 4 progress, either way
+
+
+def test_sigterm_ends_the_log_with_cancelled(tmp_path):
+    # A run as `lens demo` / `lens pipeline` make it (stop_on_sigterm, EventLog.running), stopped as `docker stop`
+    # stops a container: SIGTERM while a stage runs.
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    path = tmp_path / "events.jsonl"
+    script = (
+        "import sys, time\n"
+        "from pathlib import Path\n"
+        "from lens_core.events import EventLog, stop_on_sigterm\n"
+        "stop_on_sigterm()\n"
+        "with EventLog(Path(sys.argv[1]), ('render',), progress=False) as log, log.running():\n"
+        "    with log.stage('render', total=10):\n"
+        "        time.sleep(60)\n"
+    )
+    process = subprocess.Popen([sys.executable, "-c", script, str(path)], stderr=subprocess.PIPE)
+    deadline = time.monotonic() + 30
+    while not (path.exists() and len(path.read_text().splitlines()) == 2):  # state running, stage running
+        assert time.monotonic() < deadline and process.poll() is None
+        time.sleep(0.05)
+    process.send_signal(signal.SIGTERM)
+    process.wait(timeout=30)
+    assert process.returncode != 0  # the exception still ends the process with an error status
+    events = read_events(path)
+    assert [(e["type"], e["state"]) for e in events] == [
+        ("state", "running"), ("stage", "running"), ("stage", "failed"), ("state", "cancelled")]
+    assert events[2]["error"] == "Terminated: stopped by SIGTERM"
+    assert events[-1]["error"] == {"reason": "interrupted", "message": "stopped by SIGTERM"}

@@ -7,6 +7,7 @@ from pathlib import Path
 
 import click
 
+from lens_core.events import stop_on_sigterm
 from lens_core.heap import keep_buffers_in_heap
 
 
@@ -33,6 +34,7 @@ def demo(out: Path, world: str, test_heading: str, seed: int, nerf_seconds: floa
     from lens_core.pipeline import DemoConfig, run_demo  # torch is imported only when the demo runs
 
     keep_buffers_in_heap()  # renders and training reuse their large buffers (lens_core.heap)
+    stop_on_sigterm()  # `docker stop` / `kill`: events.jsonl ends with `state cancelled`
 
     pipeline = DemoConfig().pipeline
     pipeline = dataclasses.replace(pipeline, seed=seed, nerf_seconds=nerf_seconds or pipeline.nerf_seconds,

@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from lens_core.datasets import SceneError, load_scene
+from lens_core.events import stop_on_sigterm
 from lens_core.heap import keep_buffers_in_heap
 
 
@@ -40,6 +41,7 @@ def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_seconds: float,
     from lens_core.pipeline import PipelineConfig, run_pipeline  # torch is imported only when this runs
 
     keep_buffers_in_heap()  # renders and training reuse their large buffers (lens_core.heap)
+    stop_on_sigterm()  # `docker stop` / `kill`: events.jsonl ends with `state cancelled`
 
     try:
         scene = load_scene(scene_path)
