@@ -158,6 +158,11 @@ def _run(workdir: Path, cleanups: list) -> MonitoredRun:
         ('sum(lens_jobs{kind="render", state="failed"})', 1, "the failed job in the job store"),
     ):
         prometheus.wait_for(promql, lambda value, expected=expected: value == expected, 30, what)
+    # increase() and rate() need two samples of a series in their range: wait for a second scrape of the failure
+    # counters, which first appear at the failure itself.
+    for promql in ("sum(count_over_time(lens_stage_failures_total[10m]))",
+                   "sum(count_over_time(lens_render_chunk_failures_total[10m]))"):
+        prometheus.wait_for(promql, lambda value: value >= 2, 30, "two scrapes of the failure counters")
     mark("all seen")
     return MonitoredRun(api=api, key=key, worker=worker, worker_metrics_url=f"http://127.0.0.1:{metrics_port}/metrics",
                         prometheus=prometheus, job_ids=[first, second], failed_job_id=failed,
