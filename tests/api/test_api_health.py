@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import re
 import subprocess
 import sys
 
 import pytest
 from farm_servers import REPO_ROOT
+from prometheus_client import CONTENT_TYPE_LATEST
+from prometheus_client.parser import text_string_to_metric_families
 from pydantic import ValidationError
 
 from services.settings import DEFAULT_SECRET, Settings
@@ -36,16 +37,20 @@ def test_readyz_is_503_when_the_broker_is_down(no_broker_api):
 
 
 def _sample(text: str, name: str, **labels: str) -> float:
-    wanted = ",".join(f'{key}="{value}"' for key, value in labels.items())
-    match = re.search(rf"^{re.escape(name)}{{{re.escape(wanted)}}} (\S+)$", text, re.MULTILINE)
-    return float(match.group(1)) if match else 0.0
+    """The value of sample `name` with exactly `labels` in a text exposition (parsed by prometheus_client), 0 when
+    there is none."""
+    for family in text_string_to_metric_families(text):
+        for sample in family.samples:
+            if sample.name == name and sample.labels == labels:
+                return sample.value
+    return 0.0
 
 
 def test_metrics_count_requests_and_jobs(api):
     labels = {"method": "GET", "route": "/v1/jobs/{job_id}", "status": "404"}
     before = api.client.get("/metrics")
     assert before.status_code == 200
-    assert before.headers["content-type"].startswith("text/plain; version=0.0.4")
+    assert before.headers["content-type"] == CONTENT_TYPE_LATEST  # prometheus_client's text exposition
     for _ in range(3):
         api.client.get("/v1/jobs/nope")
     after = api.client.get("/metrics").text
@@ -63,6 +68,36 @@ def test_metrics_count_requests_and_jobs(api):
     assert "# TYPE lens_jobs gauge" in after
     queued = api.client.get("/v1/jobs", params={"state": "queued", "kind": "validate_scene"}).json()["total"]
     assert _sample(after, "lens_jobs", kind="validate_scene", state="queued") == queued
+
+
+def test_metrics_count_queued_tasks_per_queue_and_job_priority(api, broker):
+    from services.contracts import JobPayload, TaskName
+    from services.dispatch import Dispatcher
+
+    # Kombu's Redis transport keeps one list per priority step: the queue's name for step 0, `name:N` above; the
+    # farm sends a job of priority p at step 9 - p. Sent: a NeRF training (gpu) at job priority 9, two at 4, a
+    # CoordiNet training (train) at 0. By hand: list gpu holds 1, gpu:5 holds 2, train:9 holds 1.
+    prefix = api.server.broker_key_prefix
+    dispatcher = Dispatcher(api.server.env["LENS_BROKER_URL"], 2.0, prefix)
+    try:
+        for index, (task, priority) in enumerate([(TaskName.nerf_train, 9), (TaskName.nerf_train, 4),
+                                                  (TaskName.nerf_train, 4), (TaskName.train_regressor, 0)]):
+            dispatcher.send(task, JobPayload(job_id=f"queued-{index}"), f"queued-{index}", priority)
+    finally:
+        dispatcher.close()
+    assert (broker.llen(prefix + "gpu"), broker.llen(prefix + "gpu:5"), broker.llen(prefix + "train:9")) == (1, 2, 1)
+    text = api.client.get("/metrics").text
+    depth = {(queue, priority): _sample(text, "lens_queue_depth", queue=queue, priority=str(priority))
+             for queue in ("gpu", "cpu", "train") for priority in range(10)}
+    assert {key: value for key, value in depth.items() if value} == {("gpu", 9): 1, ("gpu", 4): 2, ("train", 0): 1}
+    assert len(depth) == 30 and _sample(text, "lens_broker_up") == 1
+
+
+def test_metrics_still_answer_with_the_broker_down(no_broker_api):
+    response = no_broker_api.client.get("/metrics")
+    assert response.status_code == 200
+    assert _sample(response.text, "lens_broker_up") == 0 and _sample(response.text, "lens_job_store_up") == 1
+    assert "lens_queue_depth{" not in response.text  # no made-up zeros while the broker cannot be read
 
 
 def test_openapi_documents_the_routes(api):
