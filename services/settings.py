@@ -66,6 +66,18 @@ class Settings(BaseSettings):
     """Most poses in one render job."""
     max_resolution: int = Field(4096, ge=16)
     """Largest render width or height, pixels."""
+    localize_max_images: int = Field(64, ge=1, le=1024)
+    """Most images in one POST /v1/regressors/{job_id}/localize request (422 above)."""
+    localize_max_image_bytes: int = Field(16 * 1024**2, ge=1024)
+    """Largest encoded image sent to localize, bytes (422 above)."""
+    localize_max_image_pixels: int = Field(25_000_000, ge=1)
+    """Largest width x height of an image sent to localize (decompression-bomb limit, 422 above)."""
+    localize_max_request_bytes: int = Field(128 * 1024**2, ge=1024)
+    """Largest localize request body, all images together (413 above)."""
+    localize_model_cache: int = Field(4, ge=1, le=1024)
+    """Exported regressors (ONNX Runtime sessions) an API process keeps in memory, least recently used dropped."""
+    localize_threads: int = Field(1, ge=1, le=64)
+    """Threads ONNX Runtime uses inside one model run (intra-op); runs of different requests go in parallel."""
 
     @field_validator("database_url", "storage_url", "broker_url")
     @classmethod

@@ -1,4 +1,5 @@
-"""FastAPI dependencies (Annotated): settings, database session, object store, dispatcher, current API key."""
+"""FastAPI dependencies (Annotated): settings, database session, object store, dispatcher, regressor cache,
+current API key."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ from sqlalchemy.orm import Session
 from services.api.auth import find_key, hash_key
 from services.api.errors import ApiError
 from services.api.keycache import ApiKeyCache, AuthenticatedKey
+from services.api.localizer import RegressorCache
 from services.api.metrics import HttpMetrics
 from services.db import Database
 from services.dispatch import Dispatcher
@@ -30,6 +32,7 @@ class AppServices:
     dispatcher: Dispatcher
     metrics: HttpMetrics
     key_cache: ApiKeyCache
+    regressors: RegressorCache
 
     @classmethod
     def open(cls, settings: Settings) -> AppServices:
@@ -40,6 +43,7 @@ class AppServices:
             dispatcher=Dispatcher(settings.broker_url, settings.broker_timeout_s, settings.broker_key_prefix),
             metrics=HttpMetrics(),
             key_cache=ApiKeyCache(settings.api_key_cache_s),
+            regressors=RegressorCache(settings.localize_model_cache),
         )
 
     def close(self) -> None:
@@ -66,6 +70,10 @@ async def get_dispatcher(services: ServicesDep) -> Dispatcher:
     return services.dispatcher
 
 
+async def get_regressors(services: ServicesDep) -> RegressorCache:
+    return services.regressors
+
+
 async def get_session(services: ServicesDep) -> AsyncIterator[Session]:
     """A session for the request. It connects on first use (in the handler's thread); handlers commit."""
     with services.db.sessions() as session:
@@ -76,6 +84,7 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[ObjectStore, Depends(get_store)]
 DispatcherDep = Annotated[Dispatcher, Depends(get_dispatcher)]
 SessionDep = Annotated[Session, Depends(get_session)]
+RegressorsDep = Annotated[RegressorCache, Depends(get_regressors)]
 
 _UNAUTHORIZED_HEADERS = {"WWW-Authenticate": "Bearer"}
 

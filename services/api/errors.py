@@ -76,6 +76,15 @@ class FieldError(ApiError):
         super().__init__(422, "validation_error", f"{field_path(loc)}: {message}", field_path(loc))
 
 
+class FieldErrors(ApiError):
+    """A 422 about several request fields at once (every bad image of a batch), one `detail` issue each."""
+
+    def __init__(self, issues: Sequence[ValidationIssue]) -> None:
+        self.issues = list(issues)
+        first = self.issues[0]
+        super().__init__(422, "validation_error", f"{field_path(first.loc)}: {first.msg}", field_path(first.loc))
+
+
 def not_found(what: str, ident: str) -> ApiError:
     return ApiError(404, "not_found", f"no {what} with id {ident!r}")
 
@@ -126,6 +135,8 @@ def validation_error_response(issues: list[ValidationIssue]) -> JSONResponse:
 async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
     if isinstance(exc, FieldError):
         return validation_error_response([exc.issue])
+    if isinstance(exc, FieldErrors):
+        return validation_error_response(exc.issues)
     return error_response(exc.status, exc.code, exc.message, exc.field, exc.headers)
 
 

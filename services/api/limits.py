@@ -25,7 +25,17 @@ class RouteLimit:
 
     method: str
     path: str
+    """The route's path; a `{name}` segment matches any one segment (`/v1/regressors/{job_id}/localize`)."""
     max_bytes: int
+
+    def matches(self, method: str, path: str) -> bool:
+        if method != self.method:
+            return False
+        wanted, given = self.path.split("/"), path.rstrip("/").split("/")
+        return len(wanted) == len(given) and all(
+            (part.startswith("{") and part.endswith("}") and bool(segment)) or part == segment
+            for part, segment in zip(wanted, given, strict=True)
+        )
 
 
 class BodyLimitMiddleware:
@@ -38,7 +48,7 @@ class BodyLimitMiddleware:
 
     def limit_for(self, method: str, path: str) -> int:
         for route in self.routes:
-            if route.method == method and path.rstrip("/") == route.path:
+            if route.matches(method, path):
                 return route.max_bytes
         return self.default_bytes
 

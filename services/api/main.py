@@ -16,7 +16,7 @@ from services.api.deps import AppServices
 from services.api.errors import install_error_handlers
 from services.api.limits import BodyLimitMiddleware, RouteLimit
 from services.api.metrics import MetricsMiddleware
-from services.api.routes import artifacts, dashboard, health, jobs, scenes
+from services.api.routes import artifacts, dashboard, health, jobs, regressors, scenes
 from services.api.schemas.scenes import SceneFromUri
 from services.settings import Settings, load_settings
 
@@ -48,13 +48,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(
         BodyLimitMiddleware,
         default_bytes=settings.max_request_bytes,
-        routes=(RouteLimit("POST", "/v1/scenes", settings.max_upload_bytes),),
+        routes=(
+            RouteLimit("POST", "/v1/scenes", settings.max_upload_bytes),
+            RouteLimit("POST", regressors.LOCALIZE_PATH, settings.localize_max_request_bytes),
+        ),
     )
     app.add_middleware(MetricsMiddleware, metrics=services.metrics)
     app.include_router(health.router)
     app.include_router(scenes.router)
     app.include_router(jobs.router)
     app.include_router(artifacts.router)
+    app.include_router(regressors.router)
     app.include_router(dashboard.router)
     _document_schemas(app, (SceneFromUri,))
     return app
