@@ -3,6 +3,7 @@
     from lens_client import LensClient
     farm = LensClient("http://127.0.0.1:8000", api_key="lens_...")   # or $LENS_API_URL / $LENS_API_KEY
     job = farm.wait_for_job(farm.create_job(body).id, timeout=600)
+    pose = farm.localize(job.id, "frame.png").images[0]           # position, quaternion_wxyz, covariance
 """
 
 from lens_client.client import DEFAULT_URL, KEY_ENV, URL_ENV, LensClient
@@ -36,7 +37,10 @@ from lens_client.models import (
     JobState,
     JobSummary,
     Liveness,
+    Localization,
+    LocalizedImage,
     Readiness,
+    RegressorModel,
     Scene,
     SceneList,
     Stage,
@@ -68,10 +72,13 @@ __all__ = [
     "LensClient",
     "LensClientError",
     "Liveness",
+    "LocalizedImage",
+    "Localization",
     "NotFound",
     "PayloadTooLarge",
     "RangeNotSatisfiable",
     "Readiness",
+    "RegressorModel",
     "RetryPolicy",
     "Scene",
     "SceneList",

@@ -52,6 +52,7 @@ from lens_client.models import (
     JobList,
     JobState,
     Liveness,
+    Localization,
     Readiness,
     Scene,
     SceneList,
@@ -65,6 +66,10 @@ KEY_ENV = "LENS_API_KEY"
 DEFAULT_TIMEOUT_S = 60.0
 ARTIFACT_PAGE = 1000
 SCENE_URI_SCHEMES = ("s3://", "file://")
+LOCALIZE_BATCH = 64
+"""Images per localize request (the server's default LENS_LOCALIZE_MAX_IMAGES)."""
+IMAGE_MEDIA_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".webp": "image/webp",
+                     ".bmp": "image/bmp"}
 
 Model = TypeVar("Model", bound=BaseModel)
 RequestArgs = Callable[[], dict[str, Any]]
@@ -296,6 +301,35 @@ class LensClient:
                 raise WaitTimeout(f"job {job_id}", timeout or 0.0, job)
             time.sleep(poll)
 
+    # ---- localize ----------------------------------------------------------------------------------------------
+
+    def localize(self, job_id: str, *images: str | os.PathLike[str] | bytes | tuple[str, bytes],
+                 batch: int = LOCALIZE_BATCH) -> Localization:
+        """POST /v1/regressors/{id}/localize: the camera pose and covariance of each image from the job's exported
+        regressor (a train_regressor or pipeline job).
+
+        Each image is a file path, the encoded bytes (named image-0, image-1...) or a `(name, bytes)` pair. They
+        go as multipart requests of at most `batch` images; the answers come back as one `Localization`, in order.
+        A bad image raises `InvalidRequest` whose `detail` names every bad file of its request.
+        """
+        if not images:
+            raise ValueError("localize: give at least one image")
+        if batch < 1:
+            raise ValueError(f"batch: must be >= 1, got {batch}")
+        parts = [_image_part(image, index) for index, image in enumerate(images)]
+        answers = []
+        for start in range(0, len(parts), batch):
+            chunk = parts[start : start + batch]
+            # A pure function of the images: repeating it is harmless.
+            response = self.request("POST", f"/v1/regressors/{_segment(job_id)}/localize", repeatable=True,
+                                    args=lambda chunk=chunk: {"files": [("images", part) for part in chunk]})
+            answers.append(Localization.model_validate_json(response.content))
+        if len(answers) == 1:
+            return answers[0]
+        return Localization(job_id=answers[0].job_id, model=answers[0].model,
+                            images=[image for answer in answers for image in answer.images],
+                            seconds=sum(answer.seconds for answer in answers))
+
     # ---- artifacts ---------------------------------------------------------------------------------------------
 
     def list_artifacts(self, job_id: str, limit: int = ARTIFACT_PAGE, after: str | None = None) -> ArtifactList:
@@ -371,6 +405,20 @@ class LensClient:
             partial.discard()
             raise DownloadError(f"{partial.dest.name}: {size} bytes received, the artifact has {total}")
         return "again" if total is not None and size < total else "done"
+
+
+def _image_part(image: str | os.PathLike[str] | bytes | tuple[str, bytes], index: int) -> tuple[str, bytes, str]:
+    """(file name, bytes, media type) of one image given to `localize`."""
+    if isinstance(image, bytes | bytearray | memoryview):
+        name, data = f"image-{index}", bytes(image)
+    elif isinstance(image, tuple):
+        name, data = str(image[0]), bytes(image[1])
+    else:
+        path = Path(image)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such image file")
+        name, data = path.name, path.read_bytes()
+    return name, data, IMAGE_MEDIA_TYPES.get(Path(name).suffix.lower(), "application/octet-stream")
 
 
 def _segment(value: str) -> str:

@@ -7,6 +7,7 @@ notebook); fields the server adds later are ignored, so an older client keeps wo
 
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from enum import StrEnum
 from typing import Any
@@ -217,6 +218,58 @@ class ArtifactList(_Response):
     job_id: str
     items: list[Artifact]
     next_after: str | None = None
+
+
+# ---- localize ----------------------------------------------------------------------------------------------------
+
+
+class RegressorModel(_Response):
+    """The exported regressor that answered a localize request."""
+
+    key: str = Field(description="Object key of the ONNX model, jobs/{id}/regressor/regressor.onnx.")
+    input_width: int
+    input_height: int
+    format_version: int
+    scene_id: str | None = None
+    backbone: str | None = None
+    lens_version: str | None = None
+
+
+class LocalizedImage(_Response):
+    """One image's camera pose in the training scene's frame and metres (OpenCV camera axes)."""
+
+    name: str
+    width: int = Field(description="Width of the image as sent, pixels.")
+    height: int = Field(description="Height of the image as sent, pixels.")
+    position: tuple[float, float, float] = Field(description="Camera centre (x, y, z).")
+    quaternion_wxyz: tuple[float, float, float, float] = Field(description="Camera-to-world rotation, w first.")
+    quaternion_xyzw: tuple[float, float, float, float] = Field(description="The same rotation, x-y-z-w (ROS order).")
+    camera_to_world: list[list[float]] = Field(description="4x4 camera-to-world matrix.")
+    covariance: list[list[float]] = Field(
+        description="6x6, ROS PoseWithCovariance layout (x, y, z, rot x, rot y, rot z); m^2 and rad^2.")
+    seconds: float
+    warnings: list[str]
+
+    @property
+    def translation_std(self) -> tuple[float, float, float]:
+        """Standard deviation of x, y and z (square roots of the covariance's diagonal), metres."""
+        x, y, z = (math.sqrt(self.covariance[i][i]) for i in range(3))
+        return x, y, z
+
+    @property
+    def rotation_std_deg(self) -> tuple[float, float, float]:
+        """Standard deviation of the rotation about x, y and z, degrees."""
+        x, y, z = (math.degrees(math.sqrt(self.covariance[i][i])) for i in range(3, 6))
+        return x, y, z
+
+
+class Localization(_Response):
+    """The answer of POST /v1/regressors/{job_id}/localize: one `LocalizedImage` per image, in order."""
+
+    job_id: str
+    model: RegressorModel
+    images: list[LocalizedImage]
+    seconds: float
 
 
 # ---- errors ------------------------------------------------------------------------------------------------------

@@ -19,6 +19,8 @@ from typing import Any
 import numpy as np
 import onnxruntime
 
+from lens_core.cameras import make_pose, quaternion_to_matrix
+
 METADATA_KEY = "lens"
 MODEL_FORMAT = "lens-regressor"
 SUPPORTED_FORMAT_VERSIONS = (1,)
@@ -147,22 +149,9 @@ class Regressor:
                      covariance=covariance.astype(np.float64))
 
 
-def rotation_matrix(quaternion: np.ndarray) -> np.ndarray:
-    """(4,) unit quaternion (w, x, y, z) -> (3, 3) rotation matrix (Hamilton convention)."""
-    w, x, y, z = np.asarray(quaternion, dtype=np.float64) / np.linalg.norm(quaternion)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def camera_to_world(position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
     """(3,) centre and (4,) w-first quaternion -> (4, 4) camera-to-world matrix."""
-    matrix = np.eye(4)
-    matrix[:3, :3] = rotation_matrix(quaternion)
-    matrix[:3, 3] = position
-    return matrix
+    return make_pose(quaternion_to_matrix(np.asarray(quaternion, dtype=np.float64)), position)
 
 
 class RegressorCache:

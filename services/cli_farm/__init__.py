@@ -8,6 +8,7 @@
     lens farm download JOB --out run/     # resumes NAME.part files
     lens farm cancel JOB
     lens farm compare REAL_ONLY_JOB LENS_JOB --out cmp/   # error_vs_ratio.png
+    lens farm localize JOB frames/ photo.jpg --csv         # camera poses from the job's regressor
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import click
 from services.cli_farm.compare import compare
 from services.cli_farm.files import artifacts, download
 from services.cli_farm.follow import cancel, scenes, status, wait
+from services.cli_farm.localize import localize
 from services.cli_farm.submit import submit
 
 
@@ -33,8 +35,9 @@ def farm() -> None:
         --width 320 --height 240 --epochs 30 --wait
     lens farm status JOB
     lens farm download JOB 'plots/*' --out run/
+    lens farm localize JOB frames/ --json
     """
 
 
-for command in (submit, status, wait, cancel, artifacts, download, scenes, compare):
+for command in (submit, status, wait, cancel, artifacts, download, scenes, compare, localize):
     farm.add_command(command)

@@ -14,6 +14,7 @@ import redis
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from farm_servers import REDIS_TEST_DB, ApiServer, MotoServer, ScratchPostgres, free_port  # noqa: E402
+from regressor_model import regressor_model  # noqa: E402, F401  (a pytest fixture, found by name)
 
 
 class ServerPool:
