@@ -75,9 +75,12 @@ class PosePrediction:
         distribution with 3 degrees of freedom); matching that mean to sigma_R^2 gives
         v = pi (sigma_R^2)^2 / 8. Positive-definite since every variance is an exponential.
         """
+        return torch.diag_embed(self.covariance_diagonal())
+
+    def covariance_diagonal(self) -> torch.Tensor:
+        """(B, 6) the diagonal of `covariance()`: sigma_t^2 per axis, then pi (sigma_R^2)^2 / 8 three times."""
         rotation = math.pi * self.rotation_variance**2 / 8  # (B,)
-        diagonal = torch.cat([self.translation_variance, rotation[:, None].expand(-1, 3)], dim=-1)  # (B, 6)
-        return torch.diag_embed(diagonal)
+        return torch.cat([self.translation_variance, rotation[:, None].expand(-1, 3)], dim=-1)  # (B, 6)
 
     def detach(self) -> PosePrediction:
         return PosePrediction(
