@@ -92,6 +92,7 @@ def test_importing_the_api_does_not_import_torch():
         "import sys\n"
         "import services.api.main, services.cli, services.contracts, services.dispatch, services.storage\n"
         "import services.storage.s3, services.archives\n"
+        "import services.api.routes.regressors, services.api.localizer, services.api.images, onnxruntime\n"
         "services.api.main.create_app\n"
         "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('torch', 'torchvision', 'workers'))\n"
         "print(bad)\n"
