@@ -14,8 +14,8 @@ The exported model (format "lens-regressor", version 1; lens_core.regress.export
   read by `ModelMetadata`.
 
 Preprocessing outside the graph: every image is resized to (H, W), bilinear with antialiasing, as
-training does (`resize_image` here uses PIL on float channels; torch's F.interpolate(antialias=True)
-agrees with it to about 1e-2 per pixel, see lens_core.regress.export).
+training does (`resize_image` here uses PIL on float channels; it agrees with torch's
+F.interpolate(bilinear, antialias=True) to 2e-6 per pixel value, see lens_core.regress.export).
 """
 
 from __future__ import annotations

@@ -6,6 +6,7 @@ import click
 
 from lens_core import __version__
 from lens_core.cli.demo import demo
+from lens_core.cli.localize import localize
 from lens_core.cli.nerf import nerf
 from lens_core.cli.pipeline import pipeline
 from lens_core.cli.poses import poses
@@ -24,6 +25,7 @@ def main() -> None:
 
 
 main.add_command(demo)
+main.add_command(localize)
 main.add_command(nerf)
 main.add_command(pipeline)
 main.add_command(poses)

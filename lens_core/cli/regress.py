@@ -1,4 +1,4 @@
-"""`lens regress train|eval`: fit the CoordiNet pose regressor on real + synthetic views and measure it."""
+"""`lens regress train|eval|export`: fit the CoordiNet pose regressor on real + synthetic views, measure, export."""
 
 from __future__ import annotations
 
@@ -136,3 +136,32 @@ def evaluate_command(checkpoint: Path, scene_path: Path, split: str, plot_path: 
         "plot": None if plot_path is None else str(plot_path),
     }, indent=2))
 
+
+
+@regress.command("export")
+@click.argument("checkpoint", type=click.Path(exists=True, path_type=Path))
+@click.option("--format", "export_format", type=click.Choice(["onnx", "torchscript"]), default="onnx",
+              show_default=True, help="ONNX (for ONNX Runtime, no torch needed) or TorchScript.")
+@click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="File to write [default: regressor.onnx / regressor.pt in the checkpoint folder].")
+@click.option("--scene-id", default=None, help="Training scene recorded in the metadata [default: the checkpoint's].")
+def export_command(checkpoint: Path, export_format: str, out_path: Path | None, scene_id: str | None) -> None:
+    """Write the CoordiNet CHECKPOINT as a self-describing model: input `image` (N, 3, H, W) RGB in [0, 1];
+    outputs `position`, `quaternion` (w first) and `covariance` (6x6, ROS PoseWithCovariance order) in the
+    scene's frame and metres; input size, normalisation, scene id and metrics as metadata."""
+    import time
+
+    from lens_core.regress import RegressError, read_checkpoint
+    from lens_core.regress.export import export_model
+
+    start = time.perf_counter()
+    try:
+        folder = read_checkpoint(checkpoint).folder
+        out = out_path or folder / ("regressor.onnx" if export_format == "onnx" else "regressor.pt")
+        written = export_model(folder, out, export_format, scene_id)
+    except RegressError as exc:
+        raise click.ClickException(str(exc)) from None
+    except OSError as exc:
+        raise click.ClickException(f"{out_path or folder}: cannot write: {exc.strerror or exc}") from None
+    click.echo(json.dumps({"out": str(written), "format": export_format, "bytes": written.stat().st_size,
+                           "seconds": round(time.perf_counter() - start, 3)}, indent=2))

@@ -8,9 +8,11 @@ of the regressor's pose normalisation, so it answers in the training scene's fra
 inputs, outputs and metadata are described in lens_core.localizer.
 
 Resizing happens outside the graph. Training resizes with torch's F.interpolate(bilinear,
-antialias=True); the torch-free path (lens_core.localizer.resize_image, PIL bilinear on float
-channels) differs from it by at most about 1e-2 per pixel value and 1e-3 on average when shrinking
-a 640x480 7-Scenes frame to 80x60 (tests/regress/test_regress_export.py measures it).
+antialias=True); the torch-free path (lens_core.localizer.resize_image: PIL bilinear, which widens
+its filter when shrinking, on each float32 channel) gives the same pixels to float rounding: at most
+3e-7 (80x60, 320x240) and 2e-6 (48x32) on pixel values in [0, 1] for 640x480 7-Scenes frames
+(tests/regress/test_regress_export.py checks it). Resizing 8-bit RGB with PIL instead rounds the
+result to 1/255, up to 2e-3 more.
 """
 
 from __future__ import annotations
