@@ -230,6 +230,7 @@ class RegressorModel(_Response):
     input_width: int
     input_height: int
     format_version: int
+    position_unit: str = Field(description="`m` when the training scene is metric, else `scene unit`.")
     scene_id: str | None = None
     backbone: str | None = None
     lens_version: str | None = None

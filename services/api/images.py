@@ -1,10 +1,6 @@
 """Images sent to the localizer: decoded safely (format, byte and pixel limits, modes), then turned into the
-exported regressor's input exactly as training does it, torch-free (PIL + numpy).
-
-Training (`lens_core.regress.data.image_to_tensor`) takes the (h, w, 3) RGB image as floats in [0, 1] and
-resizes it with bilinear interpolation and antialiasing to the model's (H, W). PIL's BILINEAR filter is the same
-filter (a triangle whose support widens with the downscale factor), so each channel is resized here as a
-32-bit float image ("F" mode: no rounding to 8 bits in between) and stacked to (3, H, W).
+exported regressor's input as training does it, torch-free: `lens_core.localizer.resize_image` (PIL's bilinear
+filter on float channels, antialiased like training's F.interpolate(antialias=True)).
 """
 
 from __future__ import annotations
@@ -15,11 +11,11 @@ from dataclasses import dataclass
 import numpy as np
 from PIL import Image, ImageOps, UnidentifiedImageError
 
+from lens_core.localizer import aspect_warning, resize_image
+
 FORMATS = ("PNG", "JPEG", "WEBP", "BMP")
 """Image formats accepted (PIL's names)."""
 FORMAT_NAMES = "PNG, JPEG, WebP or BMP"
-ASPECT_TOLERANCE = 0.01
-"""Relative difference of width / height from the model's above which the answer warns of stretching."""
 EXIF_ORIENTATION = 0x0112
 _OPAQUE = (255, 255)
 _REFUSED_MODES = {
@@ -165,21 +161,7 @@ def _to_rgb(image: Image.Image, warnings: list[str]) -> Image.Image:
 
 
 def model_input(image: DecodedImage, height: int, width: int) -> tuple[np.ndarray, list[str]]:
-    """(3, height, width) float32 in [0, 1]: the image resized as in training (bilinear, antialiased, on floats),
-    and warnings about the resize (aspect ratio changed)."""
-    warnings = []
-    model_aspect, aspect = width / height, image.width / image.height
-    if abs(aspect - model_aspect) > ASPECT_TOLERANCE * model_aspect:
-        warnings.append(
-            f"aspect ratio {image.width}x{image.height} ({aspect:.3f}) differs from the model's input "
-            f"{width}x{height} ({model_aspect:.3f}): the image is stretched to fit, as in training"
-        )
-    floats = image.pixels.astype(np.float32) / np.float32(255.0)  # (h, w, 3)
-    if (image.height, image.width) == (height, width):
-        return np.ascontiguousarray(floats.transpose(2, 0, 1)), warnings
-    channels = [
-        np.asarray(Image.fromarray(np.ascontiguousarray(floats[:, :, c])).resize(
-            (width, height), Image.Resampling.BILINEAR), dtype=np.float32)
-        for c in range(3)
-    ]  # 3 x (height, width)
-    return np.clip(np.stack(channels), 0.0, 1.0), warnings
+    """(3, height, width) float32 in [0, 1]: the image resized as in training (lens_core.localizer.resize_image:
+    bilinear, antialiased, on float channels), and a warning when that stretches it (another aspect ratio)."""
+    warning = aspect_warning(image.height, image.width, (height, width))
+    return resize_image(image.pixels, (height, width)), [] if warning is None else [warning]

@@ -1,97 +1,32 @@
 """The exported CoordiNet regressor run by ONNX Runtime, torch-free, and the API's in-memory cache of them.
 
-A farm job's regressor is `regressor_key(job_id, "regressor.onnx")` in the object store: input `image`
-(N, 3, H, W) float32 RGB in [0, 1] (ImageNet normalisation inside the graph), outputs `position` (N, 3),
-`quaternion` (N, 4, w first, camera-to-world, OpenCV axes) and `covariance` (N, 6, 6, ROS PoseWithCovariance
-order x, y, z, rot x, rot y, rot z), in the scene's own frame and metres. The ONNX metadata key `lens` holds a
-JSON object that says the input size (`lens_core.regress.export` writes it).
+A farm job's regressor is `regressor_key(job_id, "regressor.onnx")` in the object store, the format of
+`lens_core.localizer` (which this reads the metadata with): input `image` (N, 3, H, W) float32 RGB in [0, 1]
+(ImageNet normalisation inside the graph), outputs `position` (N, 3), `quaternion` (N, 4, w first,
+camera-to-world, OpenCV axes) and `covariance` (N, 6, 6, ROS PoseWithCovariance order x, y, z, rot x, rot y,
+rot z), in the scene's own frame and metres. The model arrives as bytes from the object store, so the session is
+made here rather than by `lens_core.localizer.OnnxLocalizer` (which opens a file).
 """
 
 from __future__ import annotations
 
-import json
 import threading
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import onnxruntime
 
 from lens_core.cameras import make_pose, quaternion_to_matrix
+from lens_core.localizer import INPUT_NAME, METADATA_KEY, OUTPUT_NAMES, LocalizerError, ModelMetadata
 
-METADATA_KEY = "lens"
-MODEL_FORMAT = "lens-regressor"
-SUPPORTED_FORMAT_VERSIONS = (1,)
-OUTPUTS = ("position", "quaternion", "covariance")
 MODEL_FILE = "regressor.onnx"
 """The exported model's name under a job's `regressor/` folder."""
 
 
 class ModelUnusable(RuntimeError):
     """A stored model that is not a LENS regressor this API can run (wrong format, version or outputs)."""
-
-
-@dataclass(frozen=True)
-class ModelInfo:
-    """What the model's `lens` metadata says about it."""
-
-    input_name: str
-    """Name of the image input."""
-    input_height: int
-    """H of the (N, 3, H, W) input."""
-    input_width: int
-    """W of the (N, 3, H, W) input."""
-    format_version: int
-    """Version of the export format."""
-    mean: tuple[float, float, float] | None
-    """ImageNet mean to subtract here; None when the graph normalises (`normalization.in_graph`)."""
-    std: tuple[float, float, float] | None
-    """ImageNet std to divide by here; None when the graph normalises."""
-    scene_id: str | None
-    """The training scene's id, when known."""
-    backbone: str | None
-    """CoordiNet backbone, e.g. efficientnet_b0."""
-    lens_version: str | None
-    """Version of the code that exported it."""
-    metrics: dict[str, Any] | None
-    """Test-split metrics at export time."""
-
-
-def parse_metadata(text: str | None) -> ModelInfo:
-    """The `lens` metadata JSON of an exported model; ModelUnusable naming what is missing or wrong."""
-    if text is None:
-        raise ModelUnusable(f"the model has no `{METADATA_KEY}` metadata: export it with `lens regress export`")
-    try:
-        meta = json.loads(text)
-    except ValueError as exc:
-        raise ModelUnusable(f"`{METADATA_KEY}` metadata is not JSON: {exc}") from None
-    if not isinstance(meta, dict) or meta.get("format") != MODEL_FORMAT:
-        raise ModelUnusable(f"`{METADATA_KEY}` metadata: format is not {MODEL_FORMAT!r}")
-    if meta.get("format_version") not in SUPPORTED_FORMAT_VERSIONS:
-        version = meta.get("format_version")
-        raise ModelUnusable(f"format_version {version!r}; this API reads {SUPPORTED_FORMAT_VERSIONS}")
-    height, width = meta.get("input_height"), meta.get("input_width")
-    if not (isinstance(height, int) and isinstance(width, int) and height > 0 and width > 0):
-        raise ModelUnusable(f"input size {height!r} x {width!r} is not two positive integers")
-    normalization = meta.get("normalization") or {}
-    in_graph = bool(normalization.get("in_graph", True))
-    mean, std = normalization.get("mean"), normalization.get("std")
-    if not in_graph and not (isinstance(mean, list) and isinstance(std, list) and len(mean) == len(std) == 3):
-        raise ModelUnusable("normalization is outside the graph but its mean / std are not 3 numbers each")
-    return ModelInfo(
-        input_name=str(meta.get("input_name", "image")),
-        input_height=height,
-        input_width=width,
-        format_version=int(meta["format_version"]),
-        mean=None if in_graph else tuple(float(v) for v in mean),
-        std=None if in_graph else tuple(float(v) for v in std),
-        scene_id=meta.get("scene_id"),
-        backbone=meta.get("backbone"),
-        lens_version=meta.get("lens_version"),
-        metrics=meta.get("metrics") if isinstance(meta.get("metrics"), dict) else None,
-    )
 
 
 @dataclass(frozen=True, eq=False)
@@ -120,27 +55,29 @@ class Regressor:
                                                         providers=["CPUExecutionProvider"])
         except Exception as exc:  # noqa: BLE001 (onnxruntime raises its own untyped errors for bad graphs)
             raise ModelUnusable(f"ONNX Runtime cannot load the model: {exc}") from None
-        self.info = parse_metadata(self.session.get_modelmeta().custom_metadata_map.get(METADATA_KEY))
+        text = self.session.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
+        if text is None:
+            raise ModelUnusable(f"no {METADATA_KEY!r} metadata: not an exported LENS regressor")
+        try:
+            self.info = ModelMetadata.from_json(text, "model")
+        except LocalizerError as exc:
+            raise ModelUnusable(exc.problem) from None
         inputs = {node.name: node for node in self.session.get_inputs()}
-        image = inputs.get(self.info.input_name)
+        image = inputs.get(INPUT_NAME)
         if image is None:
-            raise ModelUnusable(f"the model has no input {self.info.input_name!r} (it has {sorted(inputs)})")
+            raise ModelUnusable(f"the model has no input {INPUT_NAME!r} (it has {sorted(inputs)})")
         if list(image.shape[1:]) != [3, self.info.input_height, self.info.input_width]:
             raise ModelUnusable(f"input shape {image.shape} does not match the metadata's "
                                 f"(N, 3, {self.info.input_height}, {self.info.input_width})")
         names = {node.name for node in self.session.get_outputs()}
-        missing = [name for name in OUTPUTS if name not in names]
+        missing = [name for name in OUTPUT_NAMES if name not in names]
         if missing:
             raise ModelUnusable(f"the model lacks the outputs {missing}")
 
     def run(self, batch: np.ndarray) -> Poses:
         """(N, 3, H, W) float32 in [0, 1] -> the N poses and covariances."""
-        if self.info.mean is not None and self.info.std is not None:
-            mean = np.asarray(self.info.mean, dtype=np.float32)[None, :, None, None]
-            std = np.asarray(self.info.std, dtype=np.float32)[None, :, None, None]
-            batch = (batch - mean) / std
         position, quaternion, covariance = self.session.run(
-            list(OUTPUTS), {self.info.input_name: np.ascontiguousarray(batch, dtype=np.float32)})
+            list(OUTPUT_NAMES), {INPUT_NAME: np.ascontiguousarray(batch, dtype=np.float32)})
         n = len(batch)
         if position.shape != (n, 3) or quaternion.shape != (n, 4) or covariance.shape != (n, 6, 6):
             raise ModelUnusable(f"outputs of shapes {position.shape}, {quaternion.shape}, {covariance.shape}; "

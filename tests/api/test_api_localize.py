@@ -167,7 +167,7 @@ def test_a_multipart_batch_in_order_with_resizes_and_conversions(farm, job_id, r
     assert warnings["big.png"] == "" and warnings["frame2.jpg"] == "" and warnings["frame6.webp"] == ""
     assert "grayscale" in warnings["grey.png"]
     # 40 / 32 = 1.25 against 48 / 32 = 1.5: 17 % off, past the 1 % tolerance.
-    assert "aspect ratio 40x32 (1.250)" in warnings["wide.png"] and "stretched" in warnings["wide.png"]
+    assert "image is 40x32 (aspect 1.250)" in warnings["wide.png"] and "stretched" in warnings["wide.png"]
     assert "alpha" in warnings["opaque.png"]
     # The lossless WebP and the upscaled PNG carry exactly the frame's pixels: the same pose as the frame itself.
     single = farm.client.post(f"/v1/regressors/{job_id}/localize", content=encode(frames[6]),

@@ -18,6 +18,7 @@ from fastapi.concurrency import run_in_threadpool
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
+from lens_core.localizer import MODEL_FORMAT_VERSION
 from services.api.deps import ApiKeyDep, RegressorsDep, ServicesDep
 from services.api.errors import ERROR_RESPONSES, ApiError, ErrorResponse, FieldError, FieldErrors, ValidationIssue
 from services.api.images import ImageLimits, ImageRejected, decode_image, model_input
@@ -250,7 +251,7 @@ async def localize(
     images = await run_in_threadpool(_localize, regressor, uploads, image_limits(settings))
     info = regressor.info
     model = RegressorModel(key=key, input_width=info.input_width, input_height=info.input_height,
-                           format_version=info.format_version, scene_id=info.scene_id, backbone=info.backbone,
-                           lens_version=info.lens_version)
+                           format_version=MODEL_FORMAT_VERSION, position_unit=info.position_unit,
+                           scene_id=info.scene_id, backbone=info.backbone, lens_version=info.lens_version)
     return ModelResponse(LocalizeResult(job_id=job_id, model=model, images=images,
                                         seconds=round(time.perf_counter() - started, 6)))

@@ -15,6 +15,7 @@ class RegressorModel(BaseModel):
     input_width: int = Field(description="Images are resized to this width (bilinear, antialiased), as in training.")
     input_height: int = Field(description="... and to this height.")
     format_version: int
+    position_unit: str = Field(description="`m` when the training scene is metric, else `scene unit`.")
     scene_id: str | None = Field(None, description="The scene it was trained on.")
     backbone: str | None = None
     lens_version: str | None = None
