@@ -86,20 +86,25 @@ def load_runner(checkpoint: Path, threads: int):
 
 
 class FrameMatcher:
-    """Finds the frame of a scene split whose image is a given file: same resolved path, else the longest
-    trailing run of path components (e.g. seq-02/frame-000000.color.png), if it names one frame only."""
+    """Finds the frame of a scene whose image is a given file: the same resolved path; for a file outside the
+    scene's folder, the frame whose name shares the longest trailing run of path components with it (e.g.
+    seq-02/frame-000000.color.png), if that names one frame only."""
 
     def __init__(self, scene) -> None:
         self.scene = scene
         root = scene.root if scene.root is not None and scene.root.is_dir() else None
+        self.root = None if root is None else root.resolve()
         self.by_path = {} if root is None else {(root / name).resolve(): i for i, name in enumerate(scene.image_names)}
         self.parts = [Path(name).parts for name in scene.image_names]
 
     def find(self, path: Path) -> int | None:
-        index = self.by_path.get(path.resolve())
-        if index is not None:
-            return index
-        parts = path.resolve().parts
+        resolved = path.resolve()
+        if self.by_path:
+            if resolved in self.by_path:
+                return self.by_path[resolved]
+            if any(parent == self.root for parent in resolved.parents):
+                return None  # a file inside the scene's folder that is no frame's image
+        parts = resolved.parts
         best, best_length, tied = None, 0, False
         for i, name_parts in enumerate(self.parts):
             length = _common_suffix(parts, name_parts)
@@ -129,18 +134,29 @@ def frame_error(result: Localization, scene, index: int) -> FrameError:
     return FrameError(scene.image_names[index], float(errors.translation_m[0]), float(errors.rotation_deg[0]))
 
 
-def scene_split(scene_path: Path, split: str):
+def load_truth(scene_path: Path, split: str):
+    """The --scene scene (all its frames: images are matched against every frame, then the split checked)."""
     from lens_core.datasets import SceneError, load_scene
 
     try:
         scene = load_scene(scene_path)
     except SceneError as exc:
         raise click.ClickException(str(exc)) from None
-    if split == "all":
-        return scene
-    if len(scene.indices(split)) == 0:
+    if split != "all" and len(scene.indices(split)) == 0:
         raise click.ClickException(f"scene {scene.name!r}: split {split!r} has no frames")
-    return scene.split_scene(split)
+    return scene
+
+
+def truth_for(matcher: FrameMatcher, path: Path, split: str) -> tuple[int | None, str | None]:
+    """(frame index, None) for an image of a `split` frame, else (None, the warning saying why there is no error)."""
+    scene = matcher.scene
+    index = matcher.find(path)
+    if index is None:
+        return None, f"not an image of a frame of scene {scene.name!r}; no error reported"
+    if split != "all" and scene.split[index] != split:
+        return None, (f"is frame {scene.image_names[index]} of scene {scene.name!r}, in its {scene.split[index]} "
+                      f"split, not {split}; no error reported")
+    return index, None
 
 
 def result_record(result: Localization, error: FrameError | None) -> dict[str, Any]:
@@ -218,7 +234,7 @@ def localize(checkpoint: Path, images: tuple[str, ...], scene_path: Path | None,
     if as_json and as_csv:
         raise click.UsageError("--json and --csv exclude each other")
     paths = image_paths(images)
-    scene = None if scene_path is None else scene_split(scene_path, split)
+    scene = None if scene_path is None else load_truth(scene_path, split)
     runner = load_runner(checkpoint, threads)
     matcher = None if scene is None else FrameMatcher(scene)
     results, errors = [], []
@@ -227,11 +243,10 @@ def localize(checkpoint: Path, images: tuple[str, ...], scene_path: Path | None,
             result = localize_one(runner, read_image(path), str(path))
         except LocalizerError as exc:
             raise click.ClickException(str(exc)) from None
-        index = None if matcher is None else matcher.find(path)
-        if matcher is not None and index is None:
+        index, warning = (None, None) if matcher is None else truth_for(matcher, path, split)
+        if warning is not None:
             result = Localization(result.name, result.position, result.quaternion_wxyz, result.covariance,
-                                  result.seconds, (*result.warnings, f"no {split} frame of scene "
-                                                   f"{scene.name!r} has this image; no error reported"))
+                                  result.seconds, (*result.warnings, warning))
         results.append(result)
         errors.append(None if index is None else frame_error(result, scene, index))
     unit = runner.metadata.position_unit
