@@ -1,27 +1,17 @@
 """The dashboard at `/`: the page itself over HTTP, then in real headless Chromium (Debian's /usr/bin/chromium,
 driven by playwright) against the mini farm's API with a finished pipeline job: sign in, the job list with the
 job at 100 % and a new job appearing and finishing live, the job page with stages, the pose plot, thumbnails
-and metrics, the scene page. A screenshot of the job page goes to bench/results/dashboard.png."""
+and metrics, the scene page. A screenshot of the job page goes to the test's temp folder."""
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import httpx
 import pytest
-from minifarm import REPO_ROOT
+from browser import WAIT_MS, loaded_images, until
 
 pytestmark = pytest.mark.slow
-
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_FLAGS = [
-    "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
-]
-SCREENSHOT = REPO_ROOT / "bench" / "results" / "dashboard.png"
-WAIT_MS = 30_000
-
 
 def test_the_page_is_public_but_holds_no_data(farm, pipeline_job):
     page = httpx.get(f"{farm.url}/")
@@ -39,48 +29,7 @@ def test_the_page_is_public_but_holds_no_data(farm, pipeline_job):
     assert "/" not in spec["paths"] and "/v1/jobs" in spec["paths"]
 
 
-@pytest.fixture
-def browser_page(tmp_path):
-    if not CHROMIUM.is_file():
-        pytest.fail(f"{CHROMIUM} is missing: run `bash scripts/ensure_browser.sh` (make test does)")
-    from playwright.sync_api import sync_playwright
-
-    with sync_playwright() as playwright:
-        context = playwright.chromium.launch_persistent_context(
-            str(tmp_path / "chromium-profile"), executable_path=str(CHROMIUM), headless=True, args=CHROMIUM_FLAGS,
-            viewport={"width": 1280, "height": 900},
-        )
-        problems = []
-        page = context.pages[0] if context.pages else context.new_page()
-        page.on("pageerror", lambda error: problems.append(f"page error: {error}"))
-        page.on("console", lambda message: problems.append(f"console {message.type}: {message.text}")
-                if message.type == "error" and "401" not in message.text else None)
-        try:
-            yield page, problems
-        finally:
-            context.close()
-
-
-def until(page, script: str, arg=None, timeout_s: float = WAIT_MS / 1000):
-    """Poll `script` (a JS function) in the page from here until it returns something truthy. (Playwright's own
-    wait_for_function evaluates its predicate with eval, which the dashboard's CSP rightly forbids.)"""
-    import time
-
-    deadline = time.monotonic() + timeout_s
-    while True:
-        value = page.evaluate(script, arg)
-        if value:
-            return value
-        assert time.monotonic() < deadline, f"timed out waiting for {script}"
-        time.sleep(0.1)
-
-
-def loaded_images(page, selector: str) -> int:
-    """How many <img> under `selector` have decoded (naturalWidth > 0)."""
-    return page.eval_on_selector_all(selector, "imgs => imgs.filter(i => i.complete && i.naturalWidth > 0).length")
-
-
-def test_dashboard_in_headless_chromium(farm, pipeline_job, browser_page):
+def test_dashboard_in_headless_chromium(farm, pipeline_job, browser_page, tmp_path):
     page, problems = browser_page
     job_id = pipeline_job.id
     page.goto(f"{farm.url}/")
@@ -131,9 +80,9 @@ def test_dashboard_in_headless_chromium(farm, pipeline_job, browser_page):
     shown_m = page.inner_text('#metrics [data-metric="median_translation_m"]')
     assert shown_m.endswith(" m") and float(shown_m[:-2]) == pytest.approx(metrics["median_translation_m"], rel=1e-2)
     assert page.inner_text('#metrics [data-metric="synthetic_frames"]') == "8"
-    SCREENSHOT.parent.mkdir(parents=True, exist_ok=True)
-    page.screenshot(path=str(SCREENSHOT), full_page=True)
-    assert SCREENSHOT.stat().st_size > 20_000
+    screenshot = tmp_path / "dashboard.png"
+    page.screenshot(path=str(screenshot), full_page=True)
+    assert screenshot.stat().st_size > 20_000
 
     # The scene page: its record and the jobs on it.
     page.click(f'#summary a[href="#/scenes/{pipeline_job.scene_id}"]')

@@ -31,6 +31,13 @@
     ["train_seconds", "training time", (v) => fmtSeconds(v)],
   ];
 
+  const REGRESSOR_KINDS = new Set(["train_regressor", "pipeline"]);
+  const SVG_NS = "http://www.w3.org/2000/svg";
+  const PLOT_SIZE = 480; // px, the localize plot's width and height
+  // 95 % of a 2-D Gaussian lies inside the ellipse x^T S^-1 x = k^2, k^2 the chi-square(2) quantile: -2 ln 0.05.
+  const ELLIPSE_K = Math.sqrt(-2 * Math.log(0.05)); // 2.448
+  const HEADING_M = 0.3; // length of the drawn viewing direction, scene units
+
   let page = null; // what the current view started: timers to stop and blob URLs to free
 
   // ---- small helpers -----------------------------------------------------------------------------------------
@@ -273,9 +280,10 @@
     const metrics = el("div", { id: "metrics" }, el("p", { class: "muted", text: "no regressor metrics (yet)" }));
     const files = el("details", { id: "artifacts" });
     const request = el("pre", { id: "request" });
+    const localizeHolder = el("div", { id: "localize-holder" });
     view.replaceChildren(title, status, summary, el("h2", { text: "Stages" }), stages,
       el("h2", { text: "Pictures" }), pictures, el("h2", { text: "Rendered views" }), thumbsNote, thumbs,
-      el("h2", { text: "Regressor metrics" }), metrics, el("h2", { text: "Artifacts" }), files,
+      el("h2", { text: "Regressor metrics" }), metrics, localizeHolder, el("h2", { text: "Artifacts" }), files,
       el("details", {}, el("summary", { text: "request body" }), request));
 
     let lastState = null;
@@ -349,6 +357,9 @@
     poll(owner, POLL_MS, async () => {
       const job = await api(`/v1/jobs/${encodeURIComponent(jobId)}`);
       title.textContent = `${job.kind} job ${job.id}`;
+      if (REGRESSOR_KINDS.has(job.kind) && !localizeHolder.childElementCount) {
+        localizeHolder.replaceChildren(el("h2", { text: "Localize images" }), localizePanel(job, owner));
+      }
       summary.replaceChildren(jobFacts(job, owner, onCancel));
       stages.replaceChildren(table(["stage", "state", "progress", "started", "finished", "took", "error"],
         stageRows(job)));
@@ -361,6 +372,163 @@
       ticks += 1;
       return !TERMINAL.has(job.state);
     }, status);
+  }
+
+  // ---- localize: drop images, see their poses on a top-down plot ------------------------------------------------
+
+  function svg(tag, attrs, ...children) {
+    const node = document.createElementNS(SVG_NS, tag);
+    for (const [name, value] of Object.entries(attrs || {})) {
+      if (name === "text") node.textContent = String(value);
+      else node.setAttribute(name, String(value));
+    }
+    node.append(...children);
+    return node;
+  }
+
+  // The 95 % ellipse of the x-y block [[a, b], [b, c]] of a covariance: semi-axes along its eigenvectors,
+  // k sqrt(lambda) each, the major axis at `angle` radians from +x.
+  function ellipseOf(cov) {
+    const a = cov[0][0];
+    const b = cov[0][1];
+    const c = cov[1][1];
+    const mid = (a + c) / 2;
+    const radius = Math.sqrt(((a - c) / 2) ** 2 + b * b);
+    return {
+      major: ELLIPSE_K * Math.sqrt(Math.max(mid + radius, 0)),
+      minor: ELLIPSE_K * Math.sqrt(Math.max(mid - radius, 0)),
+      angle: 0.5 * Math.atan2(2 * b, a - c),
+    };
+  }
+
+  // Top-down plot in the scene's x-y plane (x right, y up): the scene's camera box, the job's virtual cameras,
+  // and each localized image as its position, viewing direction and 95 % ellipse.
+  function localizePlot(results, context) {
+    const points = [];
+    for (const r of results) {
+      const e = ellipseOf(r.covariance);
+      points.push([r.position[0] - e.major, r.position[1] - e.major], [r.position[0] + e.major, r.position[1] + e.major]);
+    }
+    if (context.bounds) points.push(context.bounds.min, context.bounds.max);
+    for (const v of context.virtual) points.push(v);
+    const xs = points.map((p) => p[0]);
+    const ys = points.map((p) => p[1]);
+    const span = Math.max(Math.max(...xs) - Math.min(...xs), Math.max(...ys) - Math.min(...ys), 1e-6) * 1.1;
+    const cx = (Math.max(...xs) + Math.min(...xs)) / 2;
+    const cy = (Math.max(...ys) + Math.min(...ys)) / 2;
+    const scale = PLOT_SIZE / span; // px per scene unit, the same on both axes
+    const px = (x) => PLOT_SIZE / 2 + (x - cx) * scale;
+    const py = (y) => PLOT_SIZE / 2 - (y - cy) * scale; // y up
+    const plot = svg("svg", { id: "localize-plot", width: PLOT_SIZE, height: PLOT_SIZE,
+      viewBox: `0 0 ${PLOT_SIZE} ${PLOT_SIZE}`, role: "img", "data-scale": scale },
+    svg("title", { text: "Localized images, top-down (scene x right, y up), with 95 % ellipses" }),
+    svg("rect", { x: 0, y: 0, width: PLOT_SIZE, height: PLOT_SIZE, fill: "#fff", stroke: "#d9dee3" }));
+    if (context.bounds) {
+      const [x0, y0] = context.bounds.min;
+      const [x1, y1] = context.bounds.max;
+      plot.append(svg("rect", { class: "camera-box", x: px(x0), y: py(y1), width: Math.max((x1 - x0) * scale, 1),
+        height: Math.max((y1 - y0) * scale, 1), fill: "none", stroke: "#1a9641", "stroke-dasharray": "4 3" },
+      svg("title", { text: "training camera box (the scene's bounds)" })));
+    }
+    for (const [x, y] of context.virtual) {
+      plot.append(svg("circle", { class: "virtual", cx: px(x), cy: py(y), r: 2, fill: "#d7191c", opacity: 0.6 }));
+    }
+    results.forEach((r, i) => {
+      const e = ellipseOf(r.covariance);
+      const [x, y] = r.position;
+      const forward = [r.camera_to_world[0][2], r.camera_to_world[1][2]]; // the camera's z axis (viewing direction)
+      const norm = Math.hypot(forward[0], forward[1]) || 1;
+      const tip = [x + (HEADING_M * forward[0]) / norm, y + (HEADING_M * forward[1]) / norm];
+      plot.append(svg("g", { class: "localized", "data-index": i, "data-name": r.name, "data-x": x, "data-y": y,
+        "data-major": e.major, "data-minor": e.minor, "data-angle": e.angle },
+      svg("title", { text: `${r.name}: (${r.position.map(fmtNumber).join(", ")})` }),
+      svg("ellipse", { cx: px(x), cy: py(y), rx: Math.max(e.major * scale, 0.5), ry: Math.max(e.minor * scale, 0.5),
+        transform: `rotate(${(-e.angle * 180) / Math.PI} ${px(x)} ${py(y)})`, fill: "#1f6feb", "fill-opacity": 0.15,
+        stroke: "#1f6feb" }),
+      svg("line", { x1: px(x), y1: py(y), x2: px(tip[0]), y2: py(tip[1]), stroke: "#1d232a", "stroke-width": 2 }),
+      svg("circle", { cx: px(x), cy: py(y), r: 4, fill: "#1f6feb", stroke: "#fff" }),
+      svg("text", { x: px(x) + 6, y: py(y) - 6, "font-size": 11, text: String(i + 1) })));
+    });
+    return plot;
+  }
+
+  function localizeRows(results) {
+    return results.map((r, i) => {
+      const sx = Math.sqrt(r.covariance[0][0]);
+      const sy = Math.sqrt(r.covariance[1][1]);
+      const sr = (Math.sqrt((r.covariance[3][3] + r.covariance[4][4] + r.covariance[5][5]) / 3) * 180) / Math.PI;
+      return el("tr", { "data-name": r.name },
+        el("td", { text: String(i + 1) }), el("td", { class: "mono", text: r.name }),
+        el("td", { class: "pose", text: r.position.map((v) => v.toFixed(3)).join(", ") }),
+        el("td", { text: r.quaternion_wxyz.map((v) => v.toFixed(3)).join(", ") }),
+        el("td", { text: `${sx.toFixed(3)}, ${sy.toFixed(3)}` }), el("td", { text: `${sr.toFixed(2)}°` }),
+        el("td", { class: "muted", text: r.warnings.join("; ") }));
+    });
+  }
+
+  // The panel of a regressor or pipeline job: drop images (or choose them) to localize them with the job's model.
+  function localizePanel(job, owner) {
+    const status = el("p", { class: "muted", id: "localize-status", role: "status",
+      text: "Drop camera images here (PNG, JPEG, WebP, BMP) or choose them: the job's exported regressor "
+        + "estimates each camera pose, drawn with its 95 % uncertainty ellipse." });
+    const input = el("input", { type: "file", id: "localize-files", multiple: true,
+      accept: "image/png,image/jpeg,image/webp,image/bmp" });
+    const drop = el("div", { id: "localize-drop", class: "dropzone", tabindex: 0 },
+      el("label", {}, "drop images here, or ", input));
+    const output = el("div", { id: "localize-result" });
+    const context = { bounds: null, virtual: [], loaded: false };
+    let results = [];
+
+    async function loadContext() {
+      if (context.loaded) return;
+      context.loaded = true;
+      if (job.scene_id) {
+        try { context.bounds = (await api(`/v1/scenes/${encodeURIComponent(job.scene_id)}`)).bounds; } catch (_) { /* no box */ }
+      }
+      if (job.kind === "pipeline") {
+        try {
+          const query = await artifactJson({ key: `jobs/${job.id}/poses.json` });
+          context.virtual = query.frames.map((f) => [f.c2w[0][3], f.c2w[1][3]]);
+        } catch (_) { /* no virtual cameras (yet) to draw */ }
+      }
+    }
+
+    async function localize(files) {
+      const images = [...files].filter((f) => f.size > 0);
+      if (!images.length) return;
+      status.className = "muted";
+      status.textContent = `localizing ${images.length} image${images.length > 1 ? "s" : ""}…`;
+      const form = new FormData();
+      for (const f of images) form.append("images", f, f.name);
+      try {
+        const [answer] = await Promise.all([
+          api(`/v1/regressors/${encodeURIComponent(job.id)}/localize`, { method: "POST", body: form }),
+          loadContext(),
+        ]);
+        if (!owner.alive) return;
+        results = results.concat(answer.images);
+        status.textContent = `${results.length} localized by ${answer.model.key} (${answer.model.input_width}x`
+          + `${answer.model.input_height} input) in ${fmtSeconds(answer.seconds)}; positions in `
+          + `${answer.model.position_unit === "m" ? "metres" : "scene units"}, ellipses at 95 % (x-y block of the covariance).`;
+        output.replaceChildren(localizePlot(results, context),
+          table(["#", "image", "position x, y, z", "quaternion w, x, y, z", "σx, σy", "σ rotation", "warnings"],
+            localizeRows(results)));
+      } catch (err) {
+        if (!owner.alive) return;
+        status.className = "error";
+        status.textContent = `could not localize: ${err.message}`;
+      }
+    }
+
+    drop.addEventListener("dragover", (event) => { event.preventDefault(); drop.classList.add("over"); });
+    drop.addEventListener("dragleave", () => drop.classList.remove("over"));
+    drop.addEventListener("drop", (event) => {
+      event.preventDefault();
+      drop.classList.remove("over");
+      localize(event.dataTransfer.files);
+    });
+    input.addEventListener("change", () => { localize(input.files); input.value = ""; });
+    return el("section", { id: "localize" }, status, drop, output);
   }
 
   function renderScene(view, sceneId) {
