@@ -53,6 +53,8 @@ def test_client_models_match_the_servers_openapi_schema(farm):
         "ScenePublic": lens_client.Scene, "SceneList": lens_client.SceneList, "JobPublic": Job,
         "JobSummary": JobSummary, "JobList": lens_client.JobList, "ArtifactPublic": Artifact,
         "ArtifactList": lens_client.ArtifactList, "StagePublic": lens_client.Stage, "Readiness": lens_client.Readiness,
+        "LocalizeResult": lens_client.Localization, "LocalizedImage": lens_client.LocalizedImage,
+        "RegressorModel": lens_client.RegressorModel,
     }
     for server_name, model in pairs.items():
         schema = spec[server_name]

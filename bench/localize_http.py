@@ -1,0 +1,199 @@
+"""Latency of POST /v1/regressors/{job_id}/localize through a real uvicorn, with 1 and 8 concurrent clients.
+
+The model is the CPU preset's CoordiNet (EfficientNet-B0, 60x80 input), trained for one epoch on 8 toy-world
+frames (the weights do not change the cost of a forward pass) and exported by lens_core.regress.export. The API
+(SQLite, local store) runs it with ONNX Runtime, LENS_LOCALIZE_THREADS=1 intra-op thread per run. Each client
+holds one keep-alive connection and sends one PNG at the model's input size as the raw body, as soon as its last
+answer came back (closed loop): with 8 clients on a 2-core machine the latency includes queueing behind the
+others. The first requests of each client (the model load and warm-up) are not timed.
+
+Prints a table and writes the `http` section of bench/results/localize_latency.json (the rest of that file is
+bench/localize_latency.py's): machine, command, rows, and the headline p99 with 1 and 8 clients against the
+50 ms goal.
+
+    .venv/bin/python bench/localize_http.py --requests 400
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import io
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+import zipfile
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
+sys.path.insert(0, str(REPO_ROOT / "bench"))
+
+from api_latency import RawClient, percentile  # noqa: E402
+from farm_servers import ApiServer  # noqa: E402
+
+from services.storage import LocalStore  # noqa: E402
+from services.storage.keys import regressor_key  # noqa: E402
+
+RESULTS = REPO_ROOT / "bench" / "results" / "localize_latency.json"
+GOAL_P99_MS = 50.0
+CLIENT_COUNTS = (1, 8)
+
+
+@dataclass
+class Row:
+    clients: int
+    requests: int
+    errors: int
+    throughput_rps: float
+    p50_ms: float
+    p90_ms: float
+    p99_ms: float
+    max_ms: float
+
+
+class ImageClient(RawClient):
+    """RawClient (bench/api_latency.py) sending a PNG as the raw body instead of JSON."""
+
+    def __init__(self, base_url: str, path: str, key: str, png: bytes) -> None:
+        super().__init__(base_url, path, key, {})
+        self.request = (
+            f"POST {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\nAuthorization: Bearer {key}\r\n"
+            f"Content-Type: image/png\r\nContent-Length: {len(png)}\r\n\r\n"
+        ).encode() + png
+
+
+def cpu_preset_model(folder: Path) -> tuple[Path, bytes, tuple[int, int]]:
+    """(ONNX file, a PNG at the input size, (height, width)) of the CPU preset's CoordiNet."""
+    import torch
+    from PIL import Image
+
+    from lens_core.datasets.toyworld import make_scene
+    from lens_core.regress import TrainConfig, regress_preset, train_regressor
+    from lens_core.regress.export import export_onnx
+
+    torch.set_num_threads(1)
+    preset = regress_preset("cpu")
+    height, width = preset.model.image_size
+    config = type(preset)(model=preset.model, train=TrainConfig(epochs=1, batch_size=8), preset=preset.preset)
+    scene = make_scene("outdoor", n_train=8, n_test=2, width=width, height=height)
+    result = train_regressor(scene, [], config, folder / "checkpoint", progress=False)
+    path = export_onnx(result.folder, folder / "regressor.onnx")
+    frame = np.asarray(scene.image(0))
+    if frame.dtype != np.uint8:
+        frame = np.round(np.clip(frame, 0, 1) * 255).astype(np.uint8)
+    png = io.BytesIO()
+    Image.fromarray(frame).save(png, "PNG")
+    return path, png.getvalue(), (height, width)
+
+
+async def drive(base_url: str, path: str, key: str, png: bytes, clients: int, requests: int,
+                warmup: int) -> tuple[list[float], int, float]:
+    latencies: list[float] = []
+    errors = 0
+    ready = asyncio.Barrier(clients + 1)
+    go = asyncio.Event()
+    shares = [requests // clients + (i < requests % clients) for i in range(clients)]
+
+    async def client(count: int) -> None:
+        nonlocal errors
+        async with ImageClient(base_url, path, key, png) as http:
+            for _ in range(warmup):
+                await http.post()
+            await ready.wait()
+            await go.wait()
+            for _ in range(count):
+                sent = time.perf_counter()
+                status, _ = await http.post()
+                latencies.append((time.perf_counter() - sent) * 1000)
+                errors += status != 200
+
+    tasks = [asyncio.create_task(client(share)) for share in shares]
+    await ready.wait()
+    start = time.perf_counter()
+    go.set()
+    await asyncio.gather(*tasks)
+    return latencies, errors, time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--requests", type=int, default=400, help="timed requests per client count")
+    parser.add_argument("--warmup", type=int, default=5, help="untimed requests per client first")
+    parser.add_argument("--out", type=Path, default=RESULTS)
+    args = parser.parse_args()
+    rows: list[Row] = []
+    with tempfile.TemporaryDirectory(prefix="lens-bench-localize-") as workdir:
+        work = Path(workdir)
+        model, png, size = cpu_preset_model(work)
+        load_before = os.getloadavg()[0]
+        api_folder = work / "api"
+        api_folder.mkdir()
+        server = ApiServer(api_folder, f"sqlite:///{api_folder / 'lens.db'}", {"LENS_LOCALIZE_THREADS": "1"})
+        try:
+            key = server.create_key("bench")
+            auth = {"Authorization": f"Bearer {key}"}
+            archive = io.BytesIO()
+            with zipfile.ZipFile(archive, "w") as zipped:
+                zipped.writestr("bench/transforms.json", "{}")
+            scene = httpx.post(f"{server.base_url}/v1/scenes", files={"archive": ("b.zip", archive.getvalue())},
+                               headers=auth)
+            scene.raise_for_status()
+            job = httpx.post(f"{server.base_url}/v1/jobs", headers=auth,
+                             json={"kind": "train_regressor", "scene_id": scene.json()["id"], "epochs": 1})
+            job.raise_for_status()
+            job_id = job.json()["id"]
+            LocalStore(api_folder / "storage").put_bytes(regressor_key(job_id, "regressor.onnx"), model.read_bytes())
+            path = f"/v1/regressors/{job_id}/localize"
+            print(f"{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'max ms':>9}")
+            for clients in CLIENT_COUNTS:
+                latencies, errors, seconds = asyncio.run(
+                    drive(server.base_url, path, key, png, clients, args.requests, args.warmup))
+                ordered = sorted(latencies)
+                row = Row(clients=clients, requests=len(ordered), errors=errors,
+                          throughput_rps=round(len(ordered) / seconds, 1),
+                          p50_ms=round(percentile(ordered, 50), 2), p90_ms=round(percentile(ordered, 90), 2),
+                          p99_ms=round(percentile(ordered, 99), 2), max_ms=round(ordered[-1], 2))
+                rows.append(row)
+                print(f"{row.clients:>8}{row.requests:>6}{row.errors:>5}{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}"
+                      f"{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}{row.max_ms:>9.2f}", flush=True)
+        finally:
+            server.stop()
+            server.clear_broker()
+    by_clients = {row.clients: row for row in rows}
+    p99_8 = by_clients[8].p99_ms
+    section = {
+        "machine": {
+            "platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
+            "load_average_1m_before": round(load_before, 2), "load_average_1m_after": round(os.getloadavg()[0], 2),
+            "note": "server and load generator share the machine's cores; the load averages say how busy it was "
+                    "with other work",
+        },
+        "command": " ".join(["python", *sys.argv]),
+        "model": {"preset": "cpu", "backbone": "efficientnet_b0", "input_size": list(size),
+                  "localize_threads": 1},
+        "image": f"one PNG at the input size ({size[1]}x{size[0]}), raw body, one per request",
+        "rows": [asdict(row) for row in rows],
+        "p99_ms_1_client": by_clients[1].p99_ms,
+        "p99_ms_8_clients": p99_8,
+        "p99_goal_ms": GOAL_P99_MS,
+        "goal_met": p99_8 < GOAL_P99_MS,
+        "ratio_p99_8_over_1": round(p99_8 / by_clients[1].p99_ms, 2),
+    }
+    document = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    document["http"] = section
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(json.dumps(document, indent=2) + "\n")
+    verdict = "met" if section["goal_met"] else "MISSED"
+    print(f"p99 with 8 clients {p99_8} ms (goal < {GOAL_P99_MS} ms: {verdict}); wrote the http section of {args.out}")
+
+
+if __name__ == "__main__":
+    main()
