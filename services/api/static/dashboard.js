@@ -36,7 +36,7 @@
   const PLOT_SIZE = 480; // px, the localize plot's width and height
   // 95 % of a 2-D Gaussian lies inside the ellipse x^T S^-1 x = k^2, k^2 the chi-square(2) quantile: -2 ln 0.05.
   const ELLIPSE_K = Math.sqrt(-2 * Math.log(0.05)); // 2.448
-  const HEADING_M = 0.3; // length of the drawn viewing direction, scene units
+  const HEADING_FRACTION = 0.06; // length of the drawn viewing direction, as a fraction of the plot's span
 
   let page = null; // what the current view started: timers to stop and blob URLs to free
 
@@ -422,7 +422,10 @@
     const plot = svg("svg", { id: "localize-plot", width: PLOT_SIZE, height: PLOT_SIZE,
       viewBox: `0 0 ${PLOT_SIZE} ${PLOT_SIZE}`, role: "img", "data-scale": scale },
     svg("title", { text: "Localized images, top-down (scene x right, y up), with 95 % ellipses" }),
-    svg("rect", { x: 0, y: 0, width: PLOT_SIZE, height: PLOT_SIZE, fill: "#fff", stroke: "#d9dee3" }));
+    svg("rect", { x: 0, y: 0, width: PLOT_SIZE, height: PLOT_SIZE, fill: "#fff", stroke: "#d9dee3" }),
+    svg("text", { x: PLOT_SIZE - 8, y: PLOT_SIZE - 8, "text-anchor": "end", "font-size": 11, fill: "#5f6b76",
+      text: `x → (scene frame; ${fmtNumber(span / 5)} per fifth of the width)` }),
+    svg("text", { x: 8, y: 16, "font-size": 11, fill: "#5f6b76", text: "y ↑" }));
     if (context.bounds) {
       const [x0, y0] = context.bounds.min;
       const [x1, y1] = context.bounds.max;
@@ -438,7 +441,8 @@
       const [x, y] = r.position;
       const forward = [r.camera_to_world[0][2], r.camera_to_world[1][2]]; // the camera's z axis (viewing direction)
       const norm = Math.hypot(forward[0], forward[1]) || 1;
-      const tip = [x + (HEADING_M * forward[0]) / norm, y + (HEADING_M * forward[1]) / norm];
+      const reach = HEADING_FRACTION * span;
+      const tip = [x + (reach * forward[0]) / norm, y + (reach * forward[1]) / norm];
       plot.append(svg("g", { class: "localized", "data-index": i, "data-name": r.name, "data-x": x, "data-y": y,
         "data-major": e.major, "data-minor": e.minor, "data-angle": e.angle },
       svg("title", { text: `${r.name}: (${r.position.map(fmtNumber).join(", ")})` }),
