@@ -50,8 +50,8 @@ from lens_core.regress.model import IMAGENET_MEAN, IMAGENET_STD, CoordiNet
 EXPORT_FORMATS = ("onnx", "torchscript")
 ONNX_RELATIVE_TOLERANCE = 1e-3
 """Largest difference between ONNX Runtime and torch accepted by the check after export, relative to the
-largest magnitude of each output (random images drive an untrained network to outputs of 1e2..1e4, where
-float32 kernels that sum in another order differ by 1e-6 relative per layer)."""
+largest finite magnitude of each output (float32 kernels that sum in another order differ by about 1e-6
+relative per layer; a barely trained network can amplify that)."""
 
 
 class LocalizerModule(nn.Module):
@@ -122,16 +122,21 @@ def localizer_module(checkpoint_path: str | Path) -> tuple[LocalizerModule, Regr
     return LocalizerModule(regressor.model, checkpoint.normalization).eval(), checkpoint
 
 
-def _example_images(checkpoint: RegressCheckpoint, count: int = 2) -> torch.Tensor:
-    generator = torch.Generator().manual_seed(0)
-    return torch.rand(count, 3, *checkpoint.config.model.image_size, generator=generator)  # (count, 3, H, W)
+def _example_images(checkpoint: RegressCheckpoint) -> torch.Tensor:
+    """(2, 3, H, W) smooth colour ramps in [0.2, 0.8]: image-like inputs for tracing and the export check (random
+    noise drives a barely trained network to overflowing variances, where no two runtimes agree)."""
+    height, width = checkpoint.config.model.image_size
+    ys = torch.linspace(0.2, 0.8, height)[:, None].expand(height, width)  # (H, W)
+    xs = torch.linspace(0.2, 0.8, width)[None, :].expand(height, width)  # (H, W)
+    ramp = torch.stack([ys, xs, (ys + xs) / 2])  # (3, H, W)
+    return torch.stack([ramp, ramp.flip(-1)])
 
 
 def export_onnx(checkpoint_path: str | Path, out: str | Path, scene_id: str | None = None,
                 metrics: dict[str, Any] | None = None) -> Path:
     """Write the checkpoint as one self-contained ONNX file at `out` (torch.export-based exporter, a
     dynamic batch dimension, metadata under "lens"), check that ONNX Runtime reproduces torch to
-    ONNX_RELATIVE_TOLERANCE on a random batch, and return the path. The file appears whole or not at all."""
+    ONNX_RELATIVE_TOLERANCE on an image-like batch, and return the path. The file appears whole or not at all."""
     module, checkpoint = localizer_module(checkpoint_path)
     metadata = model_metadata(checkpoint, scene_id, metrics)
     example = _example_images(checkpoint)
@@ -162,8 +167,13 @@ def _check_onnx(path: Path, module: LocalizerModule, example: torch.Tensor) -> N
     with torch.inference_mode():
         expected = [t.numpy() for t in module(images)]
     got = OnnxLocalizer(path).run(images.numpy())
-    worst = max(float(np.max(np.abs(a - b)) / max(float(np.max(np.abs(b))), 1e-6))
-                for a, b in zip(got, expected, strict=True))
+    worst = 0.0
+    for a, b in zip(got, expected, strict=True):
+        finite = np.isfinite(b)
+        if not np.array_equal(finite, np.isfinite(a)):
+            raise RegressError(path, "ONNX Runtime and torch disagree on which outputs are finite")
+        scale = max(float(np.abs(b[finite]).max(initial=0.0)), 1e-6)
+        worst = max(worst, float(np.abs(a[finite] - b[finite]).max(initial=0.0)) / scale)
     if not worst <= ONNX_RELATIVE_TOLERANCE:
         raise RegressError(path, f"ONNX Runtime differs from torch by {worst:.3g} of the output's magnitude "
                                  f"(> {ONNX_RELATIVE_TOLERANCE})")

@@ -21,14 +21,15 @@ from farm import ComposeFarm, scene_archive  # noqa: E402
 
 from lens_core.cameras import opengl_to_opencv  # noqa: E402
 from lens_core.datasets.cambridge import read_pose_lines  # noqa: E402
+from lens_core.localizer import OnnxLocalizer  # noqa: E402
 from services.db import RenderChunk  # noqa: E402
-from services.storage.keys import view_key  # noqa: E402
+from services.storage.keys import regressor_key, view_key  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
 TRAIN_FRAMES, TEST_FRAMES = 8, 4
 VIRTUAL_VIEWS, CHUNK_SIZE = 16, 4
-PIPELINE_TIMEOUT_S = 150
+PIPELINE_TIMEOUT_S = 300  # the trainer now also exports regressor.onnx: 10-100 s on 2 shared cores
 
 
 def pipeline_body(scene_id: str) -> dict:
@@ -127,6 +128,12 @@ def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_jo
     assert np.isfinite(metrics["median_translation_m"]) and 0 <= metrics["median_rotation_deg"] <= 180
     artifacts = {item["name"]: item["kind"] for item in farm.client.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]}
     assert artifacts["regressor/regress.safetensors"] == "regressor" and artifacts["plots/error_cdf.png"] == "plot"
+    # Beside the checkpoint, its ONNX export, describing the job's scene and the test metrics.
+    assert artifacts["regressor/regressor.onnx"] == "regressor"
+    (farm.workdir / "regressor.onnx").write_bytes(store.get_bytes(regressor_key(job_id, "regressor.onnx")))
+    exported = OnnxLocalizer(farm.workdir / "regressor.onnx").metadata
+    assert exported.scene_id == pipeline_job["scene_id"] and exported.metrics["frames"] == TEST_FRAMES
+    assert exported.metrics["median_translation_m"] == pytest.approx(metrics["median_translation_m"])
     assert artifacts["checkpoint/model.safetensors"] == "checkpoint" and artifacts["manifest.json"] == "manifest"
 
     # Both gpu workers (compose services gpu-worker-0 and gpu-worker-1, named by their --name) rendered: 16 views in

@@ -1,5 +1,6 @@
 """`lens.train_regressor` (queue `train`): fit CoordiNet on real + synthetic views (LENS sec. 3.5), evaluate it
-on the real scene's test split, and store the model (`jobs/{id}/regressor/`), the metrics
+on the real scene's test split, and store the model (`jobs/{id}/regressor/`: the safetensors checkpoint and its
+ONNX export `regressor.onnx`, lens_core.regress.export, which the API's localize route runs), the metrics
 (`jobs/{id}/metrics.json`) and the error CDF plot (`jobs/{id}/plots/`). Progress is reported per epoch; a
 cancel stops training before the next step."""
 
@@ -18,6 +19,7 @@ from workers.job_requests import regressor_params, synthetic_manifests
 from workers.trainer.datasets import synthetic_scene
 
 METADATA_FILE = "regress.json"
+ONNX_FILE = "regressor.onnx"
 PLOT_SUFFIX = ".png"
 
 
@@ -59,6 +61,20 @@ def metrics_document(ctx: JobContext, result, real, synthetic_keys: list[str], s
     return document
 
 
+def export_model(ctx: JobContext, folder) -> None:
+    """Write the checkpoint's ONNX export into `folder` (uploaded with it). A failed export is logged and the job
+    goes on: the trained checkpoint is kept, the localize route then answers 404 for this job."""
+    from lens_core.regress import RegressError
+    from lens_core.regress.export import export_onnx
+
+    try:
+        path = export_onnx(folder, folder / ONNX_FILE, scene_id=ctx.job.scene_id)
+    except (RegressError, RuntimeError, ValueError) as exc:
+        ctx.info(f"ONNX export failed, the job keeps the checkpoint only: {exc}")
+        return
+    ctx.info(f"exported {ONNX_FILE} ({path.stat().st_size} bytes)")
+
+
 @shared_task(base=JobTask, name=TaskName.train_regressor.value, stage="train_regressor")
 def train_regressor(ctx: JobContext) -> Outcome:
     from lens_core.regress import train_regressor as fit
@@ -76,6 +92,7 @@ def train_regressor(ctx: JobContext) -> Outcome:
                      should_stop=ctx.cancel_requested)
         if result.stopped:
             raise JobCancelled(ctx.job_id)
+        export_model(ctx, result.folder)
         files = sorted(result.folder.iterdir(), key=lambda path: (path.name == METADATA_FILE, path.name))
         for path in files:
             is_plot = path.suffix == PLOT_SUFFIX
