@@ -155,7 +155,7 @@ def resize_image(image: np.ndarray, size: tuple[int, int], what: str = "image") 
     height, width = size
     if array.shape[:2] == (height, width):
         return np.ascontiguousarray(array.transpose(2, 0, 1))
-    channels = [np.asarray(Image.fromarray(np.ascontiguousarray(array[..., c]), mode="F")
+    channels = [np.asarray(Image.fromarray(np.ascontiguousarray(array[..., c]))
                            .resize((width, height), Image.Resampling.BILINEAR)) for c in range(3)]
     return np.clip(np.stack(channels), 0.0, 1.0).astype(np.float32)  # (3, height, width)
 
