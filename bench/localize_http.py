@@ -5,7 +5,9 @@ frames (the weights do not change the cost of a forward pass) and exported by le
 (SQLite, local store) runs it with ONNX Runtime, LENS_LOCALIZE_THREADS=1 intra-op thread per run. Each client
 holds one keep-alive connection and sends one PNG at the model's input size as the raw body, as soon as its last
 answer came back (closed loop): with 8 clients on a 2-core machine the latency includes queueing behind the
-others. The first requests of each client (the model load and warm-up) are not timed.
+others. The first requests of each client (the model load and warm-up) are not timed. Two images: a toy-world
+frame at the model's input size (80x60 PNG: the route and the model), and a real 640x480 7-Scenes test frame
+(../shared/data; adds decoding and the antialiased resize to 80x60 on the server).
 
 Prints a table and writes the `http` section of bench/results/localize_latency.json (the rest of that file is
 bench/localize_latency.py's): machine, command, rows, and the headline p99 with 1 and 8 clients against the
@@ -49,6 +51,7 @@ CLIENT_COUNTS = (1, 8)
 
 @dataclass
 class Row:
+    image: str
     clients: int
     requests: int
     errors: int
@@ -68,6 +71,10 @@ class ImageClient(RawClient):
             f"POST {path} HTTP/1.1\r\nHost: {self.host}:{self.port}\r\nAuthorization: Bearer {key}\r\n"
             f"Content-Type: image/png\r\nContent-Length: {len(png)}\r\n\r\n"
         ).encode() + png
+
+
+SEVEN_SCENES_FRAME = REPO_ROOT.parent / "shared" / "data" / "7scenes-redkitchen-subset" / "seq-02" / \
+    "frame-000000.color.png"
 
 
 def cpu_preset_model(folder: Path) -> tuple[Path, bytes, tuple[int, int]]:
@@ -152,22 +159,25 @@ def main() -> None:
             job_id = job.json()["id"]
             LocalStore(api_folder / "storage").put_bytes(regressor_key(job_id, "regressor.onnx"), model.read_bytes())
             path = f"/v1/regressors/{job_id}/localize"
-            print(f"{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'max ms':>9}")
-            for clients in CLIENT_COUNTS:
+            images = {f"input size {size[1]}x{size[0]}": png, "7-Scenes 640x480": SEVEN_SCENES_FRAME.read_bytes()}
+            print(f"{'image':<20}{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}"
+                  f"{'max ms':>9}")
+            for (image, data), clients in ((item, c) for item in images.items() for c in CLIENT_COUNTS):
                 latencies, errors, seconds = asyncio.run(
-                    drive(server.base_url, path, key, png, clients, args.requests, args.warmup))
+                    drive(server.base_url, path, key, data, clients, args.requests, args.warmup))
                 ordered = sorted(latencies)
-                row = Row(clients=clients, requests=len(ordered), errors=errors,
+                row = Row(image=image, clients=clients, requests=len(ordered), errors=errors,
                           throughput_rps=round(len(ordered) / seconds, 1),
                           p50_ms=round(percentile(ordered, 50), 2), p90_ms=round(percentile(ordered, 90), 2),
                           p99_ms=round(percentile(ordered, 99), 2), max_ms=round(ordered[-1], 2))
                 rows.append(row)
-                print(f"{row.clients:>8}{row.requests:>6}{row.errors:>5}{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}"
+                print(f"{row.image:<20}{row.clients:>8}{row.requests:>6}{row.errors:>5}{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}"
                       f"{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}{row.max_ms:>9.2f}", flush=True)
         finally:
             server.stop()
             server.clear_broker()
-    by_clients = {row.clients: row for row in rows}
+    by_clients = {row.clients: row for row in rows if row.image.startswith("input size")}
+    full = {row.clients: row for row in rows if row.image.startswith("7-Scenes")}
     p99_8 = by_clients[8].p99_ms
     section = {
         "machine": {
@@ -179,10 +189,13 @@ def main() -> None:
         "command": " ".join(["python", *sys.argv]),
         "model": {"preset": "cpu", "backbone": "efficientnet_b0", "input_size": list(size),
                   "localize_threads": 1},
-        "image": f"one PNG at the input size ({size[1]}x{size[0]}), raw body, one per request",
+        "image": "one PNG per request as the raw body: a toy-world frame at the input size, and a 640x480 "
+                 "7-Scenes test frame (seq-02/frame-000000) that the server decodes and resizes",
         "rows": [asdict(row) for row in rows],
         "p99_ms_1_client": by_clients[1].p99_ms,
         "p99_ms_8_clients": p99_8,
+        "p99_ms_1_client_640x480": full[1].p99_ms,
+        "p99_ms_8_clients_640x480": full[8].p99_ms,
         "p99_goal_ms": GOAL_P99_MS,
         "goal_met": p99_8 < GOAL_P99_MS,
         "ratio_p99_8_over_1": round(p99_8 / by_clients[1].p99_ms, 2),
@@ -192,7 +205,8 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document, indent=2) + "\n")
     verdict = "met" if section["goal_met"] else "MISSED"
-    print(f"p99 with 8 clients {p99_8} ms (goal < {GOAL_P99_MS} ms: {verdict}); wrote the http section of {args.out}")
+    print(f"p99 with 8 clients {p99_8} ms at the input size, {full[8].p99_ms} ms for 640x480 frames (goal < "
+          f"{GOAL_P99_MS} ms at the input size: {verdict}); wrote the http section of {args.out}")
 
 
 if __name__ == "__main__":
