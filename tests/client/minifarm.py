@@ -30,7 +30,7 @@ TRAIN_FRAMES, TEST_FRAMES = 8, 4
 SCENE_SIZE = (32, 24)
 VIRTUAL_VIEWS = 8
 VIEW_SIZE = (24, 18)
-PIPELINE_TIMEOUT_S = 180
+PIPELINE_TIMEOUT_S = 480  # the trainer also exports regressor.onnx (torch.export: 10-100 s on 2 shared cores)
 LENS = str(BIN / "lens")
 
 __all__ = ["BIN", "LENS", "REPO_ROOT", "FinishedJob", "IdleFarm", "MiniFarm", "finished_pipeline", "idle_farm",
