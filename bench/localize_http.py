@@ -202,6 +202,11 @@ def main() -> None:
     }
     document = json.loads(args.out.read_text()) if args.out.is_file() else {}
     document["http"] = section
+    # bench/localize_latency.py copies the HTTP headline to the top level; keep those copies current.
+    document["http_p99_ms_1_client"] = section["p99_ms_1_client"]
+    document["http_p99_ms_8_clients"] = p99_8
+    if isinstance(document.get("goals_met"), dict):
+        document["goals_met"]["http_p99_8_clients"] = section["goal_met"]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document, indent=2) + "\n")
     verdict = "met" if section["goal_met"] else "MISSED"
