@@ -161,8 +161,11 @@ def test_the_api_image_installs_without_torch_and_the_worker_images_with_it():
 def test_pyproject_keeps_torch_out_of_the_base_install():
     project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
     base = {re.split(r"[\[=]", requirement)[0] for requirement in project["dependencies"]}
-    assert not base & {"torch", "torchvision"}
-    assert set(project["optional-dependencies"]["worker"]) == {"torch==2.14.1", "torchvision==0.29.1"}
+    assert not base & {"torch", "torchvision", "onnx", "onnxscript"}
+    assert "onnxruntime" in base  # the API runs exported regressors (POST /v1/regressors/{id}/localize)
+    # torch, and the ONNX exporter's packages (lens regress export, the trainer's regressor.onnx).
+    assert set(project["optional-dependencies"]["worker"]) == {"torch==2.14.1", "torchvision==0.29.1",
+                                                               "onnx==1.23.2", "onnxscript==0.7.2"}
     assert "lens-farm[worker]" in project["optional-dependencies"]["dev"]  # `.[dev]` still installs everything
     for requirement in [*project["dependencies"], *project["optional-dependencies"]["worker"],
                         *project["optional-dependencies"]["dev"]]:
