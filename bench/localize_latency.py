@@ -8,7 +8,8 @@ or `--checkpoint` names a trained one. Inputs are the 40 test frames of ../share
 the `+ resize` row adds the torch-free resize of the full frame (lens_core.localizer.resize_image).
 
 One image per call, `--iterations` timed calls per runtime after `--warmup`, the runtimes alternating in rounds
-of 20 calls so that a change of machine load hits both:
+of 20 calls so that a change of machine load hits both; each call's wall time (the figures the goals are about)
+and its CPU time (time.process_time: what it needs of one core, which a busy machine does not inflate much):
 - onnxruntime: `OnnxLocalizer(path, threads=1)` (intra_op_num_threads = inter_op_num_threads = 1);
 - torch eager: `torch.set_num_threads(1)`, the same graph (`LocalizerModule`) under `torch.inference_mode()`.
 
@@ -52,6 +53,9 @@ class Row:
     runtime: str
     threads: int
     images: int
+    cpu_p50_ms: float
+    """CPU time of the process per call (time.process_time): what the call needs of a core, whatever the load."""
+    cpu_p99_ms: float
     p50_ms: float
     p90_ms: float
     p99_ms: float
@@ -65,11 +69,12 @@ def percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[int(rank) - 1]
 
 
-def row(what: str, runtime: str, threads: int, seconds: list[float]) -> Row:
+def row(what: str, runtime: str, threads: int, seconds: list[float], cpu_seconds: list[float]) -> Row:
     ms = sorted(s * 1e3 for s in seconds)
-    return Row(what, runtime, threads, len(ms), round(percentile(ms, 50), 3),
-               round(percentile(ms, 90), 3), round(percentile(ms, 99), 3), round(float(np.mean(ms)), 3),
-               round(ms[-1], 3))
+    cpu_ms = sorted(s * 1e3 for s in cpu_seconds)
+    return Row(what, runtime, threads, len(ms), round(percentile(cpu_ms, 50), 3), round(percentile(cpu_ms, 99), 3),
+               round(percentile(ms, 50), 3), round(percentile(ms, 90), 3), round(percentile(ms, 99), 3),
+               round(float(np.mean(ms)), 3), round(ms[-1], 3))
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -115,6 +120,7 @@ def model_latency(onnx_path: Path, checkpoint: Path, frames: list[Path], iterati
         onnx_runner.run(inputs[i % len(inputs)])
         torch_runner.run(inputs[i % len(inputs)])
     times: dict[str, list[float]] = {"onnx": [], "torch": [], "onnx_resize": []}
+    cpu_times: dict[str, list[float]] = {name: [] for name in times}
     calls = {
         "onnx": lambda i: onnx_runner.run(inputs[i]),
         "torch": lambda i: torch_runner.run(inputs[i]),
@@ -125,15 +131,17 @@ def model_latency(onnx_path: Path, checkpoint: Path, frames: list[Path], iterati
         count = min(ROUND, iterations - done)
         for name, call in calls.items():
             for k in range(done, done + count):
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 call(k % len(inputs))
                 times[name].append(time.perf_counter() - start)
+                cpu_times[name].append(time.process_time() - cpu_start)
         done += count
     size = f"{onnx_runner.input_size[1]}x{onnx_runner.input_size[0]}"
     return [
-        row(f"network at {size}", "onnxruntime", 1, times["onnx"]),
-        row(f"network at {size}", "torch eager", 1, times["torch"]),
-        row(f"resize from 640x480 (PIL) + network at {size}", "onnxruntime", 1, times["onnx_resize"]),
+        row(f"network at {size}", "onnxruntime", 1, times["onnx"], cpu_times["onnx"]),
+        row(f"network at {size}", "torch eager", 1, times["torch"], cpu_times["torch"]),
+        row(f"resize from 640x480 (PIL) + network at {size}", "onnxruntime", 1, times["onnx_resize"],
+            cpu_times["onnx_resize"]),
     ]
 
 
@@ -159,10 +167,11 @@ def machine(load_before: float) -> dict:
 
 
 def print_table(rows: list[Row]) -> None:
-    print(f"{'runtime':12} {'threads':>7} {'n':>5} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8}  what")
+    print(f"{'runtime':12} {'threads':>7} {'n':>5} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} {'max ms':>8} "
+          f"{'cpu p50':>8} {'cpu p99':>8}  what")
     for r in rows:
         print(f"{r.runtime:12} {r.threads:7d} {r.images:5d} {r.p50_ms:8.2f} {r.p90_ms:8.2f} {r.p99_ms:8.2f} "
-              f"{r.max_ms:8.2f}  {r.what}")
+              f"{r.max_ms:8.2f} {r.cpu_p50_ms:8.2f} {r.cpu_p99_ms:8.2f}  {r.what}")
 
 
 def main() -> None:
@@ -208,6 +217,10 @@ def main() -> None:
         "torch_p99_ms": torch_row.p99_ms,
         "speedup_p50": round(speedup_p50, 2),
         "speedup_p99": round(speedup_p99, 2),
+        "onnx_cpu_p50_ms": onnx_row.cpu_p50_ms,
+        "onnx_cpu_p99_ms": onnx_row.cpu_p99_ms,
+        "torch_cpu_p50_ms": torch_row.cpu_p50_ms,
+        "speedup_cpu_p50": round(torch_row.cpu_p50_ms / onnx_row.cpu_p50_ms, 2),
         "http_p99_ms_1_client": None if http is None else http.get("p99_ms_1_client"),
         "http_p99_ms_8_clients": None if http is None else http.get("p99_ms_8_clients"),
         "goals": {"onnx_p99_ms_below": GOAL_ONNX_P99_MS, "speedup_at_least": GOAL_SPEEDUP,
