@@ -1,4 +1,5 @@
-"""FastAPI dependencies (Annotated): settings, database session, object store, dispatcher, current API key."""
+"""FastAPI dependencies (Annotated): settings, database session, object store, dispatcher, regressor cache,
+current API key."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from sqlalchemy.orm import Session
 from services.api.auth import find_key, hash_key
 from services.api.errors import ApiError
 from services.api.keycache import ApiKeyCache, AuthenticatedKey
+from services.api.localizer import RegressorCache
 from services.api.metrics import HttpMetrics, JobStoreCollector
 from services.db import Database
 from services.dispatch import Dispatcher
@@ -37,6 +39,8 @@ class AppServices:
     """What `/metrics` reads at scrape time: the job store's counts and the broker's queues."""
     broker_redis: redis.Redis
     """A Redis client on the broker, for queue depths (short timeouts: a scrape never hangs on it)."""
+    regressors: RegressorCache
+    """The exported regressors' ONNX Runtime sessions, LRU by job id (the localize route)."""
 
     @classmethod
     def open(cls, settings: Settings) -> AppServices:
@@ -53,6 +57,7 @@ class AppServices:
             scrape_collectors=(JobStoreCollector(db),
                                QueueDepthCollector(broker_redis, settings.broker_key_prefix)),
             broker_redis=broker_redis,
+            regressors=RegressorCache(settings.localize_model_cache),
         )
 
     def close(self) -> None:
@@ -80,6 +85,10 @@ async def get_dispatcher(services: ServicesDep) -> Dispatcher:
     return services.dispatcher
 
 
+async def get_regressors(services: ServicesDep) -> RegressorCache:
+    return services.regressors
+
+
 async def get_session(services: ServicesDep) -> AsyncIterator[Session]:
     """A session for the request. It connects on first use (in the handler's thread); handlers commit."""
     with services.db.sessions() as session:
@@ -90,6 +99,7 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 StoreDep = Annotated[ObjectStore, Depends(get_store)]
 DispatcherDep = Annotated[Dispatcher, Depends(get_dispatcher)]
 SessionDep = Annotated[Session, Depends(get_session)]
+RegressorsDep = Annotated[RegressorCache, Depends(get_regressors)]
 
 _UNAUTHORIZED_HEADERS = {"WWW-Authenticate": "Bearer"}
 BEARER = HTTPBearer(

@@ -17,7 +17,7 @@ from services.api.deps import AppServices
 from services.api.errors import install_error_handlers
 from services.api.limits import BodyLimitMiddleware, RouteLimit
 from services.api.metrics import MetricsMiddleware
-from services.api.routes import artifacts, dashboard, docs, events, health, jobs, scenes
+from services.api.routes import artifacts, dashboard, docs, events, health, jobs, regressors, scenes
 from services.api.schemas.scenes import SceneFromUri
 from services.db.session import check_current
 from services.settings import Settings, load_settings
@@ -57,7 +57,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(
         BodyLimitMiddleware,
         default_bytes=settings.max_request_bytes,
-        routes=(RouteLimit("POST", "/v1/scenes", settings.max_upload_bytes),),
+        routes=(
+            RouteLimit("POST", "/v1/scenes", settings.max_upload_bytes),
+            RouteLimit("POST", regressors.LOCALIZE_PATH, settings.localize_max_request_bytes),
+        ),
     )
     app.add_middleware(MetricsMiddleware, metrics=services.metrics)
     app.include_router(health.router)
@@ -65,6 +68,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(jobs.router)
     app.include_router(events.router)
     app.include_router(artifacts.router)
+    app.include_router(regressors.router)
     app.include_router(dashboard.router)
     app.include_router(docs.router)
     _document_schemas(app, (SceneFromUri,))

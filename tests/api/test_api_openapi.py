@@ -22,6 +22,8 @@ OPERATIONS = {
     ("post", "/v1/jobs/{job_id}/cancel"): "cancel_job",
     ("get", "/v1/jobs/{job_id}/artifacts"): "list_artifacts",
     ("get", "/v1/artifacts/{key}"): "download_artifact",
+    ("get", "/v1/jobs/{job_id}/events"): "job_events",
+    ("post", "/v1/regressors/{job_id}/localize"): "localize",
 }
 """operationId of each operation: what generated clients name their methods, so a rename breaks users."""
 PUBLIC = {("get", "/healthz"), ("get", "/readyz")}

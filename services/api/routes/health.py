@@ -11,7 +11,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel
 
 from services.api.deps import ApiKeyDep, ServicesDep
-from services.api.errors import ERROR_RESPONSES
+from services.api.errors import error_responses
 from services.api.metrics import CONTENT_TYPE
 from services.prometheus import exposition
 
@@ -64,7 +64,7 @@ def readyz(services: ServicesDep) -> JSONResponse:
 @router.get(
     "/metrics",
     response_class=PlainTextResponse,
-    responses={401: ERROR_RESPONSES[401]},
+    responses=error_responses(401),
     tags=["health"],
 )
 async def metrics(services: ServicesDep, key: ApiKeyDep) -> Response:
