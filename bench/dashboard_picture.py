@@ -76,7 +76,13 @@ def main() -> None:
         workdir = Path(scratch)
         folder = workdir / "indoor-world"
         write_scene(make_scene("indoor", n_train=40, n_test=20, width=80, height=60), folder, progress=False)
-        farm = MiniFarm(workdir / "farm")
+        (workdir / "farm").mkdir()
+        # The production limits, not the tests' small ones (60 frames are more archive members than those allow).
+        farm = MiniFarm(workdir / "farm", api_env={"LENS_MAX_ARCHIVE_MEMBERS": "200000", "LENS_MAX_POSES": "100000",
+                                                     "LENS_MAX_UPLOAD_BYTES": str(4 * 1024**3),
+                                                     "LENS_MAX_ARCHIVE_UNCOMPRESSED_BYTES": str(32 * 1024**3),
+                                                     "LENS_MAX_IMAGE_PIXELS": "50000000", "LENS_MAX_RESOLUTION": "4096",
+                                                     "LENS_MAX_REQUEST_BYTES": str(8 * 1024**2)})
         try:
             with farm.client() as client:
                 scene = client.wait_for_scene(client.upload_scene(folder).id, timeout=300)

@@ -40,11 +40,11 @@ __all__ = ["BIN", "LENS", "REPO_ROOT", "FinishedJob", "IdleFarm", "MiniFarm", "f
 class MiniFarm:
     """The API and one worker on all queues; `client()` makes an authorised `LensClient`."""
 
-    def __init__(self, workdir: Path) -> None:
+    def __init__(self, workdir: Path, api_env: dict[str, str] | None = None) -> None:
         self.workdir = workdir
         self.cleanups = []
         try:
-            self.api = ApiServer(workdir, f"sqlite:///{workdir / 'lens.db'}")
+            self.api = ApiServer(workdir, f"sqlite:///{workdir / 'lens.db'}", api_env)
             self.cleanups += [self.api.clear_broker, self.api.stop]
             self.env = {**self.api.env, "LENS_RETRY_DELAY_S": "0.2", "LENS_DEPENDENCY_POLL_S": "0.3",
                         "LENS_HEARTBEAT_INTERVAL_S": "1"}
