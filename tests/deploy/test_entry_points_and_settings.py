@@ -159,22 +159,39 @@ def test_every_image_builds_every_package_the_project_installs():
 
 def test_the_api_image_installs_without_torch_and_the_worker_images_with_it():
     installs = {name: " ".join(dockerfile_stages(path)[0].all("RUN")) for name, path in DOCKERFILES.items()}
-    assert "pip install . " in installs["api"] and "[worker]" not in installs["api"]
-    assert "pip install '.[worker]'" in installs["worker"] and "pip install '.[worker]'" in installs["trainer"]
+    # Each image installs its lock, then the project without dependencies, then checks the result.
+    assert "pip install -r requirements/api.txt" in installs["api"] and "pip install --no-deps . " in installs["api"]
+    assert "[worker]" not in installs["api"]
+    for name in ("worker", "trainer"):
+        assert "pip install -r requirements/worker.txt" in installs[name]
+        assert "pip install --no-deps '.[worker]'" in installs[name] and "pip check" in installs[name]
 
 
-def test_pyproject_keeps_torch_out_of_the_base_install():
+def locked(name: str) -> dict[str, str]:
+    """{package: version} of requirements/NAME.txt."""
+    pins = {}
+    for line in (REPO_ROOT / "requirements" / f"{name}.txt").read_text().splitlines():
+        requirement = line.split("#", 1)[0].strip()
+        if requirement:
+            package, version = requirement.split("==")
+            pins[package.lower().replace("_", "-")] = version
+    return pins
+
+
+def test_pyproject_keeps_torch_out_of_the_base_install_and_the_locks_pin_it():
     project = tomllib.loads((REPO_ROOT / "pyproject.toml").read_text())["project"]
-    base = {re.split(r"[\[=]", requirement)[0] for requirement in project["dependencies"]}
+    base = {re.split(r"[\[=<>!~; ]", requirement)[0] for requirement in project["dependencies"]}
     assert not base & {"torch", "torchvision", "onnx", "onnxscript"}
     assert "onnxruntime" in base  # the API runs exported regressors (POST /v1/regressors/{id}/localize)
     # torch, and the ONNX exporter's packages (lens regress export, the trainer's regressor.onnx).
-    assert set(project["optional-dependencies"]["worker"]) == {"torch==2.14.1", "torchvision==0.29.1",
-                                                               "onnx==1.23.2", "onnxscript==0.7.2"}
+    worker = {re.split(r"[\[=<>!~; ]", requirement)[0] for requirement in project["optional-dependencies"]["worker"]}
+    assert worker == {"torch", "torchvision", "onnx", "onnxscript"}
     assert "lens-farm[worker]" in project["optional-dependencies"]["dev"]  # `.[dev]` still installs everything
-    for requirement in [*project["dependencies"], *project["optional-dependencies"]["worker"],
-                        *project["optional-dependencies"]["dev"]]:
-        assert "==" in requirement or requirement == "lens-farm[worker]", f"{requirement} is not pinned"
+    # The locks: the API image's has no torch; the worker's and the development one pin the same torch.
+    api, worker_lock, dev = locked("api"), locked("worker"), locked("dev")
+    assert not set(api) & {"torch", "torchvision", "onnx", "onnxscript"} and "onnxruntime" in api
+    assert worker_lock["torch"] == dev["torch"] == "2.14.1" and worker_lock["torchvision"] == "0.29.1"
+    assert all(dev[package] == version for package, version in {**api, **worker_lock}.items())
 
 
 def test_the_api_and_its_admin_commands_import_with_torch_unavailable():
