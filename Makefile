@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint bench services browser clean
+.PHONY: install weights demo test lint bench services browser clean
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11" >&2; exit 1; }
@@ -13,14 +13,18 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
-install: $(STAMP)
+install: $(STAMP) weights
+
+## ImageNet weights for CoordiNet's backbone into $TORCH_HOME/hub/checkpoints (hash-checked; kept when present).
+weights: $(STAMP)
+	$(BIN)/python scripts/fetch_weights.py
 
 ## The main job on embedded defaults: local files, SQLite, no services.
-demo: $(STAMP)
+demo: $(STAMP) weights
 	$(BIN)/lens demo --out demo_output
 
 ## Start Redis and PostgreSQL if they are down, install Chromium if missing, then run the whole test suite.
-test: $(STAMP) services browser
+test: $(STAMP) weights services browser
 	$(BIN)/python -m pytest
 
 services:

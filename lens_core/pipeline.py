@@ -28,7 +28,7 @@ from lens_core.nerf.config import preset as nerf_preset
 from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
 from lens_core.plots import RatioErrors, plot_error_vs_ratio
-from lens_core.regress.config import regress_preset
+from lens_core.regress.config import backbone_overrides, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
 
@@ -55,8 +55,8 @@ class PipelineConfig:
     """Render the virtual views at this fraction of the training images' width and height."""
     regress_preset: str = "cpu"
     """CoordiNet preset ("cpu": 60x80 input, "paper": EfficientNet-b3 at 240x320)."""
-    regress_backbone: str | None = "mobilenet_v3_small"
-    """Backbone override; None keeps the preset's EfficientNet."""
+    regress_backbone: str | None = None
+    """Backbone override; None keeps the preset's (cpu: the ImageNet MobileNetV2)."""
     regress_epochs: int = 20
     """CoordiNet epochs, the same for real only and real + LENS."""
     regress_steps_per_epoch: int = 30
@@ -192,7 +192,7 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
 
     def run():
         base = regress_preset(config.regress_preset)
-        model = {} if config.regress_backbone is None else {"backbone": config.regress_backbone}
+        model = backbone_overrides(base.model, config.regress_backbone, None)
         train = {"epochs": config.regress_epochs, "steps_per_epoch": config.regress_steps_per_epoch,
                  "seed": config.seed}
         regress_config = base.replace(model=model, train=train)

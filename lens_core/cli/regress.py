@@ -9,6 +9,10 @@ import click
 
 from lens_core.datasets import Scene, SceneError, load_scene
 
+BACKBONE_CHOICES = ("efficientnet_b0", "efficientnet_b1", "efficientnet_b2", "efficientnet_b3", "mobilenet_v2",
+                    "mobilenet_v3_small")
+"""lens_core.regress.config.BACKBONES, spelt out so the CLI starts without importing torch."""
+
 
 def _scene(path: Path) -> Scene:
     try:
@@ -36,9 +40,11 @@ def regress() -> None:
               help="Checkpoint folder (regress.safetensors, regress.json, error_cdf.png).")
 @click.option("--preset", type=click.Choice(["paper", "cpu"]), default=None,
               help="Settings to start from [default: paper on CUDA, else cpu].")
-@click.option("--backbone", type=click.Choice(["efficientnet_b0", "efficientnet_b1", "efficientnet_b2",
-                                               "efficientnet_b3", "mobilenet_v3_small"]), default=None,
+@click.option("--backbone", type=click.Choice(BACKBONE_CHOICES), default=None,
               help="Feature extractor [default: the preset's].")
+@click.option("--pretrained/--random-init", default=None,
+              help="Start the backbone from ImageNet weights (mobilenet_v2; `make weights` fetches them) "
+                   "[default: the preset's where the backbone has them].")
 @click.option("--backbone-weights", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="Local .safetensors or torchvision .pth weights for the backbone (nothing is downloaded).")
 @click.option("--image-size", default=None, metavar="HxW", help="Network input size, e.g. 120x160.")
@@ -55,16 +61,18 @@ def regress() -> None:
 @click.option("--device", default=None, help="torch device [default: cuda when present, else cpu].")
 @_progress_option
 def train(real_scene: Path, synthetic_paths: tuple[Path, ...], out_dir: Path, preset: str | None,
-          backbone: str | None, backbone_weights: Path | None, image_size: str | None, epochs: int | None,
-          batch_size: int | None, lr: float | None, real_probability: float | None, fixed_ratio: bool,
-          max_seconds: float | None, seed: int | None, resume: bool, device: str | None, progress: bool | None) -> None:
+          backbone: str | None, pretrained: bool | None, backbone_weights: Path | None, image_size: str | None,
+          epochs: int | None, batch_size: int | None, lr: float | None, real_probability: float | None,
+          fixed_ratio: bool, max_seconds: float | None, seed: int | None, resume: bool, device: str | None,
+          progress: bool | None) -> None:
     """Train CoordiNet on REAL_SCENE's train frames plus the --synthetic scenes; evaluate on its test frames."""
     import torch
 
     from lens_core.regress import RegressError, parse_image_size, read_checkpoint, regress_preset, train_regressor
     from lens_core.regress.checkpoint import has_checkpoint
+    from lens_core.regress.config import backbone_overrides
 
-    model: dict = {"backbone": backbone}
+    model: dict = {}
     if image_size is not None:
         try:
             model["image_height"], model["image_width"] = parse_image_size(image_size)
@@ -77,6 +85,8 @@ def train(real_scene: Path, synthetic_paths: tuple[Path, ...], out_dir: Path, pr
             base = read_checkpoint(out_dir).config
         else:
             base = regress_preset(preset or ("paper" if torch.cuda.is_available() else "cpu"))
+        if backbone is not None or pretrained is not None:
+            model.update(backbone_overrides(base.model, backbone, pretrained))
         config = base.replace(model={k: v for k, v in model.items() if v is not None},
                               train={k: v for k, v in training.items() if v is not None})
         real = _scene(real_scene)

@@ -1,6 +1,6 @@
 """CoordiNet camera pose regression (Moreau et al., WACV 2022), trained on real + synthetic views (LENS sec. 3.5).
 
-    config = regress_preset("cpu")                       # or "paper" (EfficientNet-b3)
+    config = regress_preset("cpu")                       # ImageNet MobileNetV2; or "paper" (EfficientNet-b3)
     result = train_regressor(real_scene, [synthetic_scene], config, "out/regress")
     regressor = load_regressor("out/regress")            # PoseRegressor
     estimate = regressor.localize(images)                # PoseEstimate: (N, 4, 4) poses, (N, 6, 6) covariances
@@ -39,10 +39,17 @@ from lens_core.regress.evaluate import (
 from lens_core.regress.loss import PoseLoss, heteroscedastic_loss, quaternion_angle
 from lens_core.regress.model import CoordiNet, PosePrediction, build_backbone, load_backbone_weights
 from lens_core.regress.train import EpochRecord, TrainedRegressor, train_regressor
+from lens_core.regress.weights import (
+    PRETRAINED_WEIGHTS,
+    PretrainedWeights,
+    ensure_pretrained_weights,
+    fetch_pretrained_weights,
+)
 
 __all__ = [
     "BACKBONES",
     "PRESETS",
+    "PRETRAINED_WEIGHTS",
     "AugmentConfig",
     "CoordiNet",
     "CoordiNetConfig",
@@ -52,6 +59,7 @@ __all__ = [
     "PoseEstimate",
     "PoseLoss",
     "PosePrediction",
+    "PretrainedWeights",
     "PoseRegressor",
     "PoseSample",
     "RegressCheckpoint",
@@ -62,8 +70,10 @@ __all__ = [
     "augment_batch",
     "build_backbone",
     "colour_jitter",
+    "ensure_pretrained_weights",
     "estimate_from_prediction",
     "evaluate",
+    "fetch_pretrained_weights",
     "fit_pose_normalization",
     "heteroscedastic_loss",
     "load_backbone_weights",

@@ -136,7 +136,7 @@ def read_checkpoint(path: str | Path) -> RegressCheckpoint:
 def load_regressor(path: str | Path, device: torch.device | str = "cpu") -> PoseRegressor:
     """Rebuild the regressor saved at `path`, in eval mode on `device`."""
     checkpoint = read_checkpoint(path)
-    model = CoordiNet(checkpoint.config.model)
+    model = CoordiNet(checkpoint.config.model, initial_weights=False)  # every weight comes from the checkpoint
     load_model_weights(model, checkpoint.folder / WEIGHTS_FILE)
     return PoseRegressor(model.to(device).eval(), checkpoint.normalization)
 

@@ -4,8 +4,10 @@ Presets:
 - `paper`: CoordiNet's default EfficientNet-b3 backbone (Moreau et al., WACV 2022; LENS sec.
   3.5) at 240x320. The image size, head widths and optimiser settings are this project's
   choices, not numbers from the papers.
-- `cpu`: an EfficientNet-b0 at 60x80, sized for a few minutes of training on 2 CPU cores
-  (`backbone="mobilenet_v3_small"` is about 4x faster still).
+- `cpu`: a MobileNetV2 that starts from torchvision's ImageNet weights (IMAGENET1K_V1, fetched by
+  `make install`; lens_core.regress.weights), at 60x80, sized for a few minutes of training on 2 CPU
+  cores. Pretraining is the first lever on small scenes: on a held-out split of 7-Scenes redkitchen
+  it took a plain MobileNetV2 regressor from 0.40 m to 0.26 m (../shared/DESIGN.md, measured facts).
 """
 
 from __future__ import annotations
@@ -16,12 +18,14 @@ from dataclasses import dataclass
 from typing import Any
 
 from lens_core.config_checks import require_non_negative, require_positive
+from lens_core.regress.weights import PRETRAINED_WEIGHTS
 
 BACKBONES = (
     "efficientnet_b0",
     "efficientnet_b1",
     "efficientnet_b2",
     "efficientnet_b3",
+    "mobilenet_v2",
     "mobilenet_v3_small",
 )
 PRESETS = ("paper", "cpu")
@@ -33,6 +37,11 @@ class CoordiNetConfig:
 
     backbone: str = "efficientnet_b3"
     """torchvision feature extractor, one of BACKBONES (CoordiNet: EfficientNet-b3)."""
+    pretrained: bool = False
+    """Start the backbone from ImageNet weights (torchvision's IMAGENET1K_V1 file, sha256-checked and
+    read with torch.load(weights_only=True) from $TORCH_HOME/hub/checkpoints; `make install` puts it
+    there). Only backbones in lens_core.regress.weights.PRETRAINED_WEIGHTS have them. Only a fresh
+    model reads the file: a checkpoint holds the trained weights and reloads without it."""
     image_height: int = 240
     """Rows of the network input; every image is resized (or cropped and resized) to this."""
     image_width: int = 320
@@ -59,6 +68,9 @@ class CoordiNetConfig:
     def __post_init__(self) -> None:
         if self.backbone not in BACKBONES:
             raise ValueError(f"model.backbone: unknown backbone {self.backbone!r}, expected one of {BACKBONES}")
+        if self.pretrained and self.backbone not in PRETRAINED_WEIGHTS:
+            raise ValueError(f"model.pretrained: no ImageNet weights known for backbone {self.backbone!r}; "
+                             f"pretrained backbones: {sorted(PRETRAINED_WEIGHTS)}")
         require_positive(self, "image_height", "image_width")
         object.__setattr__(self, "head_channels", tuple(int(c) for c in self.head_channels))
         if not self.head_channels or min(self.head_channels) <= 0:
@@ -216,18 +228,33 @@ class RegressConfig:
 
 
 def regress_preset(name: str) -> RegressConfig:
-    """The named preset: "paper" (EfficientNet-b3, 240x320) or "cpu" (EfficientNet-b0, 60x80)."""
+    """The named preset: "paper" (EfficientNet-b3, 240x320) or "cpu" (ImageNet MobileNetV2, 60x80)."""
     if name == "paper":
         return RegressConfig(preset="paper")
     if name == "cpu":
         return RegressConfig(
             model=CoordiNetConfig(
-                backbone="efficientnet_b0", image_height=60, image_width=80, head_channels=(128, 128)
+                backbone="mobilenet_v2", pretrained=True, image_height=60, image_width=80, head_channels=(128, 128)
             ),
             train=TrainConfig(epochs=30, batch_size=16, lr=2e-3, lr_final=1e-4),
             preset="cpu",
         )
     raise ValueError(f"preset: unknown preset {name!r}, expected one of {PRESETS}")
+
+
+def backbone_overrides(base: CoordiNetConfig, backbone: str | None, pretrained: bool | None) -> dict[str, Any]:
+    """CoordiNetConfig fields for a backbone and / or pretrained override of `base`.
+
+    pretrained None: another backbone keeps the base's choice where it has ImageNet weights and
+    starts from random weights where it has none (so `--backbone mobilenet_v3_small` on the cpu
+    preset works); an explicit True for a backbone without weights is the config's ValueError.
+    """
+    fields: dict[str, Any] = {}
+    if backbone is not None:
+        fields["backbone"] = backbone
+    name = backbone or base.backbone
+    fields["pretrained"] = pretrained if pretrained is not None else base.pretrained and name in PRETRAINED_WEIGHTS
+    return fields
 
 
 def parse_image_size(text: str) -> tuple[int, int]:

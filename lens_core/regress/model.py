@@ -5,8 +5,11 @@ backbone features -> CoordConv layers (features + normalised x, y channels, Liu 
 - rotation: a quaternion (w first) from the globally pooled features, normalised, w >= 0;
 - uncertainty: log-variances of the translation (3 or 1) and of the rotation (1).
 
-The backbone is a torchvision EfficientNet-b0..b3 (CoordiNet's is b3) or MobileNetV3-small,
-built with random weights, or with weights read from a local file; nothing is downloaded.
+The backbone is a torchvision EfficientNet-b0..b3 (CoordiNet's is b3), MobileNetV2 or MobileNetV3-small,
+built with random weights, with ImageNet weights (`CoordiNetConfig.pretrained`: torchvision's file,
+sha256-checked first, lens_core.regress.weights) or with weights read from a local file; nothing is
+downloaded. Images are normalised with the ImageNet mean and std inside `forward`, as the
+pretrained weights expect.
 """
 
 from __future__ import annotations
@@ -26,12 +29,14 @@ from torch import nn
 
 from lens_core.regress.config import BACKBONES, CoordiNetConfig
 from lens_core.regress.errors import RegressError
+from lens_core.regress.weights import ensure_pretrained_weights
 
 BACKBONE_CHANNELS = {
     "efficientnet_b0": 1280,
     "efficientnet_b1": 1280,
     "efficientnet_b2": 1408,
     "efficientnet_b3": 1536,
+    "mobilenet_v2": 1280,
     "mobilenet_v3_small": 576,
 }
 """Channels of each backbone's last feature map (stride 32)."""
@@ -86,11 +91,15 @@ class PosePrediction:
         )
 
 
-def build_backbone(name: str) -> tuple[nn.Module, int]:
-    """A torchvision feature extractor with random weights and its output channels."""
+def build_backbone(name: str, pretrained: bool = False) -> tuple[nn.Module, int]:
+    """A torchvision feature extractor and its output channels: random weights, or (pretrained)
+    the ImageNet file's, after its sha256 check (RegressError naming the file and the fetch command
+    when it is missing or wrong)."""
     if name not in BACKBONES:
         raise ValueError(f"backbone: unknown backbone {name!r}, expected one of {BACKBONES}")
     network = getattr(torchvision.models, name)(weights=None)
+    if pretrained:
+        load_backbone_weights(network.features, ensure_pretrained_weights(name))
     return network.features, BACKBONE_CHANNELS[name]
 
 
@@ -173,13 +182,20 @@ class LogVariance(nn.Module):
 
 
 class CoordiNet(nn.Module):
-    """Images (B, 3, H, W) in [0, 1] -> PosePrediction."""
+    """Images (B, 3, H, W) in [0, 1] -> PosePrediction.
 
-    def __init__(self, config: CoordiNetConfig, backbone_weights: str | Path | None = None) -> None:
+    backbone_weights: a local weights file for the backbone (overrides config.pretrained).
+    initial_weights: False builds the backbone with random weights whatever config.pretrained says,
+    for a model whose every weight is about to be loaded from a checkpoint (no ImageNet file needed).
+    """
+
+    def __init__(self, config: CoordiNetConfig, backbone_weights: str | Path | None = None,
+                 initial_weights: bool = True) -> None:
         super().__init__()
         self.config = config
-        self.features, channels = build_backbone(config.backbone)
-        if backbone_weights is not None:
+        pretrained = config.pretrained and initial_weights and backbone_weights is None
+        self.features, channels = build_backbone(config.backbone, pretrained)
+        if backbone_weights is not None and initial_weights:
             load_backbone_weights(self.features, backbone_weights)
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)

@@ -251,7 +251,7 @@ class _Run:
         synthetic_frames = sum(len(s) for s in synthetic)
         with torch.random.fork_rng(devices=_cuda_devices(device)):
             torch.manual_seed(config.train.seed)
-            model = CoordiNet(config.model, backbone_weights if saved is None else None)
+            model = CoordiNet(config.model, backbone_weights, initial_weights=saved is None)
         if saved is None:
             normalization = fit_pose_normalization(real_train.poses, config.model.translation_radius, real.metric_scale)
         else:

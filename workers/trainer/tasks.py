@@ -23,15 +23,17 @@ PLOT_SUFFIX = ".png"
 
 def regress_config(params: RegressorParams, synthetic_frames: int):
     """The lens_core RegressConfig of a request: the "paper" preset on CUDA, else "cpu", with the request's
-    backbone, epochs, batch size, seed and real / synthetic mix."""
+    backbone, epochs, batch size, seed and real / synthetic mix. The backbone starts from ImageNet weights where
+    the preset's does and the requested backbone has them (lens_core.regress.config.backbone_overrides)."""
     import torch
 
     from lens_core.regress import regress_preset
+    from lens_core.regress.config import backbone_overrides
 
     base = regress_preset("paper" if torch.cuda.is_available() else "cpu")
     real_probability = 1.0 - params.synthetic_fraction if synthetic_frames else None
     return base.replace(
-        model={"backbone": params.backbone},
+        model=backbone_overrides(base.model, params.backbone, None),
         train={"epochs": params.epochs, "batch_size": params.batch_size, "seed": params.seed,
                "real_probability": real_probability},
     )
