@@ -11,16 +11,19 @@ import json
 from pathlib import Path
 
 import click
+import numpy as np
 
 from lens_core.datasets import Scene, SceneError, load_scene
 from lens_core.lens import (
     PRESET_NAMES,
     DensityVolumeError,
     LensConfigError,
+    LensPlan,
     PoseQueryError,
     SigmaFn,
     VirtualCameraError,
     lens_preset,
+    occupancy_agreement,
     parse_override,
     plan_virtual_views,
     save_plan,
@@ -68,8 +71,8 @@ def default_preset(scene: Scene, toyworld: str | None) -> str:
 
 def resolve_inputs(
     source: Path | None, scene_path: Path | None, toyworld: str | None, world_seed: int, no_volume: bool
-) -> tuple[Scene, SigmaFn | None, str]:
-    """The scene, its density callback (None for the ablation) and a description of both."""
+) -> tuple[Scene, SigmaFn | None, str, object | None]:
+    """The scene, its density callback (None for the ablation), a description of both, and the toy world or None."""
     checkpoint = source if source is not None and is_checkpoint(source) else None
     if source is not None and checkpoint is None:
         if scene_path is not None or toyworld is not None:
@@ -88,15 +91,31 @@ def resolve_inputs(
     else:
         raise click.UsageError("no scene: give a scene path, a NeRF checkpoint with --scene, or --toyworld")
     if no_volume:
-        return scene, None, "none (--no-volume)"
+        return scene, None, "none (--no-volume)", world
     if checkpoint is not None:
-        return scene, checkpoint_sigma_fn(checkpoint), f"NeRF-W checkpoint {checkpoint}"
+        return scene, checkpoint_sigma_fn(checkpoint), f"NeRF-W checkpoint {checkpoint}", world
     if world is not None:
-        return scene, world.sigma_fn, f"exact toy-world density ({toyworld})"
+        return scene, world.sigma_fn, f"exact toy-world density ({toyworld})", world
     raise click.UsageError(
         f"{scene_path}: a scene has no density field; give a NeRF-W checkpoint as SOURCE with --scene "
         f"{scene_path}, or --no-volume to skip the density pruning"
     )
+
+
+def exact_world_report(plan: LensPlan, world) -> dict:
+    """With a toy world (exact geometry known): the volume's precision / recall against the exact occupancy
+    and the share of virtual cameras inside matter or closer than d_sigma to it."""
+    if world is None:
+        return {}
+    d_sigma = plan.config.cameras.scene_distances(plan.metric_scale).min_density_distance
+    clearance = world.signed_distance(plan.cameras.positions)  # (n,) metres; the toy world is metric
+    report = {
+        "virtual_cameras_inside_matter": float(np.mean(clearance < 0)),
+        "virtual_cameras_within_d_sigma": float(np.mean(clearance < d_sigma)),
+    }
+    if plan.volume is not None:
+        report["volume_vs_exact_occupancy"] = occupancy_agreement(plan.volume, world.occupied).as_dict()
+    return report
 
 
 @click.command("poses")
@@ -134,7 +153,7 @@ def poses(
         values["views_per_image"] = ratio
     if no_volume:
         values["density_pruning"] = False
-    scene, sigma_fn, density_source = resolve_inputs(source, scene_path, toyworld, world_seed, no_volume)
+    scene, sigma_fn, density_source, world = resolve_inputs(source, scene_path, toyworld, world_seed, no_volume)
     preset = preset or default_preset(scene, toyworld)
     try:
         config = lens_preset(preset, **values)
@@ -146,9 +165,10 @@ def poses(
             grid = planned_grid(scene.camera_centres[scene.indices("train")], config.volume, scene.metric_scale)
             click.echo(f"density grid {grid.shape} = {grid.size} cells, spacing {grid.spacing:.4g}", err=True)
         plan = plan_virtual_views(scene, sigma_fn, config, seed=seed, appearance_id=appearance_id, progress=progress)
-        files = save_plan(plan, out_dir)
+        extra = exact_world_report(plan, world)
+        files = save_plan(plan, out_dir, extra)
     except (LensConfigError, DensityVolumeError, VirtualCameraError, PoseQueryError) as exc:
         raise click.ClickException(str(exc)) from None
-    summary = plan.summary()
+    summary = {**plan.summary(), **extra}
     summary["files"] = {name: None if path is None else str(path) for name, path in vars(files).items()}
     click.echo(json.dumps(summary, indent=2))

@@ -29,11 +29,13 @@ from lens_core.lens.volume import (
     DensityVolume,
     DensityVolumeConfig,
     DensityVolumeError,
+    OccupancyAgreement,
     SigmaFn,
     VolumeGrid,
     build_density_volume,
     camera_box,
     grow_box,
+    occupancy_agreement,
 )
 
 __all__ = [
@@ -47,6 +49,7 @@ __all__ = [
     "LensConfig",
     "LensConfigError",
     "LensPlan",
+    "OccupancyAgreement",
     "PlanFiles",
     "PoseQuery",
     "PoseQueryError",
@@ -65,6 +68,7 @@ __all__ = [
     "generate_virtual_cameras",
     "grow_box",
     "lens_preset",
+    "occupancy_agreement",
     "orient_virtual_cameras",
     "parse_override",
     "place_virtual_cameras",

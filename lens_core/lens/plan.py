@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from lens_core.cameras import SceneNormalization
 from lens_core.datasets import Scene
 from lens_core.datasets.cambridge import write_cambridge_txt
 from lens_core.lens.cameras import VirtualCameraError, VirtualCameras, generate_virtual_cameras, virtual_camera_count
@@ -71,6 +72,8 @@ class LensPlan:
             "surviving_candidates": self.cameras.candidate_count,
             "density_pruning": self.cameras.density_pruned,
             "dense_points": None if self.volume is None else len(self.volume),
+            "density_threshold_scene": None if self.volume is None else self.volume.threshold,
+            "opacity_threshold": None if self.volume is None else self.volume.opacity_threshold,
             "volume_grid_shape": None if self.volume is None else list(self.volume.grid.shape),
             "volume_seconds": round(self.volume_seconds, 4),
             "camera_seconds": round(self.camera_seconds, 4),
@@ -113,6 +116,7 @@ def plan_virtual_views(
     appearance_id: int | None = None,
     progress: bool | None = None,
     volume: DensityVolume | None = None,
+    nerf_normalization: SceneNormalization | None = None,
 ) -> LensPlan:
     """Density volume, virtual cameras and appearances for the training frames of `scene`.
 
@@ -121,6 +125,8 @@ def plan_virtual_views(
     `volume` built earlier (for example on a GPU worker) is used instead of `sigma_fn`. Each
     view takes the intrinsics of the training camera whose rotation it copied, and a random
     interpolation of two training appearances (or `appearance_id` for all).
+    `nerf_normalization` (the NeRF's) makes a density-form threshold per NeRF unit
+    (`build_density_volume`).
     """
     train = scene.indices("train")
     if len(train) == 0:
@@ -131,7 +137,7 @@ def plan_virtual_views(
         volume = None
     elif volume is None and sigma_fn is not None:
         volume = build_density_volume(sigma_fn, scene.camera_centres[train], config.volume, scene.metric_scale,
-                                      progress)
+                                      progress, nerf_normalization)
     volume_seconds = time.perf_counter() - started
     started = time.perf_counter()
     count = virtual_camera_count(len(train), config.cameras.views_per_image)
@@ -161,8 +167,8 @@ def plan_virtual_views(
     )
 
 
-def save_plan(plan: LensPlan, folder: str | Path) -> PlanFiles:
-    """Write the pose query (JSON + Cambridge txt), volume, PNGs and summary into `folder`."""
+def save_plan(plan: LensPlan, folder: str | Path, extra_summary: dict | None = None) -> PlanFiles:
+    """Write the pose query (JSON + Cambridge txt), volume, PNGs and summary (plus `extra_summary`) into `folder`."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     plan.query.save(folder / POSE_QUERY_FILE)
@@ -181,7 +187,8 @@ def save_plan(plan: LensPlan, folder: str | Path) -> PlanFiles:
         plot_density_slice(plan.volume, plan.train_poses, plan.cameras.positions,
                            title=f"{plan.scene_name} density", unit=unit, path=slice_path)
     summary_path = folder / SUMMARY_FILE
-    summary_path.write_text(json.dumps(plan.summary(), indent=2) + "\n", encoding="utf-8")
+    summary_path.write_text(json.dumps({**plan.summary(), **(extra_summary or {})}, indent=2) + "\n",
+                            encoding="utf-8")
     return PlanFiles(
         pose_query=folder / POSE_QUERY_FILE,
         cambridge_txt=cambridge,

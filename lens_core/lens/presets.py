@@ -4,6 +4,11 @@ Outdoor (Cambridge): r_v = 128, t_sigma = 20 / m, E_max = 1 m, d_max = 8 m, d_si
 r_0 = 1, sigma_r = 1, theta = 15 deg, 2D grid, n = 5x real. Indoor (7-Scenes): a 3D grid,
 d_max = 0.5 m, d_sigma = 0.2 m, E_max = 0.2 m, theta = 20 deg, n = 10x real; the rest as
 outdoor.
+
+The threshold is given as an opacity over one voxel edge, alpha_t = 0.14: the paper's
+t_sigma = 20 per metre on 7-Scenes at r_v = 128 (lambda_v = 7.4 mm on the redkitchen subset)
+written in a form that means the same in any units (`lens_core.lens.volume`). Overriding
+`density_threshold` alone switches back to the density form (t_sigma in the field's units).
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from lens_core.lens.cameras import VirtualCameraConfig
 from lens_core.lens.volume import DensityVolumeConfig
 
 PRESET_NAMES = ("outdoor", "indoor")
+PRESET_OPACITY = 0.14
+"""alpha_t of both presets: 1 - exp(-20 / m x 7.41 mm) = 0.138 (t_sigma = 20 on the redkitchen grid)."""
 
 
 class LensConfigError(ValueError):
@@ -36,12 +43,14 @@ class LensConfig:
 
 _PRESET_VALUES: dict[str, dict[str, Any]] = {
     "outdoor": {
-        "resolution": 128, "density_threshold": 20.0, "box_margin": 1.0, "max_train_distance": 8.0,
+        "resolution": 128, "density_threshold": 20.0, "opacity_threshold": PRESET_OPACITY, "box_margin": 1.0,
+        "max_train_distance": 8.0,
         "min_density_distance": 1.0, "initial_ratio": 1.0, "ratio_step": 1.0, "rotation_range_deg": 15.0,
         "grid_dimensions": 2, "views_per_image": 5.0,
     },
     "indoor": {
-        "resolution": 128, "density_threshold": 20.0, "box_margin": 0.2, "max_train_distance": 0.5,
+        "resolution": 128, "density_threshold": 20.0, "opacity_threshold": PRESET_OPACITY, "box_margin": 0.2,
+        "max_train_distance": 0.5,
         "min_density_distance": 0.2, "initial_ratio": 1.0, "ratio_step": 1.0, "rotation_range_deg": 20.0,
         "grid_dimensions": 3, "views_per_image": 10.0,
     },
@@ -69,6 +78,8 @@ def lens_preset(name: str, **overrides: Any) -> LensConfig:
     if unknown:
         raise LensConfigError(f"unknown parameter(s) {unknown}; expected some of {list(parameter_names())}")
     values = {**_PRESET_VALUES[name], **overrides}
+    if "density_threshold" in overrides and "opacity_threshold" not in overrides:
+        values["opacity_threshold"] = None  # an explicit t_sigma is the density form
     volume_fields = {f.name for f in dataclasses.fields(DensityVolumeConfig)}
     camera_fields = {f.name for f in dataclasses.fields(VirtualCameraConfig)}
     return LensConfig(
@@ -90,6 +101,8 @@ def parse_override(assignment: str) -> tuple[str, Any]:
             f"override {assignment!r}: unknown parameter {name!r}; expected one of {list(parameter_names())}"
         )
     default = defaults[name]
+    if default is None and text.lower() == "none":
+        return name, None
     try:
         if isinstance(default, bool):
             lowered = text.lower()

@@ -3,15 +3,33 @@
 B is the smallest axis-aligned box holding every training camera centre and B+ is B grown
 by E_max on every side. A regular grid of spacing lambda_v = (smallest edge of B+) / r_v
 fills B+; the density field is queried at every grid cell centre, in chunks, through a
-callback `sigma_fn(points) -> density` (nerfacc style), and the cells whose density
-exceeds t_sigma are kept. Those dense points are what the virtual cameras keep clear of.
+callback `sigma_fn(points) -> density` (nerfacc style), and the dense cells are kept.
+Those dense points are what the virtual cameras keep clear of.
 
 Everything here is in SCENE coordinates (the frame of `Scene.poses`). `sigma_fn` takes
-(N, 3) scene points and returns (N,) density per scene unit. E_max and t_sigma are given
-in metres and per metre and converted with the scene's metric scale (metres per scene
-unit): lengths by 1 / metric_scale, densities by metric_scale, since the optical depth
-integral of sigma ds is unitless (`SceneNormalization.metres_to_scene`,
-`density_metric_to_scene`). When the metric scale is None they are taken as scene units.
+(N, 3) scene points and returns (N,) density per scene unit. E_max is given in metres and
+converted with the scene's metric scale (metres per scene unit; None: scene units).
+
+The threshold, in one of two forms:
+
+- Opacity over a voxel edge (`opacity_threshold` = alpha_t, the presets' form): a cell is
+  dense when alpha = 1 - exp(-sigma * lambda_v) > alpha_t, with sigma and lambda_v in the
+  same length unit. sigma * lambda_v is an optical depth, unitless, so alpha does not
+  change with the normalisation: scaling a scene by k divides sigma by k and multiplies
+  lambda_v (a fraction of B+, which scales by k) by k. In scene units the test is
+  sigma_scene > -ln(1 - alpha_t) / lambda_v_scene.
+- Density (`opacity_threshold` None): sigma > t_sigma (`density_threshold`), the paper's
+  sec. 3.2 form, in the density field's own units: per NeRF unit when the NeRF's
+  `SceneNormalization` is passed (sigma_scene = sigma_nerf * scale, so the test is
+  sigma_scene > t_sigma * scale), else per metre (converted with the metric scale) or per
+  scene unit. For a nerf_pl import in its own units this keeps the paper's t_sigma = 20
+  exactly. The two forms are the same test: sigma_nerf > t_sigma if and only if the
+  opacity over the voxel edge in NeRF units exceeds 1 - exp(-t_sigma * lambda_v_nerf);
+  `DensityVolume.opacity_threshold` reports that alpha for every volume.
+
+The presets' alpha_t = 0.14 is the paper's t_sigma = 20 per metre on 7-Scenes at r_v = 128
+written as an opacity: on the redkitchen subset B+ (cameras + 0.2 m) has a smallest edge of
+0.949 m, lambda_v = 7.41 mm and 1 - exp(-20 x 0.00741) = 0.138.
 """
 
 from __future__ import annotations
@@ -44,7 +62,11 @@ class DensityVolumeConfig:
     resolution: int = 128
     """r_v: grid cells along the smallest edge of B+ (lambda_v = smallest edge / r_v)."""
     density_threshold: float = 20.0
-    """t_sigma, per metre (per scene unit when the scene has no metric scale): denser cells are kept."""
+    """t_sigma (paper sec. 3.2), used when `opacity_threshold` is None: cells denser than this are kept;
+    per NeRF unit when the NeRF's normalisation is given, else per metre (per scene unit without a metric scale)."""
+    opacity_threshold: float | None = None
+    """alpha_t in [0, 1): keep cells whose opacity over one voxel edge, 1 - exp(-sigma lambda_v), exceeds this
+    (the same in any units); None: use `density_threshold`. The presets use 0.14 (the module docstring)."""
     box_margin: float = 1.0
     """E_max, metres (scene units when not metric): how far B+ extends past the camera box B."""
     chunk_size: int = 262_144
@@ -57,6 +79,8 @@ class DensityVolumeConfig:
             raise DensityVolumeError(f"resolution: must be a positive integer, got {self.resolution!r}")
         if not (np.isfinite(self.density_threshold) and self.density_threshold >= 0):
             raise DensityVolumeError(f"density_threshold: must be >= 0 and finite, got {self.density_threshold!r}")
+        if self.opacity_threshold is not None and not 0.0 <= self.opacity_threshold < 1.0:
+            raise DensityVolumeError(f"opacity_threshold: must lie in [0, 1) or be None, got {self.opacity_threshold!r}")
         if not (np.isfinite(self.box_margin) and self.box_margin >= 0):
             raise DensityVolumeError(f"box_margin: must be >= 0 and finite, got {self.box_margin!r}")
         for name in ("chunk_size", "max_grid_points"):
@@ -107,7 +131,7 @@ class DensityVolume:
     box: np.ndarray
     """(2, 3) B+: the camera box grown by the margin."""
     threshold: float
-    """t_sigma in scene units (per scene unit)."""
+    """The density threshold applied, per scene unit."""
     margin: float
     """E_max in scene units."""
     metric_scale: float | None
@@ -117,6 +141,11 @@ class DensityVolume:
 
     def __len__(self) -> int:
         return self.points.shape[0]
+
+    @property
+    def opacity_threshold(self) -> float:
+        """The threshold as an opacity over one voxel edge: alpha_t = 1 - exp(-threshold * lambda_v)."""
+        return float(1.0 - np.exp(-self.threshold * self.grid.spacing))
 
     def occupancy(self) -> np.ndarray:
         """Boolean grid of `grid.shape`: True where the cell is dense."""
@@ -235,6 +264,74 @@ def planned_grid(train_centres: np.ndarray, config: DensityVolumeConfig, metric_
     return volume_grid(grow_box(camera_box(train_centres), margin), config.resolution)
 
 
+def scene_density_threshold(
+    config: DensityVolumeConfig,
+    spacing: float,
+    metric_scale: float | None,
+    nerf_normalization: SceneNormalization | None = None,
+) -> float:
+    """The density (per scene unit) above which a cell of edge `spacing` (lambda_v, scene units) is dense.
+
+    Opacity form (LENS sec. 3.2 written per voxel): 1 - exp(-sigma lambda_v) > alpha_t
+    <=> sigma > -ln(1 - alpha_t) / lambda_v. Density form: t_sigma per NeRF unit times the
+    NeRF scale (NeRF units per scene unit) when `nerf_normalization` is given, else t_sigma
+    per metre times the metric scale (metres per scene unit), else t_sigma itself.
+    """
+    if config.opacity_threshold is not None:
+        return float(-np.log1p(-config.opacity_threshold) / spacing)
+    if nerf_normalization is not None:
+        return float(nerf_normalization.density_from_nerf(config.density_threshold))
+    return float(SceneNormalization(metric_scale=metric_scale).density_metric_to_scene(config.density_threshold))
+
+
+@dataclass(frozen=True)
+class OccupancyAgreement:
+    """A density volume against a known occupancy, cell by cell over the volume's grid."""
+
+    dense_cells: int
+    """Cells the volume keeps."""
+    occupied_cells: int
+    """Cells whose centre lies in matter."""
+    true_positives: int
+    """Cells both dense and occupied."""
+    precision: float | None
+    """true positives / dense cells (None without dense cells): how much of the volume is matter."""
+    recall: float | None
+    """true positives / occupied cells (None without matter in B+): how much of the matter the volume finds."""
+
+    def as_dict(self) -> dict:
+        return asdict(self)
+
+
+def occupancy_agreement(
+    volume: DensityVolume, occupied_fn: Callable[[np.ndarray], np.ndarray], chunk_size: int | None = None
+) -> OccupancyAgreement:
+    """Precision and recall of `volume` against `occupied_fn((N, 3) scene points) -> (N,) bool` at its cell centres.
+
+    For a toy world `occupied_fn` is `ToyWorld.occupied`, the exact occupancy.
+    """
+    grid = volume.grid
+    chunk = chunk_size or volume.config.chunk_size
+    dense = volume.occupancy().reshape(-1)  # (cells,) C order, as flat_centres
+    occupied_cells = true_positives = 0
+    for start in range(0, grid.size, chunk):
+        stop = min(start + chunk, grid.size)
+        _, points = grid.flat_centres(start, stop)  # (C, 3)
+        occupied = np.asarray(occupied_fn(points), dtype=bool).reshape(-1)
+        if occupied.shape[0] != stop - start:
+            raise DensityVolumeError(f"occupied_fn: returned {occupied.shape[0]} values for {stop - start} points")
+        occupied_cells += int(occupied.sum())
+        true_positives += int(np.sum(occupied & dense[start:stop]))
+    dense_cells = int(dense.sum())
+    return OccupancyAgreement(
+        dense_cells=dense_cells,
+        occupied_cells=occupied_cells,
+        true_positives=true_positives,
+        precision=None if dense_cells == 0 else true_positives / dense_cells,
+        recall=None if occupied_cells == 0 else true_positives / occupied_cells,
+    )
+
+
 def query_density(sigma_fn: SigmaFn, points: np.ndarray) -> np.ndarray:
     """Call `sigma_fn` on (N, 3) points and check it returned N finite densities."""
     result = np.asarray(sigma_fn(points), dtype=np.float64)
@@ -252,19 +349,21 @@ def build_density_volume(
     config: DensityVolumeConfig = DensityVolumeConfig(),
     metric_scale: float | None = None,
     progress: bool | None = None,
+    nerf_normalization: SceneNormalization | None = None,
 ) -> DensityVolume:
-    """Query `sigma_fn` on the grid over B+ in chunks and keep the cells denser than t_sigma.
+    """Query `sigma_fn` on the grid over B+ in chunks and keep the dense cells (`scene_density_threshold`).
 
     `train_centres` are the (N, 3) training camera centres in scene coordinates;
-    `metric_scale` (metres per scene unit) converts E_max and t_sigma; None takes them as
-    scene units. `progress`: a tqdm bar (None: only on a terminal).
+    `metric_scale` (metres per scene unit) converts E_max (and a per-metre t_sigma); None takes
+    them as scene units. `nerf_normalization`: the NeRF's scene <-> NeRF transform, so that a
+    density threshold (no `opacity_threshold`) is read per NeRF unit, as the paper's t_sigma.
+    `progress`: a tqdm bar (None: only on a terminal).
     """
-    units = SceneNormalization(metric_scale=metric_scale)
-    margin = units.metres_to_scene(config.box_margin)
-    threshold = units.density_metric_to_scene(config.density_threshold)
+    margin = SceneNormalization(metric_scale=metric_scale).metres_to_scene(config.box_margin)
     box_b = camera_box(train_centres)
     box = grow_box(box_b, margin)
     grid = planned_grid(train_centres, config, metric_scale)
+    threshold = scene_density_threshold(config, grid.spacing, metric_scale, nerf_normalization)
     if grid.size > config.max_grid_points:
         raise DensityVolumeError(
             f"density grid of {grid.shape} = {grid.size} cells exceeds max_grid_points={config.max_grid_points} "

@@ -166,8 +166,9 @@ def test_sigma_is_dense_beyond_the_room_walls_and_takes_torch(bare_room):
 
 
 @pytest.mark.parametrize(("preset", "margin"), [("indoor", 0.4), ("outdoor", 2.0)])
-def test_test_path_stays_away_from_the_training_path(preset, margin, indoor, outdoor):
-    world = indoor if preset == "indoor" else outdoor
+def test_far_test_path_stays_away_from_the_training_path(preset, margin, indoor, outdoor):
+    world = make_world("indoor", n_train=120, n_test=40, test_path="far") if preset == "indoor" else outdoor
+    assert world.config.test_path == "far"
     dense_train = world.paths.train.poses(4000)[:, :3, 3]  # (4000, 3), spacing <= 1.5 cm indoors
     test = world.test_poses[:, :3, 3]
     gaps = np.linalg.norm(test[:, None] - dense_train[None], axis=-1).min(axis=1)
@@ -182,15 +183,17 @@ def test_cameras_are_valid_upright_clear_of_matter_and_see_no_close_surface(pres
         centres = poses[:, :3, 3]
         assert not np.any(world.occupied(centres))
         assert world.signed_distance(centres).min() > 0.3
-        assert world.nearest_surface_in_view(poses).min() >= world.config.clearance
+        assert world.nearest_surface_in_view(poses).min() >= world.config.view_clearance
         assert np.all(poses[:, 2, 1] < -0.5)  # image "down" points down in the world (z up)
 
 
 def test_heights_outdoor_fixed_indoor_hand_held(indoor, outdoor):
     np.testing.assert_allclose(outdoor.train_poses[:, 2, 3], 1.6)
     np.testing.assert_allclose(outdoor.test_poses[:, 2, 3], 1.6)
+    # Training heights 1.3 +- 0.4 m; the near test path adds its own swing of up to 0.6 x 0.4 = 0.24 m.
+    assert indoor.train_poses[:, 2, 3].min() >= 0.9 - 1e-9 and indoor.train_poses[:, 2, 3].max() <= 1.7 + 1e-9
     heights = np.concatenate([indoor.train_poses[:, 2, 3], indoor.test_poses[:, 2, 3]])
-    assert heights.min() >= 0.8 and heights.max() <= 1.8 and np.ptp(heights) > 0.5
+    assert heights.min() >= 0.66 - 1e-9 and heights.max() <= 1.94 + 1e-9 and np.ptp(heights) > 0.5
 
 
 def test_training_frames_form_a_smooth_video(indoor):
@@ -316,3 +319,59 @@ def test_test_heading_same_walks_the_training_way_with_its_view_direction(preset
 def test_unknown_test_heading_is_refused_by_name():
     with pytest.raises(ValueError, match="toyworld.test_heading"):
         toy_world_config("indoor", test_heading="sideways")
+
+
+def nearest_training_statistics(world: ToyWorld) -> tuple[float, float, float]:
+    """Median and p90 distance from each test camera to the nearest training camera, median axis angle."""
+    train, test = world.train_poses, world.test_poses
+    distance = np.linalg.norm(test[:, None, :3, 3] - train[None, :, :3, 3], axis=-1)  # (T, N)
+    nearest = distance.argmin(axis=1)
+    cosine = np.sum(test[:, :3, 2] * train[nearest, :3, 2], axis=-1)
+    angle = np.degrees(np.arccos(np.clip(cosine, -1, 1)))
+    return float(np.median(distance.min(axis=1))), float(np.percentile(distance.min(axis=1), 90)), float(
+        np.median(angle))
+
+
+def test_near_test_path_matches_the_redkitchen_geometry_over_seeds():
+    # 7-Scenes redkitchen subset (tests/lens/test_lens_coverage.py computes it from the files):
+    # median 0.205 m, p90 0.324 m, 12.7 deg. The indoor default ("near", same heading, as the
+    # bench's 60 train / 100 test frames) over seeds 0-4 was measured at a mean 0.197 m, 0.327 m and
+    # 12.8 deg; each seed stays within a band around those (seed 0: 0.169 m, 0.347 m, 18.6 deg).
+    stats = np.array([nearest_training_statistics(make_world("indoor", seed=seed, n_train=60, n_test=100,
+                                                             width=16, height=12, test_heading="same"))
+                      for seed in range(5)])  # (5, 3)
+    mean = stats.mean(axis=0)
+    assert mean[0] == pytest.approx(0.205, abs=0.03)
+    assert mean[1] == pytest.approx(0.324, abs=0.04)
+    assert mean[2] == pytest.approx(12.7, abs=3.0)
+    # The far path: every test camera beyond the paper's indoor d_max = 0.5 m from the training ones.
+    far = make_world("indoor", seed=0, n_train=60, n_test=100, width=16, height=12, test_path="far")
+    assert nearest_training_statistics(far)[0] > 0.5
+
+
+def test_clutter_stands_in_the_band_around_the_training_path():
+    world = make_world("indoor", seed=0, n_train=60, n_test=20, width=16, height=12)
+    names = world.geometry.boxes.names
+    assert world.config.clutter == 6 and names.count("pillar") + names.count("counter") + names.count("stand") == 6
+    # Points 0.45 m outside the training cameras (horizontally) at their heights: within d_max = 0.5 m of a
+    # training camera, and some of them inside clutter, which stands 0.3-0.44 m from the path.
+    train = world.paths.train.poses(600)[:, :3, 3]  # (600, 3)
+    centre = np.asarray(world.paths.train.centre)
+    outward = train[:, :2] - centre
+    outward /= np.linalg.norm(outward, axis=1, keepdims=True)
+    probes = np.column_stack([train[:, :2] + 0.45 * outward, train[:, 2]])
+    assert world.occupied(probes).mean() > 0.02
+    without = make_world("indoor", seed=0, n_train=60, n_test=20, width=16, height=12, clutter=0)
+    assert not np.any(without.occupied(probes))
+    # Cameras stay clear: 0.3 m from matter, nothing in view nearer than the least gap.
+    assert world.signed_distance(world.train_poses[:, :3, 3]).min() >= 0.3
+    with pytest.raises(ValueError, match="toyworld.clutter_gap"):
+        toy_world_config("indoor", clutter_gap=(0.1, 0.3))
+    with pytest.raises(ValueError, match="toyworld.test_path"):
+        toy_world_config("indoor", test_path="sideways")
+
+
+def test_outdoor_clutter_includes_facades_and_keeps_the_old_far_test_path():
+    world = make_world("outdoor", seed=0, n_train=40, n_test=10, width=16, height=12)
+    assert world.config.test_path == "far"
+    assert "facade" in world.geometry.boxes.names

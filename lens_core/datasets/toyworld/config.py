@@ -13,6 +13,7 @@ from types import MappingProxyType
 
 PRESETS = ("outdoor", "indoor")
 TEST_HEADINGS = ("different", "same")
+TEST_PATHS = ("near", "far")
 
 # Per-preset values for the fields whose default is None.
 _PRESET_DEFAULTS = MappingProxyType(
@@ -27,6 +28,9 @@ _PRESET_DEFAULTS = MappingProxyType(
                 "n_props": 8,
                 "pitch_deg": 0.0,
                 "clearance": 1.5,
+                "test_path": "far",
+                "clutter": 6,
+                "clutter_gap": (1.1, 1.6),
             }
         ),
         "indoor": MappingProxyType(
@@ -39,6 +43,9 @@ _PRESET_DEFAULTS = MappingProxyType(
                 "n_props": 10,
                 "pitch_deg": -12.0,
                 "clearance": 0.4,
+                "test_path": "near",
+                "clutter": 6,
+                "clutter_gap": (0.3, 0.42),
             }
         ),
     }
@@ -81,6 +88,18 @@ class ToyWorldConfig:
     """Small blocks inside the walkable area (kiosks, statues / furniture). Preset 8 / 10."""
     clearance: float | None = None
     """Least horizontal distance from a camera path to any block, metres. Preset 1.5 / 0.4."""
+    test_path: str | None = None
+    """"near": a second walk beside the training one (about 0.2 m away indoors, calibrated to the
+    7-Scenes redkitchen subset: nearest training camera a median 0.20 m, p90 0.32 m, 12.7 deg apart);
+    "far": a smaller loop inside it, 0.6 m and more from every training camera (the earlier default).
+    Preset "far" / "near"."""
+    clutter: int | None = None
+    """Clutter: pillars and furniture outside the training loop, `clutter_gap` from it, so that the
+    band LENS places virtual cameras in (d_max) cuts into matter; outdoors two of them are facades.
+    0: none. Preset 6 / 6."""
+    clutter_gap: tuple[float, float] | None = None
+    """Least and most horizontal distance from the training path to a clutter block, metres
+    (below `clearance`: cameras may pass clutter closer than other blocks). Preset (1.1, 1.6) / (0.3, 0.42)."""
     test_heading: str = "different"
     """"different": the test loop walks the other way round and looks in other directions than
     the training cameras near it (the hard case: a pose regressor must extrapolate in position
@@ -95,6 +114,7 @@ class ToyWorldConfig:
             if getattr(self, name) is None:
                 object.__setattr__(self, name, value)
         object.__setattr__(self, "area", tuple(float(a) for a in self.area))
+        object.__setattr__(self, "clutter_gap", tuple(float(g) for g in self.clutter_gap))
         self._validate()
 
     def _validate(self) -> None:
@@ -123,10 +143,22 @@ class ToyWorldConfig:
             )
         if int(self.n_props) != self.n_props or self.n_props < 0:
             raise ValueError(f"toyworld.n_props: must be a non-negative integer, got {self.n_props!r}")
+        if self.test_path not in TEST_PATHS:
+            raise ValueError(f"toyworld.test_path: expected one of {TEST_PATHS}, got {self.test_path!r}")
+        if int(self.clutter) != self.clutter or self.clutter < 0:
+            raise ValueError(f"toyworld.clutter: must be a non-negative integer, got {self.clutter!r}")
+        if len(self.clutter_gap) != 2 or not 0.2 <= self.clutter_gap[0] <= self.clutter_gap[1]:
+            raise ValueError(f"toyworld.clutter_gap: expected (least, most) with 0.2 <= least <= most, "
+                             f"got {self.clutter_gap!r}")
         if self.test_heading not in TEST_HEADINGS:
             raise ValueError(f"toyworld.test_heading: expected one of {TEST_HEADINGS}, got {self.test_heading!r}")
         if not self.clearance > 0:
             raise ValueError(f"toyworld.clearance: must be positive, got {self.clearance!r}")
+
+    @property
+    def view_clearance(self) -> float:
+        """Least distance from a camera to any surface it sees: `clearance`, or the clutter's least gap with clutter."""
+        return min(self.clearance, self.clutter_gap[0]) if self.clutter else self.clearance
 
 
 def toy_world_config(preset: str = "outdoor", **overrides) -> ToyWorldConfig:

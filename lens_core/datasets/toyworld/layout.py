@@ -8,6 +8,12 @@ distant towers as landmarks; props (kiosks, statues, benches, ...) on the square
 indoor: a room (walls, floor and ceiling as one shell) of floor size `area` and height
 `room_height` centred on the origin, a table with objects and chairs in the middle and
 furniture along the walls, kept `clearance` away from both camera paths.
+
+Both presets add `clutter` blocks just outside the training loop, `clutter_gap` from it
+(pillars and counters indoors; pillars and two building facades outdoors), so that the band
+within d_max of the training cameras, where LENS puts its virtual cameras, cuts into matter.
+They are drawn from their own random stream after everything else, so the rest of a seed's
+layout does not depend on them.
 """
 
 from __future__ import annotations
@@ -137,12 +143,11 @@ def build_layout(config: ToyWorldConfig, paths: CameraPaths) -> Layout:
     builder = _Builder(rng=np.random.default_rng([config.seed, 1]), seed=config.seed)
     builder.hue = builder.rng.uniform()
     path_points = np.concatenate([paths.train.polyline(), paths.test.polyline()])  # (P, 2)
-    if config.preset == "outdoor":
-        return _outdoor(builder, config, path_points)
-    return _indoor(builder, config, path_points)
+    build = _outdoor if config.preset == "outdoor" else _indoor
+    return build(builder, config, path_points, lambda: _place_clutter(builder, config, paths, path_points))
 
 
-def _outdoor(b: _Builder, config: ToyWorldConfig, path_points: np.ndarray) -> Layout:
+def _outdoor(b: _Builder, config: ToyWorldConfig, path_points: np.ndarray, add_clutter) -> Layout:
     rng = b.rng
     hx, hy = config.area[0] / 2, config.area[1] / 2
     ground = b.add_surface(
@@ -171,6 +176,7 @@ def _outdoor(b: _Builder, config: ToyWorldConfig, path_points: np.ndarray) -> La
             rng.uniform(0, np.pi / 2), pattern, base, b.colour((0.4, 0.6), (0.4, 0.6)), (rng.uniform(2.5, 4), 3.5),
         )
     _place_props(b, config, path_points, _OUTDOOR_PROPS, area=(hx - 2.0, hy - 2.0))
+    add_clutter()
     return b.finish(ground, light=(0.5, 0.3, 0.8), ambient=0.35, diffuse=0.75, fog_distance=250.0)
 
 
@@ -242,7 +248,7 @@ def _place_props(b: _Builder, config: ToyWorldConfig, path_points, templates, ar
             b.add_block("statue", xy, column, yaw, Pattern.PLAIN, bronze, base, cell, z0=size[2])
 
 
-def _indoor(b: _Builder, config: ToyWorldConfig, path_points: np.ndarray) -> Layout:
+def _indoor(b: _Builder, config: ToyWorldConfig, path_points: np.ndarray, add_clutter) -> Layout:
     rng = b.rng
     hx, hy, h = config.area[0] / 2, config.area[1] / 2, config.room_height
     faces = []
@@ -276,6 +282,7 @@ def _indoor(b: _Builder, config: ToyWorldConfig, path_points: np.ndarray) -> Lay
     for i in range(config.n_props - n_items - n_chairs):
         name, ranges, pattern, cell = _INDOOR_WALL_PROPS[i % len(_INDOOR_WALL_PROPS)]
         _add_wall_prop(b, config, path_points, placed, name, _draw_size(rng, ranges), pattern, cell, (hx, hy))
+    add_clutter()
     return b.finish(-1, light=(0.35, -0.45, 0.82), ambient=0.45, diffuse=0.6, fog_distance=np.inf)
 
 
@@ -314,3 +321,57 @@ def _add_wall_prop(b: _Builder, config, path_points, placed, name, size, pattern
     placed.append((xy, radius))
     base = b.colour((0.25, 0.65), (0.35, 0.8))
     b.add_block(name, xy, size, yaw, pattern, base, b.colour((0.3, 0.7), (0.3, 0.8)), cell)
+
+
+# Clutter: name, size ranges (along the path, across it, height; None = floor to ceiling), pattern, cell.
+_INDOOR_CLUTTER = (
+    ("pillar", ((0.25, 0.4), (0.25, 0.4), None), Pattern.PLAIN, (1.0, 1.0)),
+    ("counter", ((1.0, 1.5), (0.45, 0.6), (0.9, 1.05)), Pattern.PANELS, (0.45, 1.0)),
+    ("pillar", ((0.25, 0.4), (0.25, 0.4), None), Pattern.BRICKS, (0.25, 0.12)),
+    ("stand", ((0.3, 0.4), (0.3, 0.4), (1.6, 1.8)), Pattern.BANDS, (1.0, 0.3)),
+)
+_OUTDOOR_CLUTTER = (
+    ("facade", ((8.0, 12.0), (2.0, 3.0), (6.0, 10.0)), Pattern.FACADE, (2.8, 3.3)),
+    ("pillar", ((0.4, 0.6), (0.4, 0.6), (3.5, 5.0)), Pattern.PLAIN, (1.0, 1.0)),
+    ("pillar", ((0.4, 0.6), (0.4, 0.6), (3.5, 5.0)), Pattern.BRICKS, (0.5, 0.25)),
+)
+
+
+def _place_clutter(b: _Builder, config: ToyWorldConfig, paths: CameraPaths, path_points: np.ndarray) -> None:
+    """`config.clutter` blocks just outside the training loop, `clutter_gap` from every path point.
+
+    Spread over the loop at phases 2 pi (k + u) / count; each stands beside the loop, turned along
+    it, on the side away from the loop's centre; a block that would come closer than the least
+    gap to a path, or overlap another block, is tried elsewhere (or left out).
+    """
+    rng = np.random.default_rng([config.seed, 3])
+    templates = _OUTDOOR_CLUTTER if config.preset == "outdoor" else _INDOOR_CLUTTER
+    least, most = config.clutter_gap
+    loop = paths.train
+    existing = [(c[:2], float(np.hypot(*h[:2]))) for c, h, solid in zip(b.centres, b.half_sizes, b.solid, strict=True)
+                if solid]  # (centre xy, radius) of the blocks placed so far (not the room shell)
+    for k in range(config.clutter):
+        name, ranges, pattern, cell = templates[k % len(templates)]
+        along, across = rng.uniform(*ranges[0]), rng.uniform(*ranges[1])
+        height = config.room_height if ranges[2] is None else rng.uniform(*ranges[2])
+        for _ in range(50):
+            theta = 2 * np.pi * (k + rng.uniform()) / config.clutter
+            point, ahead = loop.xy(np.array([theta, theta + 1e-4]))
+            tangent = (ahead - point) / np.linalg.norm(ahead - point)
+            outward = np.array([tangent[1], -tangent[0]])  # right of an anticlockwise walk
+            if outward @ (point - np.asarray(loop.centre)) < 0:
+                outward = -outward
+            gap = rng.uniform(least, most) + 0.02
+            xy = point + outward * (gap + across / 2)
+            yaw = float(np.arctan2(tangent[1], tangent[0]))
+            size = (along, across, height)
+            radius = float(np.hypot(along, across) / 2)
+            clear = b.footprint_distance(path_points, xy, size, yaw) >= least
+            apart = all(np.linalg.norm(xy - c) > radius + r + 0.05 for c, r in existing)
+            if clear and apart:
+                break
+        else:
+            continue
+        existing.append((xy, radius))
+        base = b.colour((0.15, 0.55), (0.45, 0.85))
+        b.add_block(name, xy, size, yaw, pattern, base, b.colour((0.3, 0.7), (0.3, 0.7)), cell)

@@ -1,15 +1,20 @@
 """Camera paths: smooth "video" loops with smooth jitter of heading, pitch, roll and height.
 
-The training split walks one loop and the test split another one that it never meets,
-looking in other directions, as in 7-Scenes and Cambridge Landmarks where test positions
-are not covered by training. Frames are spaced evenly by arc length, so consecutive
+The training split walks one loop. The test split walks either a second walk beside it
+("near", the indoor default: a loop about 0.2 m inside the training one that shares its
+height and view motion plus its own smaller jitter, calibrated to the 7-Scenes redkitchen
+geometry, test to nearest training camera a median 0.20 m, 90th percentile 0.32 m, 12.7 deg
+between optical axes) or another loop that it never meets ("far": the smaller inner loop,
+0.6 m and more from every training camera). Frames are spaced evenly by arc length, so consecutive
 frames are close together. Every jitter is a periodic sum of a few harmonics of the loop
 phase, so it is smooth and closes on itself.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
+from types import MappingProxyType
 
 import numpy as np
 
@@ -17,6 +22,12 @@ from lens_core.cameras import make_pose
 from lens_core.datasets.toyworld.config import ToyWorldConfig
 
 _DENSE = 2048  # polyline samples per loop for arc length and clearance
+
+NEAR_INSET = MappingProxyType({"indoor": 0.15, "outdoor": 1.0})
+"""test_path "near": how far inside the training loop the test loop runs (each semi-axis shorter by this), metres."""
+NEAR_OWN_FRACTIONS = (2.5, 0.6, 1.2, 1.0, 1.0)
+"""test_path "near": the test loop's own wobble, height, heading, pitch and roll jitter as fractions of the
+training loop's peaks (added to the training loop's motion)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -41,6 +52,19 @@ class PeriodicSignal:
     def __call__(self, theta: np.ndarray) -> np.ndarray:
         k = np.arange(1, self.amplitudes.shape[0] + 1)
         return np.sum(self.amplitudes * np.sin(np.multiply.outer(theta, k) + self.phases), axis=-1)
+
+    def plus(self, other: PeriodicSignal) -> PeriodicSignal:
+        """The sum of two signals as one: per harmonic, a sin(k t + p) + b sin(k t + q) = |z| sin(k t + arg z)
+        with z = a e^{ip} + b e^{iq} (phasor addition)."""
+        size = max(self.amplitudes.shape[0], other.amplitudes.shape[0])
+
+        def phasors(signal: PeriodicSignal) -> np.ndarray:
+            z = np.zeros(size, dtype=np.complex128)
+            z[: signal.amplitudes.shape[0]] = signal.amplitudes * np.exp(1j * signal.phases)
+            return z
+
+        total = phasors(self) + phasors(other)
+        return PeriodicSignal(np.abs(total), np.angle(total))
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,20 +180,39 @@ def camera_paths(config: ToyWorldConfig) -> CameraPaths:
         train_view, test_view = dict(heading_offset=deg(65)), dict(heading_offset=deg(-50))
         heading_peak, pitch_peak, roll_peak = deg(30), deg(8), deg(4)
 
+    if config.test_path == "near":
+        test_shape = dict(train_shape, radii=tuple(r - NEAR_INSET[config.preset] for r in train_shape["radii"]),
+                          clockwise=True)
     if config.test_heading == "same":
         test_shape["clockwise"], test_view = train_shape["clockwise"], dict(train_view)
 
-    def loop(shape: dict, view: dict) -> LoopPath:
+    def loop(shape: dict, view: dict, peaks: tuple[float, float, float, float, float]) -> LoopPath:
+        wobble, height, heading, pitch, roll = peaks
         return LoopPath(
             **shape,
             **view,
-            wobble=PeriodicSignal.random(rng, 0.04, harmonics=3),
+            wobble=PeriodicSignal.random(rng, wobble, harmonics=3),
             height=config.camera_height,
-            height_swing=PeriodicSignal.random(rng, swing, harmonics=4),
-            heading_jitter=PeriodicSignal.random(rng, heading_peak, harmonics=7),
+            height_swing=PeriodicSignal.random(rng, height, harmonics=4),
+            heading_jitter=PeriodicSignal.random(rng, heading, harmonics=7),
             pitch=deg(config.pitch_deg),
-            pitch_jitter=PeriodicSignal.random(rng, pitch_peak, harmonics=6),
-            roll_jitter=PeriodicSignal.random(rng, roll_peak, harmonics=6),
+            pitch_jitter=PeriodicSignal.random(rng, pitch, harmonics=6),
+            roll_jitter=PeriodicSignal.random(rng, roll, harmonics=6),
         )
 
-    return CameraPaths(train=loop(train_shape, train_view), test=loop(test_shape, test_view))
+    train = loop(train_shape, train_view, (0.04, swing, heading_peak, pitch_peak, roll_peak))
+    if config.test_path == "far":
+        return CameraPaths(train=train, test=loop(test_shape, test_view, (0.04, swing, heading_peak, pitch_peak,
+                                                                          roll_peak)))
+    # A second walk beside the first: the training loop's motion plus a smaller motion of its own.
+    own = loop(test_shape, test_view, tuple(f * p for f, p in zip(NEAR_OWN_FRACTIONS, (
+        0.04, swing, heading_peak, pitch_peak, roll_peak), strict=True)))
+    test = dataclasses.replace(
+        own,
+        wobble=train.wobble.plus(own.wobble),
+        height_swing=train.height_swing.plus(own.height_swing),
+        heading_jitter=train.heading_jitter.plus(own.heading_jitter),
+        pitch_jitter=train.pitch_jitter.plus(own.pitch_jitter),
+        roll_jitter=train.roll_jitter.plus(own.roll_jitter),
+    )
+    return CameraPaths(train=train, test=test)

@@ -216,8 +216,9 @@ class ToyWorld:
         return out
 
     def _check_cameras(self) -> None:
-        """Every camera stands `clearance` clear of matter and sees nothing closer than that."""
-        limit = self.config.clearance
+        """Every camera stands 0.3 m (or `clearance` if less) clear of matter and sees nothing closer than
+        `config.view_clearance`."""
+        limit = self.config.view_clearance
         for split, poses in (("train", self.train_poses), ("test", self.test_poses)):
             if poses.shape[0] == 0:
                 continue
