@@ -1,27 +1,56 @@
-"""The LENS paper's accuracy experiments at CPU scale (issue #5): does real + LENS beat real only?
+"""The LENS paper's accuracy experiments at CPU scale, over several seeds, with intervals (issue #14).
 
-    (a) toy world: CoordiNet on real only, then real + LENS at 100 %, 500 % and 1000 %
-        (paper table 2, figure 5);
-    (b) toy world, LENS at 500 % with and without density-volume pruning (table 3);
-    (c) toy world oracle: the 1000 % LENS poses rendered by the exact toy-world renderer,
-        which separates the pose distribution from the render quality (table 4);
-    (d) ../shared/data/7scenes-redkitchen-subset: real only against real + LENS.
+Parts (`--part`):
+    toy      the indoor toy world with its calibrated default test path ("near": a test camera is
+             a median 0.20 m from its nearest training camera, as on 7-Scenes redkitchen), both
+             test_heading variants ("same": the training walk's view direction, LENS's setting;
+             "different": the test walk goes the other way round, looking elsewhere);
+    toy-far  the same world with the earlier far test path (0.6 m and more from every training
+             camera, beyond the paper's d_max = 0.5 m), test_heading "same";
+    seven    ../shared/data/7scenes-redkitchen-subset (real only against real + LENS; 40 test frames,
+             all the subset has).
+A seed fixes the world (toy parts), the NeRF-W and the regressor. Rows per seed and variant, in the
+order they run (the headline first, so a run cut short still answers the main question):
+    real only; real + LENS 1000% (NeRF volume); mean training pose; nearest-training-image retrieval
+    (pixels: the 60x80 RGB image, each standardised to zero mean and unit variance, nearest in L2;
+    no learned features); real + oracle 1000% (the LENS 1000% poses rendered exactly by the toy world,
+    paper table 4); real + LENS 1000% without the volume and with the exact toy-world volume (table 3,
+    with the share of virtual cameras inside matter or within d_sigma of it); real + LENS 100% and 500%
+    (table 2). seven: real only, real + LENS 100%, mean pose, retrieval.
+Every regressor is `regress_preset("cpu")` (ImageNet MobileNetV2 at 60x80) with the same step budget
+(epochs x steps per epoch x batch 16), so a row with synthetic views sees no more images than the
+real-only one, only other ones. NeRF-W: the fast preset for a fixed number of steps.
 
-Every regressor gets the same step budget (epochs x steps per epoch x batch), so a run with
-synthetic views sees no more images than the real-only one, only other ones. Fixed seeds.
+Statistics (lens_core.lens.statistics): each row is the mean and standard deviation over seeds of
+the per-seed median errors; each reduction against real only (and LENS against retrieval, LENS
+against LENS without the volume) has a paired bootstrap 95% interval, resampling seeds and, inside
+each seed, test frames, the same draws for both rows. Coverage per row: distance from each test
+camera to its nearest virtual camera (LENS rows) or training camera.
 
-Full run (about an hour and a half on the 2-core development machine; run it on a quiet machine):
-    python -u bench/accuracy.py
-Smoke run (a few minutes): python -u bench/accuracy.py --quick
+Resumable: every finished (part, variant, seed, row) is written to bench/results/accuracy_rows/ and
+skipped when found; accuracy.json and the table are assembled from everything stored, so a long run
+can be split over sessions and processes (NeRF-W checkpoints, volumes and renders are cached in
+--work). `--assemble` only assembles. `--quick`: tiny sizes, its own files (accuracy_quick*), minutes.
 
-Prints a table and writes bench/results/accuracy.json plus bench/results/accuracy_*.png.
+Cost on the 2-core development machine, one thread per process (measured on the first seeds of the
+real run, bench/results/accuracy_rows/*.json `seconds`): a toy-world NeRF-W of 600 steps about 9 min,
+its volume (28 M cells) and the exact one a few minutes, a regressor row (1500 steps) about 7 min, the
+LENS renders about 1 min per 600 views. A toy seed with both variants (16 regressors) is about 2 h,
+a 7-Scenes seed about 30 min: all parts with 3 seeds about 8-9 h of one core, so split it:
+    nice -n 10 python -u bench/accuracy.py --part toy --seeds 0 1 2 --threads 1
+    nice -n 10 python -u bench/accuracy.py --part seven --seeds 0 1 2 --threads 1
+    nice -n 10 python -u bench/accuracy.py --part toy-far --seeds 0 1 2 --threads 1
+Writes bench/results/accuracy.json (goals with the measured figures) and accuracy_toy_cdf.png.
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
+import hashlib
 import json
+import os
 import tempfile
 import time
 from dataclasses import dataclass
@@ -31,302 +60,574 @@ import numpy as np
 import torch
 from nerf_common import RESULTS, command_line, machine
 
+from lens_core.cameras import make_pose
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.images import ImageArray
 from lens_core.datasets.toyworld import ToyWorld, make_world
+from lens_core.lens.coverage import nearest_camera_distances, nearest_camera_statistics
 from lens_core.lens.plan import LensPlan, plan_virtual_views
 from lens_core.lens.presets import lens_preset
-from lens_core.lens.volume import DensityVolume, build_density_volume
-from lens_core.metrics import PoseErrors
+from lens_core.lens.statistics import paired_bootstrap_reduction, seed_spread
+from lens_core.lens.volume import DensityVolume, build_density_volume, occupancy_agreement
+from lens_core.metrics import PoseErrors, pose_errors
+from lens_core.nerf.checkpoint import load_checkpoint
 from lens_core.nerf.config import preset as nerf_preset
 from lens_core.nerf.renderer import NerfRenderer, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
-from lens_core.plots import RatioErrors, plot_error_vs_ratio
 from lens_core.regress.config import RegressConfig, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
 
 SEVEN_SCENES = Path(__file__).resolve().parents[2] / "shared" / "data" / "7scenes-redkitchen-subset"
+PARTS = ("toy", "toy-far", "seven")
+REAL = "real only"
+MEAN_POSE = "mean training pose"
+RETRIEVAL = "retrieval (pixels)"
+GOALS = {
+    "toy_lens_cut": "toy world (calibrated near path, test_heading same): real + LENS 1000% cuts the median "
+                    "translation error by >= 60% against real only, lower end of the 95% interval >= 40%",
+    "lens_beats_retrieval": "toy world: real + LENS 1000% beats nearest-image retrieval (95% interval of the "
+                            "reduction against retrieval above 0)",
+    "volume_ablation_differs": "toy world: LENS 1000% with the NeRF volume differs from LENS 1000% without it "
+                               "(95% interval of the reduction excludes 0)",
+    "seven_scenes_cut": "7-Scenes subset: real + LENS cuts the median translation error by >= 40% against real only",
+}
 
 
-@dataclass(frozen=True)
-class Row:
-    """One trained regressor and its test errors."""
-
-    experiment: str
-    """"a", "b", "c" or "d" (the paper experiment it reproduces)."""
-    name: str
-    """What the regressor was trained on."""
-    scene: str
-    real_images: int
-    synthetic_images: int
-    ratio: float
-    """Synthetic images per real training image."""
-    resolution: str
-    """Network input, height x width."""
-    backbone: str
-    epochs: int
-    steps: int
-    """Optimiser steps (the same for every row of a scene)."""
-    median_translation_m: float
-    median_rotation_deg: float
-    train_seconds: float
+def lens_name(ratio: float, suffix: str = "") -> str:
+    return f"real + LENS {ratio * 100:.0f}%{suffix}"
 
 
-@dataclass(frozen=True)
-class NerfWorld:
-    """A scene, its trained NeRF-W and what it took."""
+def toy_rows(top: float, ratios: list[float]) -> list[str]:
+    """Toy-world rows in the order they run."""
+    rest = [lens_name(r) for r in ratios if r != top]
+    return [REAL, lens_name(top), MEAN_POSE, RETRIEVAL, f"real + oracle {top * 100:.0f}%",
+            lens_name(top, " no volume"), lens_name(top, " exact volume"), *rest]
 
-    scene: Scene
-    trainer: Trainer
-    nerf_seconds: float
+
+def seven_rows(ratio: float) -> list[str]:
+    return [REAL, lens_name(ratio), MEAN_POSE, RETRIEVAL]
+
+
+# ---- small helpers --------------------------------------------------------------------------------
+
+
+def slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text).strip("_").lower()
+
+
+def write_json(path: Path, data: dict) -> None:
+    """Atomic: a reader never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(data, indent=1) + "\n")
+    tmp.replace(path)
+
+
+def resize_images(images: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(N, H, W, 3) float images -> (N, height, width, 3), antialiased bilinear."""
+    tensor = torch.as_tensor(np.ascontiguousarray(images), dtype=torch.float32).permute(0, 3, 1, 2)
+    out = torch.nn.functional.interpolate(tensor, size=(height, width), mode="bilinear", antialias=True,
+                                          align_corners=False)
+    return out.permute(0, 2, 3, 1).numpy()
+
+
+def scene_images(scene: Scene, frames: np.ndarray, height: int, width: int) -> np.ndarray:
+    return np.concatenate([resize_images(scene.image(int(i))[None], height, width) for i in frames])
+
+
+def mean_pose(poses: np.ndarray) -> np.ndarray:
+    """(4, 4): the mean camera centre and the chordal L2 mean rotation (SVD projection of the summed matrices)."""
+    u, _, vt = np.linalg.svd(poses[:, :3, :3].sum(axis=0))
+    rotation = u @ vt
+    if np.linalg.det(rotation) < 0:
+        rotation = u @ np.diag([1.0, 1.0, -1.0]) @ vt
+    return make_pose(rotation, poses[:, :3, 3].mean(axis=0))
+
+
+def retrieval_poses(train_images: np.ndarray, test_images: np.ndarray, train_poses: np.ndarray) -> np.ndarray:
+    """The pose of the nearest training image (standardised pixels, L2) for every test image."""
+
+    def standardised(images: np.ndarray) -> np.ndarray:
+        flat = images.reshape(images.shape[0], -1).astype(np.float64)
+        flat = flat - flat.mean(axis=1, keepdims=True)
+        return flat / np.maximum(flat.std(axis=1, keepdims=True), 1e-6)
+
+    train, test = standardised(train_images), standardised(test_images)  # (N, D), (T, D)
+    distance = (test ** 2).sum(1)[:, None] - 2 * test @ train.T + (train ** 2).sum(1)[None]
+    return train_poses[np.argmin(distance, axis=1)]
+
+
+def rendered_scene(plan_: LensPlan, images: np.ndarray, size: tuple[int, int], name: str) -> Scene:
+    intrinsics = tuple(k.resized(*size) for k in plan_.query.intrinsics)
+    return Scene(name=name, poses=plan_.query.poses, intrinsics=intrinsics, split=("train",) * len(plan_.query),
+                 images=ImageArray(images), image_names=plan_.query.names, source_format="lens",
+                 metric_scale=plan_.query.metric_scale)
+
+
+# ---- one seed of one part -------------------------------------------------------------------------
+
+
+@dataclass
+class Settings:
+    """What every seed of a run shares (from the command line)."""
+
+    n_train: int
+    n_test: int
+    width: int
+    height: int
     nerf_steps: int
-    test_psnr_db: float | None
+    seven_nerf_steps: int
+    seven_downscale: int
+    render_scale: float
+    ratios: list[float]
+    seven_ratio: float
+    volume_resolution: int
+    epochs: int
+    steps_per_epoch: int
+    work: Path
 
 
-def train_nerf(scene: Scene, steps: int, downscale: int, seed: int) -> NerfWorld:
-    """The fast preset for a fixed number of steps (not a wall-time budget, so the result does not depend on
-    what else the machine runs)."""
-    base = nerf_preset("fast")
-    config = base.replace(train=dataclasses.replace(base.train, iterations=steps, max_seconds=None, seed=seed,
-                                                    downscale=downscale, checkpoint_every=0))
-    trainer = Trainer(scene, config, progress=False, log=print)
-    result = trainer.fit()
-    print(f"  NeRF-W: {result.steps} steps in {result.seconds:.0f} s, {result.samples_per_ray:.1f} samples/ray, "
-          f"held-out PSNR {result.eval.psnr_db if result.eval else float('nan'):.2f} dB", flush=True)
-    trainer.model.eval()
-    return NerfWorld(scene, trainer, result.seconds, result.steps,
-                     None if result.eval is None else result.eval.psnr_db)
+class SeedRun:
+    """Everything one (part, seed) needs, built lazily and cached in the work folder."""
+
+    def __init__(self, part: str, seed: int, settings: Settings, log=print) -> None:
+        self.part, self.seed, self.s, self.log = part, seed, settings, log
+        self.folder = settings.work / f"{part}-seed{seed}"
+        self.folder.mkdir(parents=True, exist_ok=True)
+        self._worlds: dict[str, ToyWorld] = {}
+        self._nerf = None
+
+    # -- the scene ---------------------------------------------------------------------------
+    def world(self, heading: str) -> ToyWorld:
+        if heading not in self._worlds:
+            s = self.s
+            self._worlds[heading] = make_world(
+                "indoor", n_train=s.n_train, n_test=s.n_test, width=s.width, height=s.height, seed=self.seed,
+                test_heading=heading, test_path="far" if self.part == "toy-far" else "near")
+        return self._worlds[heading]
+
+    def scene(self, heading: str) -> Scene:
+        if self.part == "seven":
+            return self._seven_scene
+        return self.world(heading).scene()
+
+    @functools.cached_property
+    def _seven_scene(self) -> Scene:
+        if not SEVEN_SCENES.is_dir():
+            raise SystemExit(f"{SEVEN_SCENES}: missing; the benchmark expects ../shared/data beside the repository")
+        return load_scene(SEVEN_SCENES)
+
+    def train_key(self, scene: Scene) -> str:
+        """Changes when the training frames do (the NeRF and volumes are shared by the heading variants)."""
+        train = scene.indices("train")
+        digest = hashlib.sha256(np.ascontiguousarray(scene.poses[train]).tobytes())
+        if self.part != "seven":
+            digest.update(np.ascontiguousarray(self.world("same").geometry.boxes.centres).tobytes())
+        return digest.hexdigest()[:16]
+
+    # -- NeRF-W and volumes ------------------------------------------------------------------------
+    @property
+    def has_nerf(self) -> bool:
+        """Whether this run has trained or loaded its NeRF-W (so the world record costs little more)."""
+        return self._nerf is not None
+
+    def nerf(self, scene: Scene):
+        """(model, bounds, info): trained once per (part, seed), then loaded from the work folder."""
+        if self._nerf is not None:
+            return self._nerf
+        folder = self.folder / f"nerf-{self.train_key(scene)}"
+        info_path = folder / "bench.json"
+        if not info_path.is_file():
+            seven = self.part == "seven"
+            base = nerf_preset("fast")
+            train = dataclasses.replace(base.train, iterations=self.s.seven_nerf_steps if seven else self.s.nerf_steps,
+                                        max_seconds=None, seed=self.seed,
+                                        downscale=self.s.seven_downscale if seven else 1, checkpoint_every=0)
+            trainer = Trainer(scene, base.replace(train=train), out=folder, progress=False, log=self.log)
+            result = trainer.fit()
+            info = {"steps": result.steps, "seconds": round(result.seconds, 1),
+                    "test_psnr_db": None if result.eval is None else result.eval.psnr_db,
+                    "downscale": train.downscale}
+            self.log(f"  NeRF-W: {result.steps} steps in {result.seconds:.0f} s, held-out PSNR "
+                     f"{info['test_psnr_db']}")
+            write_json(info_path, info)
+        loaded = load_checkpoint(folder)
+        self._nerf = (loaded.model.eval(), loaded.bounds, json.loads(info_path.read_text()))
+        return self._nerf
+
+    def volume(self, scene: Scene, kind: str) -> DensityVolume:
+        """"nerf" (the NeRF-W's static density) or "exact" (the toy world's), cached as .npz."""
+        path = self.folder / f"volume-{kind}-r{self.s.volume_resolution}-{self.train_key(scene)}.npz"
+        if path.is_file():
+            return DensityVolume.load(path)
+        started = time.perf_counter()
+        if kind == "nerf":
+            model, bounds, _ = self.nerf(scene)
+            sigma_fn, normalization = scene_sigma_fn(model, bounds), bounds.normalization
+        else:
+            sigma_fn, normalization = self.world("same").sigma_fn, None
+        config = lens_preset("indoor", resolution=self.s.volume_resolution).volume
+        train = scene.indices("train")
+        volume = build_density_volume(sigma_fn, scene.camera_centres[train], config, scene.metric_scale,
+                                      progress=False, nerf_normalization=normalization)
+        volume.save(path)
+        self.log(f"  {kind} volume: grid {volume.grid.shape}, {len(volume)} dense cells, alpha_t "
+                 f"{volume.opacity_threshold:.3f} ({time.perf_counter() - started:.0f} s)")
+        return volume
+
+    def plan(self, scene: Scene, ratio: float, volume_kind: str | None) -> LensPlan:
+        config = lens_preset("indoor", views_per_image=ratio, density_pruning=volume_kind is not None,
+                             resolution=self.s.volume_resolution)
+        volume = None if volume_kind is None else self.volume(scene, volume_kind)
+        return plan_virtual_views(scene, None, config, seed=self.seed, volume=volume)
+
+    def render_size(self) -> tuple[int, int]:
+        return (round(self.s.width * self.s.render_scale), round(self.s.height * self.s.render_scale))
+
+    def renders(self, scene: Scene, plan_: LensPlan, key: str, oracle: bool, heading: str) -> np.ndarray:
+        """(n, h, w, 3) views of the plan: NeRF-W renders, or exact toy-world renders (the oracle)."""
+        path = self.folder / f"renders-{key}-{self.train_key(scene)}.npz"
+        if path.is_file():
+            with np.load(path, allow_pickle=False) as data:
+                if np.array_equal(data["poses"], plan_.query.poses):
+                    return data["images"]
+        size = self.render_size()
+        query = dataclasses.replace(plan_.query, intrinsics=tuple(k.resized(*size) for k in plan_.query.intrinsics))
+        started = time.perf_counter()
+        if oracle:
+            world = self.world(heading)
+            images = np.stack([world.render(p, k).rgb for p, k in zip(query.poses, query.intrinsics, strict=True)])
+        else:
+            model, bounds, _ = self.nerf(scene)
+            renderer = NerfRenderer(model, bounds, chunk=8192)
+            with torch.no_grad():
+                images = np.stack([view.rgb for _, view in iter_pose_query(renderer, query, progress=False)])
+        self.log(f"  rendered {len(images)} {'exact' if oracle else 'NeRF'} views at {size[0]}x{size[1]} in "
+                 f"{time.perf_counter() - started:.0f} s")
+        with path.open("wb") as handle:
+            np.savez(handle, images=images.astype(np.float32), poses=plan_.query.poses)
+        return images
+
+    # -- rows -------------------------------------------------------------------------------------
+    def regressor_config(self) -> RegressConfig:
+        return regress_preset("cpu").replace(
+            train={"epochs": self.s.epochs, "steps_per_epoch": self.s.steps_per_epoch, "seed": self.seed})
+
+    def run_row(self, variant: str, name: str) -> dict:
+        """One row: its per-frame test errors and what it was trained on."""
+        heading = "same" if self.part == "seven" else variant
+        scene = self.scene(heading)
+        train, test = scene.indices("train"), scene.indices("test")
+        config = self.regressor_config()
+        height, width = config.model.image_height, config.model.image_width
+        record: dict = {"part": self.part, "variant": variant, "seed": self.seed, "name": name,
+                        "scene": scene.name, "real_images": int(len(train)), "test_frames": int(len(test))}
+        started = time.perf_counter()
+        plan_ = None
+        if name == MEAN_POSE:
+            estimates = np.repeat(mean_pose(scene.poses[train])[None], len(test), axis=0)
+            errors = pose_errors(estimates, scene.poses[test], scene.metric_scale or 1.0)
+            record.update(synthetic_images=0, method="mean camera centre, chordal mean rotation")
+        elif name == RETRIEVAL:
+            estimates = retrieval_poses(scene_images(scene, train, height, width), scene_images(scene, test, height,
+                                                                                                 width),
+                                        scene.poses[train])
+            errors = pose_errors(estimates, scene.poses[test], scene.metric_scale or 1.0)
+            record.update(synthetic_images=0, method=f"nearest training image, standardised RGB pixels at "
+                                                     f"{height}x{width}, L2")
+        else:
+            synthetic = ()
+            if name != REAL:
+                ratio, volume_kind, oracle = self.row_plan(name)
+                plan_ = self.plan(scene, ratio, volume_kind)
+                key = f"{slug(name)}-{variant}" if oracle else slug(name.replace(" oracle", " LENS"))
+                images = self.renders(scene, plan_, key, oracle, heading)
+                synthetic = (rendered_scene(plan_, images, self.render_size(), "oracle" if oracle else "lens"),)
+            out = self.folder / f"regress-{slug(variant)}-{slug(name)}"
+            trained = train_regressor(scene, synthetic, config, out, resume=True, progress=False)
+            errors = trained.test_errors
+            record.update(synthetic_images=int(sum(len(s) for s in synthetic)), backbone=config.model.backbone,
+                          pretrained=bool(getattr(config.model, "pretrained", False)),
+                          resolution=f"{height}x{width}", steps=config.train.epochs * config.train.steps_per_epoch,
+                          batch_size=config.train.batch_size)
+        record.update(self.coverage(scene, plan_, heading))
+        record.update(median_translation_m=errors.median_translation_m, median_rotation_deg=errors.median_rotation_deg,
+                      translation_m=[round(float(v), 5) for v in errors.translation_m],
+                      rotation_deg=[round(float(v), 4) for v in errors.rotation_deg],
+                      seconds=round(time.perf_counter() - started, 1))
+        return record
+
+    def row_plan(self, name: str) -> tuple[float, str | None, bool]:
+        """(ratio, volume kind or None, oracle?) of a LENS or oracle row name."""
+        oracle = "oracle" in name
+        ratio = float(name.split("%")[0].split()[-1]) / 100
+        volume_kind = None if "no volume" in name else "exact" if "exact volume" in name else "nerf"
+        return ratio, volume_kind, oracle
+
+    def coverage(self, scene: Scene, plan_: LensPlan | None, heading: str) -> dict:
+        """Distance from each test camera to its nearest virtual (LENS rows) or training camera; matter fractions."""
+        train, test = scene.indices("train"), scene.indices("test")
+        unit = scene.metric_scale or 1.0
+        out = {"test_to_nearest_train": nearest_camera_statistics(scene.poses[test], scene.poses[train],
+                                                                  scene.metric_scale).as_dict()}
+        if plan_ is None:
+            return out
+        distance, _ = nearest_camera_distances(scene.camera_centres[test], plan_.cameras.positions)
+        out["test_to_nearest_virtual_m"] = {"median": float(np.median(distance) * unit),
+                                            "p90": float(np.percentile(distance, 90) * unit)}
+        out["virtual_cameras"] = len(plan_.cameras)
+        out["dense_points"] = None if plan_.volume is None else len(plan_.volume)
+        if self.part != "seven":
+            clearance = self.world(heading).signed_distance(plan_.cameras.positions)
+            d_sigma = plan_.config.cameras.scene_distances(scene.metric_scale).min_density_distance
+            out["virtual_inside_matter"] = float(np.mean(clearance < 0))
+            out["virtual_within_d_sigma"] = float(np.mean(clearance < d_sigma))
+        return out
+
+    def world_record(self) -> dict:
+        """NeRF-W figures and, on the toy world, both volumes against the exact occupancy."""
+        scene = self.scene("same")
+        _, _, nerf_info = self.nerf(scene)
+        record: dict = {"part": self.part, "seed": self.seed, "nerf": nerf_info}
+        volume = self.volume(scene, "nerf")
+        record["nerf_volume"] = {"grid": list(volume.grid.shape), "spacing": volume.grid.spacing,
+                                 "dense_cells": len(volume), "opacity_threshold": volume.opacity_threshold,
+                                 "density_threshold_scene": volume.threshold}
+        if self.part != "seven":
+            world = self.world("same")
+            record["nerf_volume"]["vs_exact"] = occupancy_agreement(volume, world.occupied).as_dict()
+            exact = self.volume(scene, "exact")
+            record["exact_volume"] = {"dense_cells": len(exact),
+                                      "vs_exact": occupancy_agreement(exact, world.occupied).as_dict()}
+        return record
 
 
-def density_volume(scene: Scene, sigma_fn, world_preset: str) -> DensityVolume:
-    """The NeRF's density volume (LENS sec. 3.2), built once and shared by every ratio's plan."""
-    started = time.perf_counter()
-    train = scene.indices("train")
-    volume = build_density_volume(sigma_fn, scene.camera_centres[train], lens_preset(world_preset).volume,
-                                  scene.metric_scale)
-    print(f"  density volume: grid {tuple(volume.grid.shape)}, {len(volume)} dense points "
-          f"({time.perf_counter() - started:.0f} s)", flush=True)
-    return volume
+# ---- the run --------------------------------------------------------------------------------------
 
 
-def plan(scene: Scene, volume: DensityVolume, world_preset: str, ratio: float, pruning: bool,
-         seed: int) -> LensPlan:
-    config = lens_preset(world_preset, views_per_image=ratio, density_pruning=pruning)
-    return plan_virtual_views(scene, None, config, seed=seed, volume=volume)
+def variants(part: str, headings: list[str]) -> list[str]:
+    return ["same"] if part in ("seven", "toy-far") else headings
 
 
-def rendered_scene(query, images: np.ndarray, name: str) -> Scene:
-    """Rendered views of a pose query as a Scene whose frames are all training frames."""
-    return Scene(name=name, poses=query.poses, intrinsics=tuple(query.intrinsics), split=("train",) * len(query),
-                 images=ImageArray(images), image_names=query.names, source_format="lens",
-                 metric_scale=query.metric_scale)
+def rows_of(part: str, settings: Settings) -> list[str]:
+    if part == "seven":
+        return seven_rows(settings.seven_ratio)
+    return toy_rows(max(settings.ratios), settings.ratios)
 
 
-def nerf_render(nerf: NerfWorld, plan_: LensPlan, size: tuple[int, int]) -> Scene:
-    """Render the plan's views with the NeRF at (width, height)."""
-    query = dataclasses.replace(plan_.query, intrinsics=tuple(k.resized(*size) for k in plan_.query.intrinsics))
-    renderer = NerfRenderer(nerf.trainer.model, nerf.trainer.bounds, chunk=8192)
-    started = time.perf_counter()
-    with torch.no_grad():
-        images = np.stack([view.rgb for _, view in iter_pose_query(renderer, query, progress=False)])
-    print(f"  rendered {len(images)} NeRF views at {size[0]}x{size[1]} in {time.perf_counter() - started:.0f} s",
-          flush=True)
-    return rendered_scene(query, images, "lens")
+def run_part(part: str, seeds: list[int], headings: list[str], only: list[str] | None, settings: Settings,
+             rows_dir: Path, threads: int) -> None:
+    for seed in seeds:
+        run = SeedRun(part, seed, settings)
+        world_path = rows_dir / f"{part}-seed{seed}-world.json"
+        for variant in variants(part, headings):
+            for name in rows_of(part, settings):
+                if only and name not in only:
+                    continue
+                path = rows_dir / f"{part}-{variant}-seed{seed}-{slug(name)}.json"
+                if path.is_file():
+                    continue
+                print(f"[{part} {variant} seed {seed}] {name}", flush=True)
+                record = run.run_row(variant, name)
+                record.update(command=command_line(), machine=machine(threads, None))
+                write_json(path, record)
+                print(f"  -> {record['median_translation_m']:.3f} m, {record['median_rotation_deg']:.2f} deg "
+                      f"({record['seconds']:.0f} s)", flush=True)
+                if run.has_nerf and not world_path.is_file():
+                    write_json(world_path, run.world_record())
 
 
-def oracle_render(world: ToyWorld, plan_: LensPlan) -> Scene:
-    """The same views from the exact toy-world renderer (table 4's oracle)."""
-    query = plan_.query
-    images = np.stack([world.render(pose, k).rgb for pose, k in zip(query.poses, query.intrinsics, strict=True)])
-    return rendered_scene(query, images, "oracle")
+# ---- assembling -----------------------------------------------------------------------------------
 
 
-def regress(experiment: str, name: str, real: Scene, synthetic: tuple[Scene, ...], config: RegressConfig,
-            out: Path) -> tuple[Row, PoseErrors]:
-    started = time.perf_counter()
-    trained = train_regressor(real, synthetic, config, out / f"{experiment}_{name.replace(' ', '_')}", progress=False)
-    errors = trained.test_errors
-    n_real = len(real.indices("train"))
-    n_synth = sum(len(s) for s in synthetic)
-    row = Row(experiment=experiment, name=name, scene=real.name, real_images=n_real, synthetic_images=n_synth,
-              ratio=round(n_synth / n_real, 3), resolution=f"{config.model.image_height}x{config.model.image_width}",
-              backbone=config.model.backbone, epochs=config.train.epochs,
-              steps=config.train.epochs * int(config.train.steps_per_epoch or 0),
-              median_translation_m=round(errors.median_translation_m, 4),
-              median_rotation_deg=round(errors.median_rotation_deg, 3),
-              train_seconds=round(time.perf_counter() - started, 1))
-    print(f"  ({experiment}) {name:<28} {n_real:>4} real + {n_synth:>5} synthetic: "
-          f"{row.median_translation_m:.3f} m, {row.median_rotation_deg:.2f} deg ({row.train_seconds:.0f} s)",
-          flush=True)
-    return row, errors
+def load_rows(rows_dir: Path) -> tuple[list[dict], list[dict]]:
+    rows, worlds = [], []
+    for path in sorted(rows_dir.glob("*.json")):
+        data = json.loads(path.read_text())
+        (worlds if path.name.endswith("-world.json") else rows).append(data)
+    return rows, worlds
 
 
-def regress_config(args: argparse.Namespace) -> RegressConfig:
-    return regress_preset("cpu").replace(
-        model={"backbone": args.backbone},
-        train={"epochs": args.epochs, "steps_per_epoch": args.steps_per_epoch, "seed": args.seed},
-    )
-
-
-def toy_world_experiments(args, config: RegressConfig, out: Path) -> tuple[list[Row], dict]:
-    world = make_world(args.world, n_train=args.n_train, n_test=args.n_test, width=args.width, height=args.height,
-                       seed=args.seed, test_heading=args.test_heading)
-    scene = world.scene()
-    print(f"toy world {args.world}: {args.n_train} train / {args.n_test} test frames at {args.width}x{args.height}")
-    nerf = train_nerf(scene, args.nerf_steps, 1, args.seed)
-    volume = density_volume(scene, scene_sigma_fn(nerf.trainer.model, nerf.trainer.bounds), args.world)
-    size = (round(args.width * args.render_scale), round(args.height * args.render_scale))
-    rows, curves, points = [], {}, []
-    row, errors = regress("a", "real only", scene, (), config, out)
-    rows.append(row)
-    curves["real only"] = errors
-    points.append(RatioErrors(0.0, errors, "real only"))
-    plans = {}
-    for ratio in args.ratios:
-        plans[ratio] = plan(scene, volume, args.world, ratio, True, args.seed)
-        synthetic = nerf_render(nerf, plans[ratio], size)
-        name = f"real + LENS {ratio * 100:.0f}%"
-        row, errors = regress("a", name, scene, (synthetic,), config, out)
-        rows.append(row)
-        curves[name] = errors
-        points.append(RatioErrors(ratio, errors, name))
-    ablation = plan(scene, volume, args.world, args.ablation_ratio, False, args.seed)
-    row, _ = regress("b", f"real + LENS {args.ablation_ratio * 100:.0f}% no volume", scene,
-                     (nerf_render(nerf, ablation, size),), config, out)
-    rows.append(row)
-    oracle_ratio = max(args.ratios)
-    row, errors = regress("c", f"real + oracle {oracle_ratio * 100:.0f}%", scene,
-                          (oracle_render(world, plans[oracle_ratio]),), config, out)
-    rows.append(row)
-    curves[row.name] = errors
-    plot_error_vs_ratio(points, path=args.out.parent / "accuracy_toyworld_ratio.png",
-                        title=f"toy world ({args.world}): CoordiNet error vs LENS ratio")
-    plot_error_cdf(curves, path=args.out.parent / "accuracy_toyworld_cdf.png", title=f"toy world ({args.world})")
-    nerf_info = {"preset": args.world, "train": args.n_train, "test": args.n_test, "test_heading": args.test_heading,
-                 "resolution": f"{args.width}x{args.height}", "top_ratio": oracle_ratio,
-                 "ablation_ratio": args.ablation_ratio, "nerf_steps": nerf.nerf_steps,
-                 "nerf_seconds": round(nerf.nerf_seconds, 1), "nerf_test_psnr_db": nerf.test_psnr_db,
-                 "virtual_cameras": {f"{r:g}": len(p.cameras) for r, p in plans.items()},
-                 "dense_points": len(volume), "volume_grid": list(volume.grid.shape)}
-    return rows, nerf_info
-
-
-def seven_scenes_experiment(args, config: RegressConfig, out: Path) -> tuple[list[Row], dict]:
-    if not SEVEN_SCENES.is_dir():
-        raise SystemExit(f"{SEVEN_SCENES}: missing; the benchmark expects ../shared/data beside the repository")
-    scene = load_scene(SEVEN_SCENES)
-    print(f"7-Scenes subset: {len(scene.indices('train'))} train / {len(scene.indices('test'))} test frames")
-    nerf = train_nerf(scene, args.seven_nerf_steps, args.seven_downscale, args.seed)
-    volume = density_volume(scene, scene_sigma_fn(nerf.trainer.model, nerf.trainer.bounds), "indoor")
-    lens_plan = plan(scene, volume, "indoor", args.seven_ratio, True, args.seed)
-    size = (round(config.model.image_width * args.render_scale), round(config.model.image_height * args.render_scale))
-    synthetic = nerf_render(nerf, lens_plan, size)
-    rows, curves = [], {}
-    for name, extra in (("real only", ()), (f"real + LENS {args.seven_ratio * 100:.0f}%", (synthetic,))):
-        row, errors = regress("d", name, scene, extra, config, out)
-        rows.append(row)
-        curves[name] = errors
-    plot_error_cdf(curves, path=args.out.parent / "accuracy_7scenes_cdf.png", title="7-Scenes redkitchen subset")
-    info = {"steps": nerf.nerf_steps, "seconds": round(nerf.nerf_seconds, 1), "test_psnr_db": nerf.test_psnr_db,
-            "downscale": args.seven_downscale, "virtual_cameras": len(lens_plan.cameras)}
-    return rows, info
-
-
-def print_table(rows: list[Row]) -> None:
-    print(f"\n{'exp':<4}{'trained on':<32}{'real':>6}{'synth':>7}{'input':>8}{'steps':>7}{'t (m)':>9}{'R (deg)':>9}")
+def paired(rows: list[dict], part: str, variant: str, baseline: str, candidate: str) -> dict | None:
+    """Paired bootstrap of `candidate` against `baseline` over the seeds both have."""
+    by_seed = {}
     for r in rows:
-        print(f"{r.experiment:<4}{r.name:<32}{r.real_images:>6}{r.synthetic_images:>7}{r.resolution:>8}{r.steps:>7}"
-              f"{r.median_translation_m:>9.3f}{r.median_rotation_deg:>9.2f}")
+        if r["part"] == part and r["variant"] == variant and r["name"] in (baseline, candidate):
+            by_seed.setdefault(r["seed"], {})[r["name"]] = r
+    seeds = sorted(s for s, pair in by_seed.items() if len(pair) == 2)
+    if not seeds:
+        return None
+    result = paired_bootstrap_reduction([by_seed[s][baseline]["translation_m"] for s in seeds],
+                                        [by_seed[s][candidate]["translation_m"] for s in seeds])
+    return {**result.as_dict(), "baseline": baseline, "candidate": candidate, "seed_list": seeds}
+
+
+def aggregate(rows: list[dict]) -> list[dict]:
+    """One entry per (part, variant, row): mean / spread of the medians, coverage, reduction vs real only."""
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["part"], r["variant"], r["name"]), []).append(r)
+    out = []
+    for (part, variant, name), members in groups.items():
+        members.sort(key=lambda r: r["seed"])
+        entry = {"part": part, "variant": variant, "name": name, "seeds": [r["seed"] for r in members],
+                 "test_frames": members[0]["test_frames"], "real_images": members[0]["real_images"],
+                 "synthetic_images": members[0].get("synthetic_images", 0),
+                 "median_translation_m": seed_spread([r["translation_m"] for r in members]).as_dict(),
+                 "median_rotation_deg": seed_spread([r["rotation_deg"] for r in members]).as_dict(),
+                 "seconds_per_seed": round(float(np.mean([r["seconds"] for r in members])), 1)}
+        for key in ("backbone", "pretrained", "resolution", "steps", "method"):
+            if key in members[0]:
+                entry[key] = members[0][key]
+        if "test_to_nearest_virtual_m" in members[0]:
+            entry["test_to_nearest_virtual_m"] = {
+                k: float(np.mean([r["test_to_nearest_virtual_m"][k] for r in members])) for k in ("median", "p90")}
+        entry["test_to_nearest_train_m"] = {
+            "median": float(np.mean([r["test_to_nearest_train"]["median_distance"] for r in members])),
+            "p90": float(np.mean([r["test_to_nearest_train"]["p90_distance"] for r in members]))}
+        for key in ("virtual_inside_matter", "virtual_within_d_sigma", "dense_points", "virtual_cameras"):
+            values = [r[key] for r in members if r.get(key) is not None]
+            if values:
+                entry[key] = float(np.mean(values))
+        if name != REAL:
+            entry["reduction_vs_real_only"] = paired(rows, part, variant, REAL, name)
+        out.append(entry)
+    order = {p: i for i, p in enumerate(PARTS)}
+    return sorted(out, key=lambda e: (order.get(e["part"], 9), e["variant"] != "same", e["variant"],
+                                      e["name"] != REAL, e["name"]))
+
+
+def goal(key: str, interval: dict | None, met) -> dict:
+    if interval is None:
+        return {"goal": GOALS[key], "status": "not run", "met": None}
+    ok = bool(met(interval))
+    status = "met" if ok else "missed"
+    if len(interval["seed_list"]) < 3:
+        status += f" (provisional: {len(interval['seed_list'])} seed(s) of 3)"
+    return {"goal": GOALS[key], "status": status, "met": ok, "measured": round(interval["reduction"], 4),
+            "interval_95": [round(interval["low"], 4), round(interval["high"], 4)], "seeds": interval["seed_list"],
+            "baseline": interval["baseline"], "candidate": interval["candidate"]}
+
+
+def summary(rows: list[dict], worlds: list[dict], top: float, seven_ratio: float) -> dict:
+    top_name = lens_name(top)
+    lens_cut = paired(rows, "toy", "same", REAL, top_name)
+    seven_cut = paired(rows, "seven", "same", REAL, lens_name(seven_ratio))
+    goals = {
+        "toy_lens_cut": goal("toy_lens_cut", lens_cut, lambda i: i["reduction"] >= 0.60 and i["low"] >= 0.40),
+        "lens_beats_retrieval": goal("lens_beats_retrieval", paired(rows, "toy", "same", RETRIEVAL, top_name),
+                                     lambda i: i["low"] > 0),
+        "volume_ablation_differs": goal("volume_ablation_differs",
+                                        paired(rows, "toy", "same", lens_name(top, " no volume"), top_name),
+                                        lambda i: i["low"] > 0 or i["high"] < 0),
+        "seven_scenes_cut": goal("seven_scenes_cut", seven_cut, lambda i: i["reduction"] >= 0.40),
+    }
+    other_heading = paired(rows, "toy", "different", REAL, top_name)
+    far = paired(rows, "toy-far", "same", REAL, top_name)
+    return {
+        "machine": rows[0]["machine"] if rows else None,
+        "command": sorted({r["command"] for r in rows}),
+        "statistics": "per row: mean and standard deviation over seeds of the per-seed median errors; reductions: "
+                      "1 - mean median(row) / mean median(baseline), paired bootstrap 95% interval over seeds and "
+                      "test frames (lens_core.lens.statistics, 2000 replicates)",
+        "goals": goals,
+        "goals_missed": [k for k, g in goals.items() if g["met"] is False],
+        "top_ratio_name": top_name,
+        "translation_error_reduction": None if lens_cut is None else round(lens_cut["reduction"], 4),
+        "translation_error_reduction_interval_95": None if lens_cut is None else [round(lens_cut["low"], 4),
+                                                                                   round(lens_cut["high"], 4)],
+        "translation_error_reduction_test_heading_different": None if other_heading is None else round(
+            other_heading["reduction"], 4),
+        "translation_error_reduction_far_test_path": None if far is None else round(far["reduction"], 4),
+        "seven_scenes_translation_error_reduction": None if seven_cut is None else round(seven_cut["reduction"], 4),
+        "worlds": worlds,
+        "rows": aggregate(rows),
+    }
+
+
+def print_table(entries: list[dict]) -> None:
+    print(f"\n{'part':<8}{'variant':<10}{'row':<32}{'seeds':>6}{'t (m) mean':>11}{'sd':>7}{'R (deg)':>9}"
+          f"{'cut vs real [95%]':>24}{'cover':>7}{'in matter':>10}")
+    for e in entries:
+        red = e.get("reduction_vs_real_only")
+        cut = "" if not red else f"{100 * red['reduction']:.0f}% [{100 * red['low']:.0f}, {100 * red['high']:.0f}]"
+        cover = e.get("test_to_nearest_virtual_m", e["test_to_nearest_train_m"])["median"]
+        matter = e.get("virtual_within_d_sigma")
+        print(f"{e['part']:<8}{e['variant']:<10}{e['name']:<32}{len(e['seeds']):>6}"
+              f"{e['median_translation_m']['mean']:>11.3f}{e['median_translation_m']['std']:>7.3f}"
+              f"{e['median_rotation_deg']['mean']:>9.2f}{cut:>24}{cover:>7.2f}"
+              f"{'' if matter is None else f'{100 * matter:.0f}%':>10}")
+
+
+def write_plots(rows: list[dict], top: float, path: Path) -> None:
+    """CDF of the toy world's errors (seeds pooled), test_heading same."""
+    curves = {}
+    for name in (REAL, RETRIEVAL, lens_name(top), f"real + oracle {top * 100:.0f}%"):
+        members = [r for r in rows if r["part"] == "toy" and r["variant"] == "same" and r["name"] == name]
+        if members:
+            curves[name] = PoseErrors(np.concatenate([r["translation_m"] for r in members]),
+                                      np.concatenate([r["rotation_deg"] for r in members]))
+    if curves:
+        plot_error_cdf(curves, path=path, title="toy world (indoor, near test path), seeds pooled")
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--world", default="indoor", choices=("indoor", "outdoor"))
-    parser.add_argument("--test-heading", default="same", choices=("same", "different"),
-                        help="toy-world test loop: the training loop's view direction (LENS's setting) or other ones")
+    parser.add_argument("--part", choices=(*PARTS, "all"), default="all")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    parser.add_argument("--headings", nargs="+", choices=("same", "different"), default=["same", "different"],
+                        help="toy part: test_heading variants")
+    parser.add_argument("--rows", nargs="+", default=None, help="only these rows (names as in the table)")
     parser.add_argument("--n-train", type=int, default=60)
-    parser.add_argument("--n-test", type=int, default=30)
+    parser.add_argument("--n-test", type=int, default=100)
     parser.add_argument("--width", type=int, default=80)
     parser.add_argument("--height", type=int, default=60)
     parser.add_argument("--nerf-steps", type=int, default=600)
-    parser.add_argument("--render-scale", type=float, default=0.5,
-                        help="render the LENS views at this fraction of the regressor's input size (the loader "
-                             "resizes every image to the input; a CPU NeRF pays per ray)")
-    parser.add_argument("--ratios", type=float, nargs="+", default=[1.0, 5.0, 10.0])
-    parser.add_argument("--ablation-ratio", type=float, default=5.0)
-    parser.add_argument("--backbone", default="mobilenet_v3_small")
-    parser.add_argument("--epochs", type=int, default=30)
-    parser.add_argument("--steps-per-epoch", type=int, default=50)
     parser.add_argument("--seven-nerf-steps", type=int, default=600)
     parser.add_argument("--seven-downscale", type=int, default=4)
+    parser.add_argument("--render-scale", type=float, default=0.5,
+                        help="render LENS views at this fraction of the world's image size (a CPU NeRF pays per ray)")
+    parser.add_argument("--ratios", type=float, nargs="+", default=[1.0, 5.0, 10.0])
     parser.add_argument("--seven-ratio", type=float, default=1.0)
-    parser.add_argument("--part", choices=("all", "toy", "seven"), default="all",
-                        help="run one part only (two processes can run the parts side by side, one thread each); "
-                             "accuracy.json is written once both parts' records exist")
-    parser.add_argument("--threads", type=int, default=2)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--quick", action="store_true", help="tiny sizes: checks the script end to end in minutes")
-    parser.add_argument("--out", type=Path, default=RESULTS / "accuracy.json")
+    parser.add_argument("--volume-resolution", type=int, default=64,
+                        help="r_v (paper 128; 64 here: 3.5 M density queries instead of 28 M, cells of 19 mm "
+                             "against d_sigma = 0.2 m; the opacity threshold follows the cell size)")
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--steps-per-epoch", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--quick", action="store_true", help="tiny sizes, own result files: checks the script")
+    parser.add_argument("--assemble", action="store_true", help="only assemble accuracy.json from stored rows")
     parser.add_argument("--work", type=Path, default=Path(tempfile.gettempdir()) / "lens_accuracy",
-                        help="folder for the regressor checkpoints (large; not results)")
+                        help="cache of NeRF-W checkpoints, volumes, renders and regressor checkpoints (large)")
     args = parser.parse_args()
+    name = "accuracy"
     if args.quick:
-        args.n_train, args.n_test, args.nerf_steps, args.seven_nerf_steps = 12, 6, 20, 20
-        args.ratios, args.ablation_ratio, args.epochs, args.steps_per_epoch = [1.0, 2.0], 1.0, 1, 2
-        args.seven_ratio, args.seven_downscale = 0.2, 8
+        name = "accuracy_quick"
+        args.n_train, args.n_test, args.nerf_steps, args.seven_nerf_steps = 12, 8, 20, 20
+        args.ratios, args.epochs, args.steps_per_epoch = [1.0, 2.0], 1, 2
+        args.seven_ratio, args.seven_downscale, args.volume_resolution = 0.2, 8, 24
+        args.seeds = args.seeds[:2]
     torch.set_num_threads(args.threads)
-    work = args.work
-    work.mkdir(parents=True, exist_ok=True)
-    config = regress_config(args)
-    for part in ("toy", "seven") if args.part == "all" else (args.part,):
-        started = time.perf_counter()
-        run = toy_world_experiments if part == "toy" else seven_scenes_experiment
-        rows, info = run(args, config, work)
-        print_table(rows)
-        record = {"command": command_line(), "machine": machine(args.threads, None),
-                  "seconds": round(time.perf_counter() - started, 1), "info": info,
-                  "rows": [dataclasses.asdict(r) for r in rows]}
-        part_file(args.out, part).write_text(json.dumps(record, indent=2) + "\n")
-    records = {p: part_file(args.out, p) for p in ("toy", "seven")}
-    parts = {p: json.loads(path.read_text()) for p, path in records.items() if path.is_file()}
-    if set(parts) == {"toy", "seven"}:
-        result = summary(parts["toy"], parts["seven"])
-        args.out.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"\ntranslation error reduction at {result['top_ratio_name']}: "
-              f"{100 * result['translation_error_reduction']:.1f}% "
-              f"(oracle {100 * result['oracle_translation_error_reduction']:.1f}%); wrote {args.out}")
-
-
-def part_file(out: Path, part: str) -> Path:
-    """Where one part's record goes, beside accuracy.json (accuracy_toy.json, accuracy_seven.json)."""
-    return out.with_name(f"{out.stem}_{part}.json")
-
-
-def summary(toy: dict, seven: dict) -> dict:
-    """accuracy.json from the two parts' records (they may come from two processes run side by side)."""
-    rows = [Row(**r) for r in toy["rows"] + seven["rows"]]
-    info = toy["info"]
-    top, ablation = f"real + LENS {info['top_ratio'] * 100:.0f}%", f"real + LENS {info['ablation_ratio'] * 100:.0f}%"
-    by_name = {r.name: r for r in rows if r.experiment in "abc"}
-    real = by_name["real only"].median_translation_m
-    seven_real, seven_lens = (r.median_translation_m for r in rows if r.experiment == "d")
-    return {
-        "machine": toy["machine"],
-        "command": [toy["command"], seven["command"]],
-        "seconds": round(toy["seconds"] + seven["seconds"], 1),
-        "goal": "toy world: real + LENS 1000% cuts the median translation error by >= 40% against real only",
-        "top_ratio_name": top,
-        "translation_error_reduction": round(1 - by_name[top].median_translation_m / real, 4),
-        "oracle_translation_error_reduction": round(1 - by_name[f"real + oracle {info['top_ratio'] * 100:.0f}%"]
-                                                    .median_translation_m / real, 4),
-        "volume_ablation": {"with_volume_m": by_name[ablation].median_translation_m,
-                            "without_volume_m": by_name[f"{ablation} no volume"].median_translation_m},
-        "seven_scenes_translation_error_reduction": round(1 - seven_lens / seven_real, 4),
-        "toy_world": info,
-        "seven_scenes": seven["info"],
-        "rows": [dataclasses.asdict(r) for r in rows],
-    }
+    rows_dir = RESULTS / f"{name}_rows"
+    settings = Settings(n_train=args.n_train, n_test=args.n_test, width=args.width, height=args.height,
+                        nerf_steps=args.nerf_steps, seven_nerf_steps=args.seven_nerf_steps,
+                        seven_downscale=args.seven_downscale, render_scale=args.render_scale, ratios=args.ratios,
+                        seven_ratio=args.seven_ratio, volume_resolution=args.volume_resolution, epochs=args.epochs,
+                        steps_per_epoch=args.steps_per_epoch, work=args.work / name)
+    if not args.assemble:
+        for part in PARTS if args.part == "all" else (args.part,):
+            run_part(part, args.seeds, args.headings, args.rows, settings, rows_dir, args.threads)
+    rows, worlds = load_rows(rows_dir)
+    result = summary(rows, worlds, max(args.ratios), args.seven_ratio)
+    write_json(RESULTS / f"{name}.json", result)
+    write_plots(rows, max(args.ratios), RESULTS / f"{name}_toy_cdf.png")
+    print_table(result["rows"])
+    for key, g in result["goals"].items():
+        figure = "" if g["met"] is None else f": {100 * g['measured']:.1f}% [{100 * g['interval_95'][0]:.1f}, " \
+                                             f"{100 * g['interval_95'][1]:.1f}]"
+        print(f"goal {key}: {g['status']}{figure}")
+    print(f"wrote {RESULTS / f'{name}.json'}")
 
 
 if __name__ == "__main__":
