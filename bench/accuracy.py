@@ -344,7 +344,8 @@ class SeedRun:
                 key = f"{slug(name)}-{variant}" if oracle else slug(name.replace(" oracle", " LENS"))
                 images = self.renders(scene, plan_, key, oracle, heading)
                 synthetic = (rendered_scene(plan_, images, self.render_size(), "oracle" if oracle else "lens"),)
-            out = self.folder / f"regress-{slug(variant)}-{slug(name)}"
+            steps = config.train.epochs * config.train.steps_per_epoch
+            out = self.folder / f"regress-{slug(variant)}-{slug(name)}-{steps}steps"
             trained = train_regressor(scene, synthetic, config, out, resume=True, progress=False)
             errors = trained.test_errors
             record.update(synthetic_images=int(sum(len(s) for s in synthetic)), backbone=config.model.backbone,
@@ -593,7 +594,8 @@ def main() -> None:
     parser.add_argument("--volume-resolution", type=int, default=64,
                         help="r_v (paper 128; 64 here: 3.5 M density queries instead of 28 M, cells of 19 mm "
                              "against d_sigma = 0.2 m; the opacity threshold follows the cell size)")
-    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--epochs", type=int, default=12, help="regressor epochs of --steps-per-epoch steps "
+                                                                "(12 x 50 = 600 steps of 16 images)")
     parser.add_argument("--steps-per-epoch", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="tiny sizes, own result files: checks the script")

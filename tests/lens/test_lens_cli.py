@@ -1,6 +1,9 @@
 """`lens poses` end to end: toy worlds with their exact density, plain scenes, NeRF-W checkpoints and errors."""
 
+import json
+
 import numpy as np
+import pytest
 from click.testing import CliRunner
 
 from lens_core.cli import main
@@ -38,6 +41,13 @@ def test_toyworld_indoor_writes_every_file(tmp_path):
     np.testing.assert_allclose(np.stack([pose for _, _, pose in lines]), query.poses, atol=1e-6)
     for name in ("top_down.png", "density_slice.png", "summary.json"):
         assert (out / name).stat().st_size > 0
+    # The exact world is known: the exact density's volume is dense exactly where a cell centre is in
+    # matter (precision = recall = 1), and no virtual camera stands inside matter.
+    summary = json.loads((out / "summary.json").read_text())
+    agreement = summary["volume_vs_exact_occupancy"]
+    assert agreement["precision"] == 1.0 and agreement["recall"] == 1.0 and agreement["dense_cells"] == len(volume)
+    assert summary["virtual_cameras_inside_matter"] == 0.0
+    assert summary["opacity_threshold"] == pytest.approx(0.14)
 
 
 def write_tiny_nerf(path, count: int = 12) -> None:

@@ -22,6 +22,18 @@ def test_indoor_preset_has_the_paper_values():
     assert (cameras.rotation_range_deg, cameras.grid_dimensions, cameras.views_per_image) == (20.0, 3, 10.0)
 
 
+def test_presets_threshold_is_an_opacity_and_an_explicit_t_sigma_switches_to_density():
+    # alpha_t = 1 - exp(-20 / m x 7.41 mm) = 0.138, rounded to 0.14 (lens_core.lens.volume).
+    assert lens_preset("indoor").volume.opacity_threshold == 0.14
+    assert lens_preset("outdoor").volume.opacity_threshold == 0.14
+    density = lens_preset("indoor", density_threshold=20.0).volume
+    assert density.opacity_threshold is None and density.density_threshold == 20.0
+    both = lens_preset("indoor", density_threshold=5.0, opacity_threshold=0.3).volume
+    assert both.opacity_threshold == 0.3
+    assert parse_override("opacity_threshold=none") == ("opacity_threshold", None)
+    assert parse_override("opacity_threshold=0.5") == ("opacity_threshold", 0.5)
+
+
 def test_overrides_reach_the_right_config():
     config = lens_preset("indoor", resolution=32, box_margin=0.3, density_pruning=False, views_per_image=2.0)
     assert config.volume.resolution == 32
