@@ -30,7 +30,8 @@ camera to its nearest virtual camera (LENS rows) or training camera.
 Resumable: every finished (part, variant, seed, row) is written to bench/results/accuracy_rows/ and
 skipped when found; accuracy.json and the table are assembled from everything stored, so a long run
 can be split over sessions and processes (NeRF-W checkpoints, volumes and renders are cached in
---work). `--assemble` only assembles. `--quick`: tiny sizes, its own files (accuracy_quick*), minutes.
+--work). `--assemble` only assembles. `--quick`: tiny sizes, a few minutes, results under --work
+(quick_results/), not bench/results.
 
 Cost on the 2-core development machine, one thread per process (measured on the first seeds of the
 real run, bench/results/accuracy_rows/*.json `seconds`): a toy-world NeRF-W of 600 steps about 9 min,
@@ -64,11 +65,12 @@ from lens_core.cameras import make_pose
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.images import ImageArray
 from lens_core.datasets.toyworld import ToyWorld, make_world
+from lens_core.lens.cameras import VirtualCameraError
 from lens_core.lens.coverage import nearest_camera_distances, nearest_camera_statistics
 from lens_core.lens.plan import LensPlan, plan_virtual_views
 from lens_core.lens.presets import lens_preset
 from lens_core.lens.statistics import paired_bootstrap_reduction, seed_spread
-from lens_core.lens.volume import DensityVolume, build_density_volume, occupancy_agreement
+from lens_core.lens.volume import DensityVolume, DensityVolumeError, build_density_volume, occupancy_agreement
 from lens_core.metrics import PoseErrors, pose_errors
 from lens_core.nerf.checkpoint import load_checkpoint
 from lens_core.nerf.config import preset as nerf_preset
@@ -430,11 +432,16 @@ def run_part(part: str, seeds: list[int], headings: list[str], only: list[str] |
                 if path.is_file():
                     continue
                 print(f"[{part} {variant} seed {seed}] {name}", flush=True)
-                record = run.run_row(variant, name)
+                try:
+                    record = run.run_row(variant, name)
+                except (VirtualCameraError, DensityVolumeError) as exc:  # recorded: the row cannot be made
+                    record = {"part": part, "variant": variant, "seed": seed, "name": name, "error": str(exc)}
+                    print(f"  -> failed: {exc}", flush=True)
                 record.update(command=command_line(), machine=machine(threads, None))
                 write_json(path, record)
-                print(f"  -> {record['median_translation_m']:.3f} m, {record['median_rotation_deg']:.2f} deg "
-                      f"({record['seconds']:.0f} s)", flush=True)
+                if "error" not in record:
+                    print(f"  -> {record['median_translation_m']:.3f} m, {record['median_rotation_deg']:.2f} deg "
+                          f"({record['seconds']:.0f} s)", flush=True)
                 if run.has_nerf and not world_path.is_file():
                     write_json(world_path, run.world_record())
 
@@ -442,12 +449,16 @@ def run_part(part: str, seeds: list[int], headings: list[str], only: list[str] |
 # ---- assembling -----------------------------------------------------------------------------------
 
 
-def load_rows(rows_dir: Path) -> tuple[list[dict], list[dict]]:
-    rows, worlds = [], []
+def load_rows(rows_dir: Path) -> tuple[list[dict], list[dict], list[dict]]:
+    """(finished rows, world records, rows that could not be made)."""
+    rows, worlds, failed = [], [], []
     for path in sorted(rows_dir.glob("*.json")):
         data = json.loads(path.read_text())
-        (worlds if path.name.endswith("-world.json") else rows).append(data)
-    return rows, worlds
+        if path.name.endswith("-world.json"):
+            worlds.append(data)
+        else:
+            (failed if "error" in data else rows).append(data)
+    return rows, worlds, failed
 
 
 def paired(rows: list[dict], part: str, variant: str, baseline: str, candidate: str) -> dict | None:
@@ -611,7 +622,8 @@ def main() -> None:
         args.seven_ratio, args.seven_downscale, args.volume_resolution = 0.2, 8, 24
         args.seeds = args.seeds[:2]
     torch.set_num_threads(args.threads)
-    rows_dir = RESULTS / f"{name}_rows"
+    results = args.work / "quick_results" if args.quick else RESULTS  # a smoke run leaves bench/results alone
+    rows_dir = results / f"{name}_rows"
     settings = Settings(n_train=args.n_train, n_test=args.n_test, width=args.width, height=args.height,
                         nerf_steps=args.nerf_steps, seven_nerf_steps=args.seven_nerf_steps,
                         seven_downscale=args.seven_downscale, render_scale=args.render_scale, ratios=args.ratios,
@@ -620,16 +632,17 @@ def main() -> None:
     if not args.assemble:
         for part in PARTS if args.part == "all" else (args.part,):
             run_part(part, args.seeds, args.headings, args.rows, settings, rows_dir, args.threads)
-    rows, worlds = load_rows(rows_dir)
+    rows, worlds, failed = load_rows(rows_dir)
     result = summary(rows, worlds, max(args.ratios), args.seven_ratio)
-    write_json(RESULTS / f"{name}.json", result)
-    write_plots(rows, max(args.ratios), RESULTS / f"{name}_toy_cdf.png")
+    result["failed_rows"] = failed
+    write_json(results / f"{name}.json", result)
+    write_plots(rows, max(args.ratios), results / f"{name}_toy_cdf.png")
     print_table(result["rows"])
     for key, g in result["goals"].items():
         figure = "" if g["met"] is None else f": {100 * g['measured']:.1f}% [{100 * g['interval_95'][0]:.1f}, " \
                                              f"{100 * g['interval_95'][1]:.1f}]"
         print(f"goal {key}: {g['status']}{figure}")
-    print(f"wrote {RESULTS / f'{name}.json'}")
+    print(f"wrote {results / f'{name}.json'}")
 
 
 if __name__ == "__main__":

@@ -80,7 +80,9 @@ class DensityVolumeConfig:
         if not (np.isfinite(self.density_threshold) and self.density_threshold >= 0):
             raise DensityVolumeError(f"density_threshold: must be >= 0 and finite, got {self.density_threshold!r}")
         if self.opacity_threshold is not None and not 0.0 <= self.opacity_threshold < 1.0:
-            raise DensityVolumeError(f"opacity_threshold: must lie in [0, 1) or be None, got {self.opacity_threshold!r}")
+            raise DensityVolumeError(
+                f"opacity_threshold: must lie in [0, 1) or be None, got {self.opacity_threshold!r}"
+            )
         if not (np.isfinite(self.box_margin) and self.box_margin >= 0):
             raise DensityVolumeError(f"box_margin: must be >= 0 and finite, got {self.box_margin!r}")
         for name in ("chunk_size", "max_grid_points"):
