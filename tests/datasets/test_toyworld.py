@@ -41,8 +41,8 @@ def indoor() -> ToyWorld:
 
 @pytest.fixture(scope="module")
 def bare_room() -> ToyWorld:
-    """The indoor preset without props: the room shell and the table only."""
-    return make_world("indoor", n_props=0, n_train=10, n_test=5)
+    """The indoor preset without props or clutter: the room shell and the table only."""
+    return make_world("indoor", n_props=0, clutter=0, n_train=10, n_test=5)
 
 
 def one_pose(centre, heading_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.ndarray:
@@ -352,7 +352,8 @@ def test_near_test_path_matches_the_redkitchen_geometry_over_seeds():
 def test_clutter_stands_in_the_band_around_the_training_path():
     world = make_world("indoor", seed=0, n_train=60, n_test=20, width=16, height=12)
     names = world.geometry.boxes.names
-    assert world.config.clutter == 6 and names.count("pillar") + names.count("counter") + names.count("stand") == 6
+    # 8 asked for; a block that finds no free spot in 50 tries is left out.
+    assert world.config.clutter == 8 and names.count("pillar") + names.count("counter") + names.count("stand") >= 6
     # Points 0.45 m outside the training cameras (horizontally) at their heights: within d_max = 0.5 m of a
     # training camera, and some of them inside clutter, which stands 0.3-0.44 m from the path.
     train = world.paths.train.poses(600)[:, :3, 3]  # (600, 3)

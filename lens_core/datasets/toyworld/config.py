@@ -44,7 +44,7 @@ _PRESET_DEFAULTS = MappingProxyType(
                 "pitch_deg": -12.0,
                 "clearance": 0.4,
                 "test_path": "near",
-                "clutter": 6,
+                "clutter": 8,
                 "clutter_gap": (0.3, 0.42),
             }
         ),
@@ -96,7 +96,7 @@ class ToyWorldConfig:
     clutter: int | None = None
     """Clutter: pillars and furniture outside the training loop, `clutter_gap` from it, so that the
     band LENS places virtual cameras in (d_max) cuts into matter; outdoors two of them are facades.
-    0: none. Preset 6 / 6."""
+    0: none. Preset 6 / 8."""
     clutter_gap: tuple[float, float] | None = None
     """Least and most horizontal distance from the training path to a clutter block, metres
     (below `clearance`: cameras may pass clutter closer than other blocks). Preset (1.1, 1.6) / (0.3, 0.42)."""

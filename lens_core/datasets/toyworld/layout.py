@@ -340,22 +340,25 @@ _OUTDOOR_CLUTTER = (
 def _place_clutter(b: _Builder, config: ToyWorldConfig, paths: CameraPaths, path_points: np.ndarray) -> None:
     """`config.clutter` blocks just outside the training loop, `clutter_gap` from every path point.
 
-    Spread over the loop at phases 2 pi (k + u) / count; each stands beside the loop, turned along
-    it, on the side away from the loop's centre; a block that would come closer than the least
-    gap to a path, or overlap another block, is tried elsewhere (or left out).
+    Spread over the four diagonals of the loop (block k near phase 45 + 90 (k mod 4) degrees); each
+    stands beside the loop, turned along it, on the side away from the loop's centre; a block that
+    would come closer than the least gap to a path, or overlap another block, is tried elsewhere
+    (or left out after 50 tries).
     """
     rng = np.random.default_rng([config.seed, 3])
     templates = _OUTDOOR_CLUTTER if config.preset == "outdoor" else _INDOOR_CLUTTER
     least, most = config.clutter_gap
     loop = paths.train
-    existing = [(c[:2], float(np.hypot(*h[:2]))) for c, h, solid in zip(b.centres, b.half_sizes, b.solid, strict=True)
-                if solid]  # (centre xy, radius) of the blocks placed so far (not the room shell)
+    existing = [(c[:2], 2 * h, yaw) for c, h, yaw, solid in zip(b.centres, b.half_sizes, b.yaws, b.solid,
+                                                                  strict=True) if solid]  # blocks so far
     for k in range(config.clutter):
         name, ranges, pattern, cell = templates[k % len(templates)]
         along, across = rng.uniform(*ranges[0]), rng.uniform(*ranges[1])
         height = config.room_height if ranges[2] is None else rng.uniform(*ranges[2])
         for _ in range(50):
-            theta = 2 * np.pi * (k + rng.uniform()) / config.clutter
+            # Near a diagonal of the loop (45 + 90 j degrees, +-20), where B+ (the camera box grown by E_max)
+            # reaches well past the loop; at the loop's extremes in x or y, B+ ends E_max beyond it.
+            theta = np.radians(45.0 + 90.0 * (k % 4) + rng.uniform(-20.0, 20.0))
             point, ahead = loop.xy(np.array([theta, theta + 1e-4]))
             tangent = (ahead - point) / np.linalg.norm(ahead - point)
             outward = np.array([tangent[1], -tangent[0]])  # right of an anticlockwise walk
@@ -365,13 +368,25 @@ def _place_clutter(b: _Builder, config: ToyWorldConfig, paths: CameraPaths, path
             xy = point + outward * (gap + across / 2)
             yaw = float(np.arctan2(tangent[1], tangent[0]))
             size = (along, across, height)
-            radius = float(np.hypot(along, across) / 2)
             clear = b.footprint_distance(path_points, xy, size, yaw) >= least
-            apart = all(np.linalg.norm(xy - c) > radius + r + 0.05 for c, r in existing)
-            if clear and apart:
+            if clear and all(_footprints_apart(b, (xy, size, yaw), other) for other in existing):
                 break
         else:
             continue
-        existing.append((xy, radius))
+        existing.append((xy, size, yaw))
         base = b.colour((0.15, 0.55), (0.45, 0.85))
         b.add_block(name, xy, size, yaw, pattern, base, b.colour((0.3, 0.7), (0.3, 0.7)), cell)
+
+
+def _footprint_samples(xy, size, yaw, count: int = 9) -> np.ndarray:
+    """(count^2, 2) points spread over a yawed rectangle (its outline included)."""
+    u = np.linspace(-0.5, 0.5, count)
+    local = np.stack(np.meshgrid(u * size[0], u * size[1], indexing="ij"), axis=-1).reshape(-1, 2)
+    cos, sin = np.cos(yaw), np.sin(yaw)
+    return np.asarray(xy) + local @ np.array([[cos, sin], [-sin, cos]])
+
+
+def _footprints_apart(b: _Builder, first, second, gap: float = 0.05) -> bool:
+    """Whether two (xy, size, yaw) footprints stay `gap` apart (each one's samples against the other)."""
+    return (b.footprint_distance(_footprint_samples(*first), *second) > gap
+            and b.footprint_distance(_footprint_samples(*second), *first) > gap)
