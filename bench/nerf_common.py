@@ -66,7 +66,7 @@ def tiny_lego() -> Scene:
 
 @dataclass
 class TimedRun:
-    """One configuration trained for a wall-time budget, then rendered on the held-out views."""
+    """One configuration trained for a step budget (timed), then rendered on the held-out views."""
 
     name: str
     preset: str
@@ -83,10 +83,11 @@ class TimedRun:
     occupied_fraction: float | None
 
 
-def timed_run(name: str, scene: Scene, config: NerfConfig, seconds: float, eval_views: int,
+def timed_run(name: str, scene: Scene, config: NerfConfig, steps: int, eval_views: int,
               device: str, progress: bool) -> TimedRun:
-    """Train `config` for `seconds` of training time, then render `eval_views` test views and score them."""
-    train = dataclasses.replace(config.train, max_seconds=seconds, iterations=10**9, checkpoint_every=0,
+    """Train `config` for `steps` optimiser steps (the budget: a loaded machine takes longer, not fewer
+    steps), timing them, then render `eval_views` test views and score them."""
+    train = dataclasses.replace(config.train, iterations=steps, max_seconds=None, checkpoint_every=0,
                                 eval_every=0, eval_views=eval_views)
     trainer = Trainer(scene, config.replace(train=train), device=device, progress=progress)
     result = trainer.fit(final_eval=False)

@@ -1,17 +1,19 @@
-"""NeRF-W quality: test-view PSNR after a wall-time budget on tiny-lego and on the toy world.
+"""NeRF-W quality: test-view PSNR after a step budget on tiny-lego and on the toy world.
 
 The `fast` preset (NeRF-W heads on a hash-grid encoding, occupancy-grid marching) trains for the
 budget on each scene, then renders every test view of the static scene. Appearance of a
 test view: the embedding of the nearest training camera. Goal: >= 22 dB on tiny-lego after
-15 minutes on the 2-core development machine.
+15 minutes on the 2-core development machine; the budget is in steps (1,800 by default, about
+15 minutes of today's fast preset on tiny-lego there: 358 steps took 3 minutes in nerf_speed.py),
+so a loaded machine takes longer but trains as much.
 - tiny-lego: ../shared/data/tiny-lego (100 train / 6 test views, 100 x 100, near 2, far 6).
 - toy world: lens_core.datasets.toyworld outdoor preset, seed 0, 100 train / 10 test views
   of 80 x 60 (its exact ray-cast images), default bounds.
 `--variants nerf-w,nerf-a` adds the same model without the transient head (NeRF-A).
 
-Full run (2 x 15 min; run it on a quiet machine):
-    .venv/bin/python bench/nerf_quality.py --minutes 15
-Quick check (about 1 min):
+Full run (about 2 x 15 min on a quiet machine):
+    .venv/bin/python bench/nerf_quality.py --steps 1800
+Quick check (50 steps per scene):
     .venv/bin/python bench/nerf_quality.py --quick
 Writes bench/results/nerf_quality.json (or nerf_quality_quick.json with --quick).
 """
@@ -52,8 +54,8 @@ def scene_config(scene_name: str, variant: str) -> NerfConfig:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--minutes", type=float, default=15.0, help="Training wall time per scene.")
-    parser.add_argument("--quick", action="store_true", help="25 s per scene, one test view.")
+    parser.add_argument("--steps", type=int, default=1800, help="Optimiser steps per scene (the budget).")
+    parser.add_argument("--quick", action="store_true", help="50 steps per scene, one test view.")
     parser.add_argument("--variants", default="nerf-w", help="Comma list of nerf-w (NeRF-W) and nerf-a (no transient).")
     parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads.")
     parser.add_argument("--jemalloc", action="store_true",
@@ -63,7 +65,7 @@ def main() -> None:
     args = parser.parse_args()
     allocator = use_jemalloc(args.jemalloc)
     torch.set_num_threads(args.threads)
-    seconds = 25.0 if args.quick else 60.0 * args.minutes
+    steps = 50 if args.quick else args.steps
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
     unknown = sorted(set(variants) - {"nerf-w", "nerf-a"})
     if unknown:
@@ -76,9 +78,9 @@ def main() -> None:
     rows = []
     for scene_name, scene in scenes.items():
         for variant in variants:
-            print(f"training {variant} on {scene_name} for {seconds:.0f} s ...", flush=True)
+            print(f"training {variant} on {scene_name} for {steps} steps ...", flush=True)
             views = 1 if args.quick else len(scene.indices("test"))
-            run = timed_run(f"{scene_name}/{variant}", scene, scene_config(scene_name, variant), seconds, views,
+            run = timed_run(f"{scene_name}/{variant}", scene, scene_config(scene_name, variant), steps, views,
                             args.device, args.progress)
             rows.append({"scene": scene_name, "variant": variant, **dataclasses.asdict(run)})
     print_table(rows, ["scene", "variant", "steps", "train_rays_per_second", "samples_per_ray", "psnr_db"])
@@ -87,7 +89,7 @@ def main() -> None:
     payload = {
         "machine": machine(args.threads, allocator),
         "command": command_line(),
-        "seconds_per_scene": seconds,
+        "steps_per_scene": steps,
         "psnr_db": lego["psnr_db"],
         "psnr_db_toyworld": toy["psnr_db"],
         "goal_psnr_db": GOAL_LEGO_DB,

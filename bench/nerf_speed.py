@@ -1,9 +1,11 @@
 """NeRF-W speed: vanilla (nerf_pl defaults) against the fast path, same scene, same run.
 
 Both configurations train on tiny-lego (../shared/data, 100 views of 100 x 100, near 2,
-far 6) for the same training wall time, then render the same held-out test views.
+far 6) for step budgets that took the same wall time on the quiet 2-core development machine
+(3 minutes: 24 vanilla steps, 358 fast steps), then render the same held-out test views. Budgets
+are steps so that a loaded machine changes the times, not the PSNR.
 Reported per configuration: training rays/s (including occupancy-grid updates), rendering
-rays/s, field evaluations per ray, and test-view PSNR after that equal wall time.
+rays/s, field evaluations per ray, and test-view PSNR after those budgets.
 - vanilla: the `paper` preset = nerf_pl PhotoTourism defaults (8 x 256 MLP, skip at 4,
   N_a = 48, N_tau = 16, 64 coarse + 64 fine samples, batch 1024, Adam 5e-4), float32.
 - fast: the `fast` preset (the same NeRF-W heads on a hash-grid encoding with a one-layer
@@ -11,9 +13,10 @@ rays/s, field evaluations per ray, and test-view PSNR after that equal wall time
   termination, batch 2048, Adam 1e-2).
 Goal: fast >= 20x vanilla in rays/s at equal or better PSNR.
 
-Full run (about 2 x 15 min training + rendering; run it on a quiet machine):
-    .venv/bin/python bench/nerf_speed.py --minutes 15
-Quick check (about 1.5 min):
+Full run (about 2 x 3 min training + rendering on a quiet machine):
+    .venv/bin/python bench/nerf_speed.py --eval-views 3
+Longer (about 2 x 15 min): --vanilla-steps 120 --fast-steps 1800
+Quick check (a few steps):
     .venv/bin/python bench/nerf_speed.py --quick
 Writes bench/results/nerf_speed.json (or nerf_speed_quick.json with --quick).
 """
@@ -44,8 +47,9 @@ GOAL_SPEEDUP = 20.0
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--minutes", type=float, default=15.0, help="Training wall time per configuration.")
-    parser.add_argument("--quick", action="store_true", help="30 s per configuration, one test view.")
+    parser.add_argument("--vanilla-steps", type=int, default=24, help="Steps of the paper preset (3 quiet minutes).")
+    parser.add_argument("--fast-steps", type=int, default=358, help="Steps of the fast preset (3 quiet minutes).")
+    parser.add_argument("--quick", action="store_true", help="4 vanilla and 60 fast steps, one test view.")
     parser.add_argument("--eval-views", type=int, default=6, help="Test views rendered and scored.")
     parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads.")
     parser.add_argument("--jemalloc", action="store_true",
@@ -55,7 +59,7 @@ def main() -> None:
     args = parser.parse_args()
     allocator = use_jemalloc(args.jemalloc)
     torch.set_num_threads(args.threads)
-    seconds = 30.0 if args.quick else 60.0 * args.minutes
+    budgets = {"vanilla": 4 if args.quick else args.vanilla_steps, "fast": 60 if args.quick else args.fast_steps}
     eval_views = 1 if args.quick else args.eval_views
 
     scene = tiny_lego()
@@ -63,8 +67,9 @@ def main() -> None:
     for name in ("vanilla", "fast"):
         config = preset("paper" if name == "vanilla" else "fast")
         config = config.replace(train=dataclasses.replace(config.train, near=LEGO_NEAR, far=LEGO_FAR))
-        print(f"training {name} ({config.preset} preset) for {seconds:.0f} s ...", flush=True)
-        rows.append(dataclasses.asdict(timed_run(name, scene, config, seconds, eval_views, args.device, args.progress)))
+        print(f"training {name} ({config.preset} preset) for {budgets[name]} steps ...", flush=True)
+        rows.append(dataclasses.asdict(timed_run(name, scene, config, budgets[name], eval_views, args.device,
+                                                 args.progress)))
     vanilla, fast = rows
     print_table(rows, ["name", "steps", "train_rays_per_second", "render_rays_per_second", "samples_per_ray",
                        "psnr_db"])
@@ -74,7 +79,7 @@ def main() -> None:
         "machine": machine(args.threads, allocator),
         "command": command_line(),
         "scene": "tiny-lego (100 train / 6 test views, 100 x 100)",
-        "seconds_per_configuration": seconds,
+        "steps_per_configuration": budgets,
         "train_speedup_ratio": round(train_ratio, 2),
         "render_speedup_ratio": round(render_ratio, 2),
         "psnr_db": fast["psnr_db"],

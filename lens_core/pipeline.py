@@ -17,10 +17,12 @@ from pathlib import Path
 
 import torch
 
+from lens_core.config_checks import require_positive
 from lens_core.contact_sheet import contact_sheet, save_png
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
+from lens_core.lens.cameras import virtual_camera_count
 from lens_core.lens.plan import LensPlan, plan_virtual_views, save_plan
 from lens_core.lens.presets import lens_preset
 from lens_core.nerf.config import NerfConfig
@@ -28,21 +30,26 @@ from lens_core.nerf.config import preset as nerf_preset
 from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
 from lens_core.plots import RatioErrors, plot_error_vs_ratio
-from lens_core.regress.config import backbone_overrides, regress_preset
+from lens_core.regress.config import RegressConfig, backbone_overrides, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
+from lens_core.regress.weights import ensure_pretrained_weights
 
 SYNTHETIC_FOLDER = "lens_views"
 
 
 @dataclass(frozen=True)
 class PipelineConfig:
-    """One pipeline run on any scene."""
+    """One pipeline run on any scene. Every budget is in steps, so a run trains as much on a loaded
+    machine as on a quiet one and, seeded, ends with the same figures; wall time is only an upper bound."""
 
     nerf_preset: str = "fast"
     """NeRF-W preset ("fast" for CPUs, "paper" for nerf_pl's defaults)."""
-    nerf_seconds: float = 240.0
-    """Wall-time budget of NeRF-W training."""
+    nerf_steps: int = 1500
+    """NeRF-W optimiser steps: the budget (about 10 minutes of the fast preset on 2 quiet CPU cores)."""
+    nerf_max_minutes: float | None = None
+    """Upper bound on NeRF-W training wall time: stop early when reached (the report then shows fewer
+    steps than nerf_steps); None: no bound."""
     nerf_downscale: int = 1
     """Train the NeRF on images shrunk by this factor."""
     lens_preset: str | None = None
@@ -51,22 +58,188 @@ class PipelineConfig:
     """Any LENS parameter by name (e.g. {"resolution": 32, "views_per_image": 2})."""
     render_chunk: int | None = None
     """Rays per rendering chunk (bounds memory); None: `default_chunk_rays(device)` (1024 on the CPU)."""
-    render_scale: float = 1.0
-    """Render the virtual views at this fraction of the training images' width and height."""
+    render_size: tuple[int, int] | None = None
+    """(height, width) of the rendered virtual views; None (and no render_scale): the regressor's input
+    size, which is all the regressor reads (a larger render is resized down before training)."""
+    render_scale: float | None = None
+    """Render at this fraction of the training images' width and height instead (not with render_size)."""
     regress_preset: str = "cpu"
-    """CoordiNet preset ("cpu": 60x80 input, "paper": EfficientNet-b3 at 240x320)."""
+    """CoordiNet preset ("cpu": ImageNet MobileNetV2 at 60x80, "paper": EfficientNet-b3 at 240x320)."""
     regress_backbone: str | None = None
     """Backbone override; None keeps the preset's (cpu: the ImageNet MobileNetV2)."""
     regress_epochs: int = 20
     """CoordiNet epochs, the same for real only and real + LENS."""
     regress_steps_per_epoch: int = 30
-    """Mini-batches per epoch (fixed, so both regressors see as many images)."""
+    """Mini-batches per epoch (fixed, so both regressors take epochs x this many steps and see as many images)."""
     seed: int = 0
     """Seed for every random step."""
     progress: bool | None = None
     """Progress bars: None shows them on a terminal only."""
     device: str | None = None
     """Torch device; None picks CUDA when present."""
+
+    def __post_init__(self) -> None:
+        require_positive(self, "nerf_steps", "nerf_downscale", "regress_epochs", "regress_steps_per_epoch")
+        if self.nerf_max_minutes is not None and not self.nerf_max_minutes > 0:
+            raise ValueError(f"nerf_max_minutes: must be positive or None, got {self.nerf_max_minutes}")
+        if self.render_size is not None:
+            object.__setattr__(self, "render_size", tuple(int(v) for v in self.render_size))
+            if len(self.render_size) != 2 or min(self.render_size) <= 0:
+                raise ValueError(f"render_size: expected (height, width), both positive, got {self.render_size}")
+            if self.render_scale is not None:
+                raise ValueError("render_size and render_scale: give one of them, not both")
+        if self.render_scale is not None and not self.render_scale > 0:
+            raise ValueError(f"render_scale: must be positive or None, got {self.render_scale}")
+
+    @property
+    def regress_steps(self) -> int:
+        """Optimiser steps of each of the two regressors."""
+        return self.regress_epochs * self.regress_steps_per_epoch
+
+    def nerf_config(self) -> NerfConfig:
+        """The NeRF-W config of this run: the preset with the step budget, bound, seed and downscale."""
+        base: NerfConfig = nerf_preset(self.nerf_preset)
+        bound = None if self.nerf_max_minutes is None else 60.0 * self.nerf_max_minutes
+        return base.replace(train=dataclasses.replace(base.train, iterations=self.nerf_steps, max_seconds=bound,
+                                                      seed=self.seed, downscale=self.nerf_downscale))
+
+    def regress_config(self) -> RegressConfig:
+        """The CoordiNet config of both regressors: the preset with the step budget and seed."""
+        base = regress_preset(self.regress_preset)
+        train = {"epochs": self.regress_epochs, "steps_per_epoch": self.regress_steps_per_epoch, "seed": self.seed,
+                 "max_seconds": None}
+        return base.replace(model=backbone_overrides(base.model, self.regress_backbone, None), train=train)
+
+
+@dataclass(frozen=True)
+class StageSpeeds:
+    """Throughputs the plan's time estimate assumes."""
+
+    nerf_seconds_per_step: float
+    """Wall seconds per NeRF-W optimiser step."""
+    render_rays_per_second: float
+    """Rays rendered per second."""
+    regress_images_per_second: float
+    """CoordiNet training images per second at the plan's input size."""
+
+
+REFERENCE_INPUT_PIXELS = 60 * 80
+"""Input size at which the regressor speeds below were measured."""
+
+
+def reference_speeds(nerf_preset_name: str, backbone: str, input_pixels: int) -> StageSpeeds:
+    """Speeds measured on the 2-core development machine, quiet, one process: the fast NeRF-W preset trained
+    601 steps in 245 s and rendered 4,000 rays/s in `lens demo`; the paper preset 290 train (1,024-ray steps)
+    and 820 render rays/s (DESIGN.md); CoordiNet images/s at 60x80 from bench/pretrained.py (mobilenet_v2)
+    and the demo (mobilenet_v3_small), EfficientNets from DESIGN.md's 120x160 figures times 4. Regressor
+    speed scales with 1 / input pixels."""
+    fast = nerf_preset_name in ("fast", "cpu")
+    nerf_step = 245.0 / 601 if fast else 1024 / 290
+    render = 4000.0 if fast else 820.0
+    at_reference = {"mobilenet_v2": 110.0, "mobilenet_v3_small": 186.0, "efficientnet_b0": 148.0,
+                    "efficientnet_b1": 100.0, "efficientnet_b2": 90.0, "efficientnet_b3": 76.0}[backbone]
+    return StageSpeeds(nerf_step, render, at_reference * REFERENCE_INPUT_PIXELS / input_pixels)
+
+
+@dataclass(frozen=True)
+class PipelinePlan:
+    """What a run will do, worked out before it starts: views, sizes, steps and a time estimate."""
+
+    scene: str
+    train_frames: int
+    test_frames: int
+    nerf_preset: str
+    nerf_steps: int
+    nerf_image_size: tuple[int, int]
+    """(height, width) the NeRF trains on (the first training image after downscale)."""
+    nerf_max_minutes: float | None
+    virtual_views: int
+    """Views LENS is asked for (views_per_image x train frames); fewer only if the pruned grid runs out."""
+    render_size: tuple[int, int]
+    """(height, width) of every rendered view."""
+    regress_backbone: str
+    regress_pretrained: bool
+    regress_input_size: tuple[int, int]
+    regress_batch_size: int
+    regress_steps: int
+    """Steps of each regressor; two are trained (real only, real + LENS)."""
+    speeds: StageSpeeds
+    """Throughputs the estimate assumes."""
+
+    @property
+    def render_rays(self) -> int:
+        return self.virtual_views * self.render_size[0] * self.render_size[1]
+
+    @property
+    def estimate_seconds(self) -> dict[str, float]:
+        """Per stage and in total; the scene writing and the LENS grid (seconds) are left out."""
+        stages = {
+            "nerf": self.nerf_steps * self.speeds.nerf_seconds_per_step,
+            "render": self.render_rays / self.speeds.render_rays_per_second,
+            "regress": 2 * self.regress_steps * self.regress_batch_size / self.speeds.regress_images_per_second,
+        }
+        if self.nerf_max_minutes is not None:
+            stages["nerf"] = min(stages["nerf"], 60.0 * self.nerf_max_minutes)
+        return {**stages, "total": sum(stages.values())}
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "render_rays": self.render_rays,
+                "estimate_seconds": {k: round(v, 1) for k, v in self.estimate_seconds.items()}}
+
+    def to_text(self) -> str:
+        estimate = self.estimate_seconds
+        bound = "" if self.nerf_max_minutes is None else f", stopping early after {self.nerf_max_minutes:g} min"
+        init = "ImageNet" if self.regress_pretrained else "random"
+        lines = [
+            f"plan for {self.scene}: {self.train_frames} training and {self.test_frames} test frames",
+            f"  NeRF-W   {self.nerf_preset} preset, {self.nerf_steps} steps on {_size(self.nerf_image_size)} "
+            f"images{bound}: about {_minutes(estimate['nerf'])}",
+            f"  LENS     {self.virtual_views} virtual views rendered at {_size(self.render_size)} "
+            f"({self.render_rays:,} rays): about {_minutes(estimate['render'])}",
+            f"  CoordiNet 2 x {self.regress_steps} steps of {self.regress_batch_size} images, {self.regress_backbone} "
+            f"({init} weights) at {_size(self.regress_input_size)}: about {_minutes(estimate['regress'])}",
+            f"  total    about {_minutes(estimate['total'])} on 2 quiet CPU cores (a loaded machine takes longer "
+            "but trains the same steps)",
+        ]
+        return "\n".join(lines)
+
+
+def plan_pipeline(scene: Scene, config: PipelineConfig, speeds: StageSpeeds | None = None) -> PipelinePlan:
+    """The plan of `run_pipeline(scene, out, config)`; speeds: None uses `reference_speeds`."""
+    train = scene.indices("train")
+    if len(train) == 0:
+        raise ValueError(f"scene {scene.name!r}: no training frames")
+    first = scene.intrinsics[int(train[0])]
+    nerf_size = (first.height // config.nerf_downscale, first.width // config.nerf_downscale)
+    regress = config.regress_config()
+    lens = lens_preset(_lens_preset_name(scene, config), **config.lens_overrides)
+    views = virtual_camera_count(len(train), lens.cameras.views_per_image)
+    if config.render_size is not None:
+        render_size = config.render_size
+    elif config.render_scale is not None:
+        scale = config.render_scale
+        render_size = (max(1, round(first.height * scale)), max(1, round(first.width * scale)))
+    else:
+        render_size = regress.model.image_size
+    if speeds is None:
+        speeds = reference_speeds(config.nerf_preset, regress.model.backbone,
+                                  regress.model.image_height * regress.model.image_width)
+    return PipelinePlan(
+        scene=scene.name, train_frames=len(train), test_frames=len(scene.indices("test")),
+        nerf_preset=config.nerf_preset, nerf_steps=config.nerf_steps, nerf_image_size=nerf_size,
+        nerf_max_minutes=config.nerf_max_minutes, virtual_views=views, render_size=tuple(render_size),
+        regress_backbone=regress.model.backbone, regress_pretrained=regress.model.pretrained,
+        regress_input_size=regress.model.image_size, regress_batch_size=regress.train.batch_size,
+        regress_steps=config.regress_steps, speeds=speeds,
+    )
+
+
+def _size(size: tuple[int, int]) -> str:
+    return f"{size[1]}x{size[0]}"
+
+
+def _minutes(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
 
 
 @dataclass(frozen=True)
@@ -125,16 +298,12 @@ def scene_stage(scene: Scene, out: Path, progress: bool | None) -> tuple[Scene, 
 
 
 def nerf_stage(scene: Scene, out: Path, config: PipelineConfig) -> tuple[Trainer, StageRecord]:
-    """Train NeRF-W on the training frames within the time budget; evaluate on held-out ones."""
+    """Train NeRF-W on the training frames for the step budget (or until the wall-time bound); evaluate on
+    held-out ones."""
 
     def run():
-        base: NerfConfig = nerf_preset(config.nerf_preset)
-        nerf_config = base.replace(
-            train=dataclasses.replace(
-                base.train, max_seconds=config.nerf_seconds, seed=config.seed, downscale=config.nerf_downscale
-            )
-        )
-        trainer = Trainer(scene, nerf_config, out=out / "nerf", device=config.device, progress=config.progress)
+        trainer = Trainer(scene, config.nerf_config(), out=out / "nerf", device=config.device,
+                          progress=config.progress)
         result = trainer.fit()
         numbers = {"steps": result.steps, "train_rays_per_s": round(result.rays_per_second, 1)}
         if result.eval is not None:
@@ -148,7 +317,7 @@ def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig
     """Density volume from the NeRF's own density, then the virtual cameras (LENS sec. 3.2-3.4)."""
 
     def run():
-        name = config.lens_preset or ("indoor" if _is_indoor(scene) else "outdoor")
+        name = _lens_preset_name(scene, config)
         sigma_fn = scene_sigma_fn(trainer.model.eval(), trainer.bounds)
         plan = plan_virtual_views(scene, sigma_fn, lens_preset(name, **config.lens_overrides), seed=config.seed,
                                   progress=config.progress)
@@ -160,19 +329,28 @@ def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig
     return _timed("lens", run)
 
 
-def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineConfig) -> tuple[Path, StageRecord]:
-    """Render every virtual view with the NeRF into a loadable synthetic dataset (transforms.json)."""
+def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineConfig,
+                 render_size: tuple[int, int] | None = None) -> tuple[Path, StageRecord]:
+    """Render every virtual view with the NeRF into a loadable synthetic dataset (transforms.json).
+
+    render_size: (height, width) of every view (the plan's); None: config.render_scale of each view's own
+    intrinsics, or the intrinsics as they are.
+    """
 
     def run():
         folder = out / SYNTHETIC_FOLDER
         chunk = config.render_chunk or default_chunk_rays(trainer.device)
         renderer = NerfRenderer(trainer.model, trainer.bounds, chunk=chunk, device=config.device)
         query = plan.query
-        if config.render_scale != 1.0:
+        if render_size is not None:
+            sizes = [(render_size[1], render_size[0])] * len(query)
+        elif config.render_scale is not None:
             sizes = [(max(1, round(k.width * config.render_scale)), max(1, round(k.height * config.render_scale)))
                      for k in query.intrinsics]
-            query = dataclasses.replace(query, intrinsics=tuple(k.resized(w, h) for k, (w, h) in
-                                                                zip(query.intrinsics, sizes, strict=True)))
+        else:
+            sizes = [(k.width, k.height) for k in query.intrinsics]
+        query = dataclasses.replace(query, intrinsics=tuple(k.resized(w, h) for k, (w, h) in
+                                                            zip(query.intrinsics, sizes, strict=True)))
         thumbnails = []
         with torch.no_grad():
             for k, (name, view) in enumerate(iter_pose_query(renderer, query, progress=bool(config.progress))):
@@ -182,7 +360,9 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
         manifest = write_transforms_json(folder / "transforms.json", query.names, query.poses, query.intrinsics,
                                          metric_scale=query.metric_scale)
         sheet = save_png(contact_sheet(thumbnails, columns=4), out / "lens_views_preview.png")
-        return manifest, {"dataset": str(manifest), "preview": str(sheet)}, {"views": len(query)}
+        height, width = query.intrinsics[0].height, query.intrinsics[0].width
+        return manifest, {"dataset": str(manifest), "preview": str(sheet)}, {"views": len(query), "width": width,
+                                                                             "height": height}
 
     return _timed("render", run)
 
@@ -191,17 +371,14 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
     """CoordiNet on real only, then on real + LENS views (LENS sec. 3.5), with equal budgets."""
 
     def run():
-        base = regress_preset(config.regress_preset)
-        model = backbone_overrides(base.model, config.regress_backbone, None)
-        train = {"epochs": config.regress_epochs, "steps_per_epoch": config.regress_steps_per_epoch,
-                 "seed": config.seed}
-        regress_config = base.replace(model=model, train=train)
+        regress_config = config.regress_config()
         synthetic = load_scene(synthetic_dataset)
-        errors = {}
+        errors, steps = {}, {}
         for label, folder, extra in (("real", "regress_real", ()), ("real + LENS", "regress_lens", (synthetic,))):
             trained = train_regressor(scene, extra, regress_config, out / folder, device=config.device,
                                       progress=config.progress)
             errors[label] = trained.test_errors
+            steps[label] = trained.history[-1].steps
         cdf = out / "error_cdf.png"
         plot_error_cdf(errors, path=cdf, title=f"{scene.name}: CoordiNet test errors")
         ratio = len(synthetic) / len(scene.indices("train"))
@@ -211,6 +388,8 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
                             path=by_ratio, title=f"{scene.name}: CoordiNet test error vs LENS views per real image")
         real, lens = errors["real"], errors["real + LENS"]
         numbers = {
+            "real_steps": steps["real"],
+            "lens_steps": steps["real + LENS"],
             "real_median_m": round(real.median_translation_m, 3),
             "real_median_deg": round(real.median_rotation_deg, 2),
             "lens_median_m": round(lens.median_translation_m, 3),
@@ -224,13 +403,25 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
     return _timed("regress", run)
 
 
-def run_pipeline(scene: Scene, out: Path, config: PipelineConfig) -> PipelineReport:
-    """NeRF-W, virtual cameras, their renders and CoordiNet for `scene`; returns the written report."""
+def run_pipeline(scene: Scene, out: Path, config: PipelineConfig,
+                 say: Callable[[str], None] | None = None) -> PipelineReport:
+    """NeRF-W, virtual cameras, their renders and CoordiNet for `scene`; returns the written report.
+
+    The plan (`plan_pipeline`) is written to out/plan.json and passed to `say` before anything starts;
+    missing or damaged ImageNet weights are a RegressError then, not after NeRF-W has trained.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
+    run_plan = plan_pipeline(scene, config)
+    (out / "plan.json").write_text(json.dumps(run_plan.to_dict(), indent=2))
+    if say is not None:
+        say(run_plan.to_text())
+    if run_plan.regress_pretrained:
+        ensure_pretrained_weights(run_plan.regress_backbone)
     trainer, nerf_record = nerf_stage(scene, out, config)
     plan, lens_record = lens_stage(scene, trainer, out, config)
-    dataset, render_record = render_stage(plan, trainer, out, config)
+    fixed_size = None if config.render_scale is not None else run_plan.render_size  # a scale applies per view
+    dataset, render_record = render_stage(plan, trainer, out, config, fixed_size)
     _, regress_record = regress_stage(scene, dataset.parent, out, config)
     report = PipelineReport(stages=(nerf_record, lens_record, render_record, regress_record), out=out)
     report.write()
@@ -239,6 +430,10 @@ def run_pipeline(scene: Scene, out: Path, config: PipelineConfig) -> PipelineRep
 
 def _is_indoor(scene: Scene) -> bool:
     return scene.source_format == "7scenes"
+
+
+def _lens_preset_name(scene: Scene, config: PipelineConfig) -> str:
+    return config.lens_preset or ("indoor" if _is_indoor(scene) else "outdoor")
 
 
 @dataclass(frozen=True)
@@ -263,17 +458,17 @@ class DemoConfig:
     """Image height in pixels."""
     pipeline: PipelineConfig = field(
         default_factory=lambda: PipelineConfig(
-            nerf_seconds=240.0, lens_overrides={"resolution": 32, "views_per_image": 5.0}, render_scale=0.5
+            nerf_steps=600, lens_overrides={"resolution": 32, "views_per_image": 5.0}
         )
     )
-    """Pipeline settings sized for 15 minutes on 2 CPU cores: 5 virtual views per real image
-    (the paper uses 10 indoors) rendered at half size (a CPU NeRF pays per ray), and a density
-    grid of r_v = 32: B+ is only 1.1 m tall in the toy room, so the paper's r_v = 128 would
-    query 28 M points."""
+    """Pipeline settings sized for about 12 minutes on 2 quiet CPU cores (and the same steps on a loaded
+    machine): 600 NeRF-W steps (22 dB on the toy room), 5 virtual views per real image (the paper uses
+    10 indoors) rendered at the regressor's 80x60 input, and a density grid of r_v = 32: B+ is only
+    about a metre tall in the toy room, so the paper's r_v = 128 would query tens of millions of points."""
 
 
-def run_demo(config: DemoConfig) -> PipelineReport:
-    """Run the pipeline on a freshly generated toy world."""
+def run_demo(config: DemoConfig, say: Callable[[str], None] | None = None) -> PipelineReport:
+    """Run the pipeline on a freshly generated toy world; `say` gets the plan before the stages start."""
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     seed = config.pipeline.seed
@@ -281,7 +476,7 @@ def run_demo(config: DemoConfig) -> PipelineReport:
                              height=config.height, seed=seed, test_heading=config.test_heading)
     scene, scene_record = scene_stage(world_scene, out, config.pipeline.progress)
     pipeline_config = dataclasses.replace(config.pipeline, lens_preset=config.pipeline.lens_preset or config.world)
-    pipeline = run_pipeline(scene, out, pipeline_config)
+    pipeline = run_pipeline(scene, out, pipeline_config, say)
     report = PipelineReport(stages=(scene_record, *pipeline.stages), out=out)
     report.write()
     return report

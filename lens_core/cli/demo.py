@@ -19,19 +19,29 @@ from lens_core.heap import keep_buffers_in_heap
               help="Test walk: looks the way the training walk looks nearby (as in 7-Scenes), or elsewhere "
                    "(harder: LENS copies the nearest training camera's orientation).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for the world and every random step.")
-@click.option("--nerf-seconds", type=click.FloatRange(min=1), default=None,
-              help="Wall-time budget for NeRF-W training (default: the demo preset's).")
-def demo(out: Path, world: str, test_heading: str, seed: int, nerf_seconds: float | None) -> None:
+@click.option("--nerf-steps", type=click.IntRange(min=1), default=None,
+              help="NeRF-W optimiser steps, the budget (default: the demo's 600).")
+@click.option("--nerf-max-minutes", type=click.FloatRange(min=0, min_open=True), default=None,
+              help="Upper bound on NeRF-W training wall time: stop early if reached (default: none).")
+def demo(out: Path, world: str, test_heading: str, seed: int, nerf_steps: int | None,
+         nerf_max_minutes: float | None) -> None:
     """Run the LENS pipeline on a procedural toy world: local files only, no services.
 
-    Writes the scene, every stage's outputs and report.md under --out.
+    Budgets are in steps, so a loaded machine trains as much (only slower) and, seeded, ends with the
+    same figures. Prints the plan first; writes the scene, every stage's outputs and report.md under --out.
     """
     from lens_core.pipeline import DemoConfig, run_demo  # torch is imported only when the demo runs
+    from lens_core.regress import RegressError
 
     keep_buffers_in_heap()  # renders and training reuse their large buffers (lens_core.heap)
 
     pipeline = DemoConfig().pipeline
-    pipeline = dataclasses.replace(pipeline, seed=seed, nerf_seconds=nerf_seconds or pipeline.nerf_seconds)
-    report = run_demo(DemoConfig(out=out, world=world, test_heading=test_heading, pipeline=pipeline))
+    pipeline = dataclasses.replace(pipeline, seed=seed, nerf_steps=nerf_steps or pipeline.nerf_steps,
+                                   nerf_max_minutes=nerf_max_minutes)
+    try:
+        report = run_demo(DemoConfig(out=out, world=world, test_heading=test_heading, pipeline=pipeline),
+                          say=click.echo)
+    except RegressError as exc:  # e.g. the ImageNet weights are missing: the message names the fetch command
+        raise click.ClickException(str(exc)) from None
     click.echo(report.to_markdown())
     click.echo(f"report: {out / 'report.md'}")

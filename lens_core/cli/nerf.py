@@ -24,8 +24,10 @@ def nerf() -> None:
               help="Checkpoint folder to write (checkpoint.json + model.safetensors).")
 @click.option("--preset", type=click.Choice(PRESETS), default="fast", show_default=True,
               help="paper: nerf_pl PhotoTourism defaults; fast/cpu: small MLP + occupancy grid.")
-@click.option("--iterations", type=int, default=None, help="Optimiser steps [default: the preset's].")
-@click.option("--minutes", type=float, default=None, help="Stop after this much training time.")
+@click.option("--iterations", type=int, default=None,
+              help="Optimiser steps, the run's budget (the schedule follows them) [default: the preset's].")
+@click.option("--minutes", type=float, default=None,
+              help="Upper bound on training wall time: stop early if it is reached (a safety limit, not a budget).")
 @click.option("--batch-rays", type=int, default=None, help="Rays per step [default: the preset's].")
 @click.option("--near", type=float, default=None, help="Near bound, scene units [default: 1% of the scene size].")
 @click.option("--far", type=float, default=None, help="Far bound, scene units [default: twice the scene size].")

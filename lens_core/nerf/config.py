@@ -155,9 +155,10 @@ class TrainConfig:
     """Optimisation, data and bookkeeping of a training run."""
 
     iterations: int = 300_000
-    """Optimiser steps."""
+    """Optimiser steps: the budget of a run (the learning-rate schedule follows them)."""
     max_seconds: float | None = None
-    """Stop after this much wall time (training steps only) even if iterations remain."""
+    """Upper bound on wall time (training steps only): stop early even if iterations remain. Only a
+    safety limit: the schedule does not follow it, and on a loaded machine it cuts the run short."""
     batch_rays: int = 1024
     """Rays per optimiser step, drawn uniformly from all training pixels (the first step's
     count when target_samples is set)."""
@@ -173,8 +174,7 @@ class TrainConfig:
     lr: float = 5e-4
     """Adam learning rate at the start."""
     lr_final: float = 5e-5
-    """Learning rate at the end of the run (cosine decay from lr over the iterations, or over
-    max_seconds of training time when that ends first)."""
+    """Learning rate at the last iteration (cosine decay from lr over the iterations)."""
     adam_eps: float = 1e-8
     """Adam epsilon (Instant-NGP uses 1e-15 for its hash tables)."""
     lambda_u: float = 0.01

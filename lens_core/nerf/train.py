@@ -222,12 +222,10 @@ class Trainer:
         self.batch_rays = int(min(max(round(wanted), tc.min_batch_rays), tc.max_batch_rays))
 
     def _set_learning_rate(self) -> None:
-        """Cosine decay from lr to lr_final over the run: iterations, or max_seconds when that ends first."""
+        """Cosine decay from lr to lr_final over the iterations. Steps only, never wall time, so a run
+        is the same on a loaded machine as on a quiet one; max_seconds only stops it early."""
         tc = self.config.train
-        progress = self.step / max(tc.iterations - 1, 1)
-        if tc.max_seconds is not None:
-            progress = max(progress, self.elapsed / tc.max_seconds)
-        progress = min(progress, 1.0)
+        progress = min(self.step / max(tc.iterations - 1, 1), 1.0)
         lr = tc.lr_final + 0.5 * (tc.lr - tc.lr_final) * (1 + math.cos(math.pi * progress))
         for group in self.optimizer.param_groups:
             group["lr"] = lr
