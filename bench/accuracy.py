@@ -33,11 +33,15 @@ can be split over sessions and processes (NeRF-W checkpoints, volumes and render
 --work). `--assemble` only assembles. `--quick`: tiny sizes, a few minutes, results under --work
 (quick_results/), not bench/results.
 
-Cost on the 2-core development machine, one thread per process (measured on the first seeds of the
-real run, bench/results/accuracy_rows/*.json `seconds`): a toy-world NeRF-W of 600 steps about 9 min,
-its volume (28 M cells) and the exact one a few minutes, a regressor row (1500 steps) about 7 min, the
-LENS renders about 1 min per 600 views. A toy seed with both variants (16 regressors) is about 2 h,
-a 7-Scenes seed about 30 min: all parts with 3 seeds about 8-9 h of one core, so split it:
+Cost on the 2-core development machine, one thread per process, measured in the first real run
+while other work held the load average at 15-18 (bench/results/accuracy_rows/*.json `seconds`):
+a regressor row of 600 steps about 20 min (100 s per 50-step epoch; 1.3 s a step with the load at
+8); a toy-world NeRF-W of 600 steps about 25 min (2.8 s a step in the smoke run); the NeRF volume
+at r_v = 64 (3.5 M cells, 15.6 k density queries/s) about 4 min, the exact one 20 s; 600 LENS views
+at 40x30 several minutes. So a toy seed with both variants (16 regressors) is about 6 h of one core
+on a loaded machine, a toy-far seed (8) about 3 h, a 7-Scenes seed (2) about 1 h: all parts with 3
+seeds about 30 h of one loaded core (roughly a third of that on a quiet machine). Split it, e.g. one
+process per part (`--rows "real only" "real + LENS 1000%"` first gives the headline for every seed):
     nice -n 10 python -u bench/accuracy.py --part toy --seeds 0 1 2 --threads 1
     nice -n 10 python -u bench/accuracy.py --part seven --seeds 0 1 2 --threads 1
     nice -n 10 python -u bench/accuracy.py --part toy-far --seeds 0 1 2 --threads 1
