@@ -9,8 +9,8 @@ import click
 
 from lens_core.datasets import Scene, SceneError, load_scene
 
-BACKBONE_CHOICES = ("efficientnet_b0", "efficientnet_b1", "efficientnet_b2", "efficientnet_b3", "mobilenet_v2",
-                    "mobilenet_v3_small")
+BACKBONE_CHOICES = ("efficientnet_b0", "efficientnet_b1", "efficientnet_b2", "efficientnet_b3", "efficientnet_lite0",
+                    "mobilenet_v2", "mobilenet_v3_small")
 """lens_core.regress.config.BACKBONES, spelt out so the CLI starts without importing torch."""
 
 
@@ -43,7 +43,8 @@ def regress() -> None:
 @click.option("--backbone", type=click.Choice(BACKBONE_CHOICES), default=None,
               help="Feature extractor [default: the preset's].")
 @click.option("--pretrained/--random-init", default=None,
-              help="Start the backbone from ImageNet weights (mobilenet_v2; `make weights` fetches them) "
+              help="Start the backbone from ImageNet weights (mobilenet_v2, efficientnet_lite0; `make weights` "
+                   "fetches them) "
                    "[default: the preset's where the backbone has them].")
 @click.option("--backbone-weights", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
               help="Local .safetensors or torchvision .pth weights for the backbone (nothing is downloaded).")

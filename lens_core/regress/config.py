@@ -25,6 +25,7 @@ BACKBONES = (
     "efficientnet_b1",
     "efficientnet_b2",
     "efficientnet_b3",
+    "efficientnet_lite0",
     "mobilenet_v2",
     "mobilenet_v3_small",
 )

@@ -5,11 +5,12 @@ backbone features -> CoordConv layers (features + normalised x, y channels, Liu 
 - rotation: a quaternion (w first) from the globally pooled features, normalised, w >= 0;
 - uncertainty: log-variances of the translation (3 or 1) and of the rotation (1).
 
-The backbone is a torchvision EfficientNet-b0..b3 (CoordiNet's is b3), MobileNetV2 or MobileNetV3-small,
+The backbone is a torchvision EfficientNet-b0..b3 (CoordiNet's is b3), EfficientNet-Lite0
+(lens_core.regress.efficientnet_lite), MobileNetV2 or MobileNetV3-small,
 built with random weights, with ImageNet weights (`CoordiNetConfig.pretrained`: torchvision's file,
 sha256-checked first, lens_core.regress.weights) or with weights read from a local file; nothing is
-downloaded. Images are normalised with the ImageNet mean and std inside `forward`, as the
-pretrained weights expect.
+downloaded. Images are normalised inside `forward` as the pretrained weights expect
+(`input_normalisation`: the ImageNet mean and std; TensorFlow's for EfficientNet-Lite0).
 """
 
 from __future__ import annotations
@@ -28,6 +29,12 @@ from safetensors.torch import load_file
 from torch import nn
 
 from lens_core.regress.config import BACKBONES, CoordiNetConfig
+from lens_core.regress.efficientnet_lite import (
+    LITE0_INPUT_MEAN,
+    LITE0_INPUT_STD,
+    efficientnet_lite0_features,
+    torchvision_keys,
+)
 from lens_core.regress.errors import RegressError
 from lens_core.regress.weights import ensure_pretrained_weights
 
@@ -36,12 +43,21 @@ BACKBONE_CHANNELS = {
     "efficientnet_b1": 1280,
     "efficientnet_b2": 1408,
     "efficientnet_b3": 1536,
+    "efficientnet_lite0": 1280,
     "mobilenet_v2": 1280,
     "mobilenet_v3_small": 576,
 }
 """Channels of each backbone's last feature map (stride 32)."""
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+
+def input_normalisation(backbone: str) -> tuple[tuple[float, ...], tuple[float, ...]]:
+    """(mean, std) per channel of images in [0, 1] that `backbone`'s ImageNet weights expect: torchvision's
+    ImageNet statistics, or TensorFlow's (x - 127) / 128 for EfficientNet-Lite0."""
+    if backbone == "efficientnet_lite0":
+        return LITE0_INPUT_MEAN, LITE0_INPUT_STD
+    return IMAGENET_MEAN, IMAGENET_STD
 
 
 @dataclass
@@ -97,10 +113,13 @@ def build_backbone(name: str, pretrained: bool = False) -> tuple[nn.Module, int]
     when it is missing or wrong)."""
     if name not in BACKBONES:
         raise ValueError(f"backbone: unknown backbone {name!r}, expected one of {BACKBONES}")
-    network = getattr(torchvision.models, name)(weights=None)
+    if name == "efficientnet_lite0":
+        features = efficientnet_lite0_features()
+    else:
+        features = getattr(torchvision.models, name)(weights=None).features
     if pretrained:
-        load_backbone_weights(network.features, ensure_pretrained_weights(name))
-    return network.features, BACKBONE_CHANNELS[name]
+        load_backbone_weights(features, ensure_pretrained_weights(name))
+    return features, BACKBONE_CHANNELS[name]
 
 
 def read_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
@@ -128,9 +147,12 @@ def read_weights_file(path: str | Path) -> dict[str, torch.Tensor]:
 
 
 def load_backbone_weights(features: nn.Module, path: str | Path) -> None:
-    """Load a torchvision classifier's weights (keys `features.*`; `classifier.*` ignored) or a
-    bare feature-extractor state dict into `features`, naming any mismatch."""
+    """Load a torchvision classifier's weights (keys `features.*`; `classifier.*` ignored), a bare
+    feature-extractor state dict, or efficientnet_pytorch's EfficientNet-Lite0 (`_conv_stem.*`, ...)
+    into `features`, naming any mismatch."""
     tensors = read_weights_file(path)
+    if "_conv_stem.weight" in tensors:
+        tensors = torchvision_keys(tensors, features, str(path))
     if any(key.startswith("features.") for key in tensors):
         tensors = {key.removeprefix("features."): v for key, v in tensors.items() if key.startswith("features.")}
     expected = features.state_dict()
@@ -197,8 +219,9 @@ class CoordiNet(nn.Module):
         self.features, channels = build_backbone(config.backbone, pretrained)
         if backbone_weights is not None and initial_weights:
             load_backbone_weights(self.features, backbone_weights)
-        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
-        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+        mean, std = input_normalisation(config.backbone)
+        self.register_buffer("mean", torch.tensor(mean).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(std).view(1, 3, 1, 1), persistent=False)
         layers = []
         for width in config.head_channels:
             layers.append(CoordConv(channels, width))

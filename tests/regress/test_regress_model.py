@@ -11,7 +11,7 @@ from safetensors.torch import save_file
 
 from lens_core.regress import CoordiNet, CoordiNetConfig, PosePrediction, RegressError, heteroscedastic_loss
 from lens_core.regress.config import BACKBONES
-from lens_core.regress.model import BACKBONE_CHANNELS, coordinate_channels, recalibrate_batchnorm
+from lens_core.regress.model import BACKBONE_CHANNELS, build_backbone, coordinate_channels, recalibrate_batchnorm
 
 torch.set_num_threads(1)
 
@@ -84,8 +84,8 @@ def test_log_variance_floor_keeps_the_loss_bounded_below():
 def test_every_backbone_has_the_listed_channels():
     assert set(BACKBONE_CHANNELS) == set(BACKBONES)
     for name in BACKBONES:  # the last layer is a 1x1 Conv2dNormActivation in every one
-        features = getattr(torchvision.models, name)(weights=None).features
-        assert features[-1][0].out_channels == BACKBONE_CHANNELS[name], name
+        features, channels = build_backbone(name)
+        assert features[-1][0].out_channels == BACKBONE_CHANNELS[name] == channels, name
     features = torchvision.models.mobilenet_v3_small(weights=None).features
     assert features(torch.zeros(1, 3, 64, 64)).shape == (1, 576, 2, 2)  # stride 32
 

@@ -182,7 +182,8 @@ def test_fetch_keeps_a_verified_file_without_downloading(imagenet_file, tmp_path
 
 def test_pretrained_needs_a_backbone_with_weights_and_overrides_follow_the_backbone():
     with pytest.raises(ValueError, match="model.pretrained: no ImageNet weights known for backbone "
-                                         "'mobilenet_v3_small'; pretrained backbones: \\['mobilenet_v2'\\]"):
+                                         "'mobilenet_v3_small'; pretrained backbones: "
+                                         "\\['efficientnet_lite0', 'mobilenet_v2'\\]"):
         CoordiNetConfig(backbone="mobilenet_v3_small", pretrained=True)
     cpu = regress_preset("cpu").model
     assert (cpu.backbone, cpu.pretrained, cpu.image_size) == ("mobilenet_v2", True, (60, 80))
@@ -192,3 +193,31 @@ def test_pretrained_needs_a_backbone_with_weights_and_overrides_follow_the_backb
     assert backbone_overrides(regress_preset("paper").model, "mobilenet_v2", None) == {
         "backbone": "mobilenet_v2", "pretrained": False}
     assert not CoordiNetConfig().pretrained  # old checkpoints without the field reload as random-init
+
+
+def test_efficientnet_lite0_takes_every_tensor_of_its_file():
+    path = ensure_pretrained_weights("efficientnet_lite0")
+    assert path.name == "efficientnet-lite0-57934424.pth"
+    source = torch.load(path, map_location="cpu", weights_only=True)  # efficientnet_pytorch names
+    model = CoordiNet(CoordiNetConfig(backbone="efficientnet_lite0", pretrained=True, image_height=32,
+                                      image_width=48, head_channels=(16,)))
+    features = model.features.state_dict()
+    # 296 tensors in the file; the classifier's _fc.weight and _fc.bias are not the backbone's.
+    assert len(source) == 296 and len(features) == 294
+    renamed = {"0.0.weight": "_conv_stem.weight", "0.1.running_var": "_bn0.running_var",
+               "1.0.block.0.0.weight": "_blocks.0._depthwise_conv.weight",  # block 0 has no expansion
+               "1.0.block.2.1.bias": "_blocks.0._bn2.bias",
+               "2.0.block.0.0.weight": "_blocks.1._expand_conv.weight",
+               "2.0.block.3.0.weight": "_blocks.1._project_conv.weight",  # block.2 was the SE, now an identity
+               "7.0.block.1.1.weight": "_blocks.15._bn1.weight",
+               "8.0.weight": "_conv_head.weight", "8.1.running_mean": "_bn1.running_mean"}
+    for ours, theirs in renamed.items():
+        assert torch.equal(features[ours], source[theirs]), ours
+    modules = list(model.features.modules())
+    assert not any(isinstance(m, (torchvision.ops.SqueezeExcitation, torch.nn.SiLU)) for m in modules)
+    # ReLU6: the stem 1, block 0 (depthwise only) 1, blocks 1-15 (expand + depthwise) 30, the head 1 = 33.
+    assert sum(isinstance(m, torch.nn.ReLU6) for m in modules) == 33
+    assert {m.eps for m in modules if isinstance(m, torch.nn.BatchNorm2d)} == {1e-3}
+    # TensorFlow's input normalisation: (x - 127) / 128 on 0..255 pixels.
+    torch.testing.assert_close(model.mean.flatten(), torch.full((3,), 127 / 255))
+    torch.testing.assert_close(model.std.flatten(), torch.full((3,), 128 / 255))
