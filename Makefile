@@ -4,7 +4,7 @@ VENV   := .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test lint lock bench services browser prometheus clean
+.PHONY: install weights demo test lint lock bench services browser prometheus clean
 
 $(STAMP): pyproject.toml requirements/dev.txt
 	@command -v $(PYTHON) >/dev/null || { echo "error: $(PYTHON) not found; install Python 3.11" >&2; exit 1; }
@@ -15,14 +15,19 @@ $(STAMP): pyproject.toml requirements/dev.txt
 	$(BIN)/python -m pip check
 	touch $(STAMP)
 
-install: $(STAMP)
+install: $(STAMP) weights
+
+## ImageNet weights for CoordiNet's backbone into $TORCH_HOME/hub/checkpoints (hash-checked; kept when present).
+weights: $(STAMP)
+	$(BIN)/python scripts/fetch_weights.py
 
 ## The main job on embedded defaults: local files, SQLite, no services.
-demo: $(STAMP)
+demo: $(STAMP) weights
 	$(BIN)/lens demo --out demo_output
 
-## Start Redis and PostgreSQL if they are down, install Chromium and Prometheus if missing, then run the whole test suite.
-test: $(STAMP) services browser prometheus
+## Start Redis and PostgreSQL if they are down, install Chromium and Prometheus if missing, fetch the ImageNet
+## weights, then run the whole test suite.
+test: $(STAMP) weights services browser prometheus
 	$(BIN)/python -m pytest
 
 services:
