@@ -13,3 +13,6 @@ if [ "${UPGRADE:-0}" = "1" ]; then common+=(--upgrade); fi
 "$PIP_COMPILE" "${common[@]}" --extra dev --output-file requirements/dev.txt pyproject.toml
 "$PIP_COMPILE" "${common[@]}" --extra worker -c requirements/dev.txt --output-file requirements/worker.txt pyproject.toml
 "$PIP_COMPILE" "${common[@]}" -c requirements/dev.txt --output-file requirements/api.txt pyproject.toml
+# The dev extra names the project itself (lens-farm[worker]); pip-compile writes that as `lens-farm @ file://<this
+# folder>`, an absolute path that is wrong in any other clone. The project is installed by make (-e .), not the lock.
+sed -i '/^lens-farm @ /d' requirements/dev.txt requirements/worker.txt requirements/api.txt
