@@ -34,11 +34,14 @@ from lens_core.heap import keep_buffers_in_heap
 @click.option("--regress-steps-per-epoch", type=click.IntRange(min=1), default=30, show_default=True,
               help="Mini-batches per epoch (each regressor trains epochs x this many steps).")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for every random step.")
+@click.option("--downscale", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Read the scene's images shrunk by this integer factor (its images_N copy when it has one).")
 @click.option("--progress/--no-progress", default=None,
               help="A progress bar per stage with ETA on stderr [default: when stderr is a terminal].")
 def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_steps: int, nerf_max_minutes: float | None,
              lens_preset: str | None, ratio: float | None, resolution: int | None, render_size: str | None,
-             regress_epochs: int, regress_steps_per_epoch: int, seed: int, progress: bool | None) -> None:
+             regress_epochs: int, regress_steps_per_epoch: int, seed: int, downscale: int,
+             progress: bool | None) -> None:
     """Train NeRF-W on SCENE, place and render LENS views, then CoordiNet on real vs real + LENS.
 
     Budgets are in steps. Prints the plan (views, sizes, steps, a time estimate) first; writes plan.json,
@@ -58,7 +61,7 @@ def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_steps: int, ner
         except ValueError as exc:
             raise click.BadParameter(str(exc), param_hint="--render-size") from None
     try:
-        scene = load_scene(scene_path)
+        scene = load_scene(scene_path, downscale=downscale)
     except SceneError as exc:
         raise click.ClickException(str(exc)) from None
     overrides = {k: v for k, v in (("views_per_image", ratio), ("resolution", resolution)) if v is not None}

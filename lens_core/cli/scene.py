@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import click
@@ -16,22 +17,38 @@ def scene() -> None:
     """Inspect and convert scenes (7-Scenes, Cambridge, COLMAP, nerfstudio, LLFF, Blender, npz)."""
 
 
+DOWNSCALE_HELP = ("Shrink every image by this integer factor: the dataset's own images_N copy when it has one "
+                  "(LLFF, COLMAP, nerfstudio), else the originals resized as they load.")
+
+
 @scene.command("info")
 @click.argument("path", type=click.Path(exists=True, path_type=Path))
 @click.option("--format", "format_", default=None, help="Force a reader instead of detecting the format.")
-def info(path: Path, format_: str | None) -> None:
+@click.option("--downscale", type=click.IntRange(min=1), default=1, show_default=True, help=DOWNSCALE_HELP)
+@click.option("--check", is_flag=True, help="Decode every image and name each one that is truncated or unreadable "
+              "(exit 1 when any is).")
+def info(path: Path, format_: str | None, downscale: int, check: bool) -> None:
     """Print frame counts, splits, resolutions, camera bounds and test-to-training coverage of PATH as JSON.
 
     `test_to_nearest_train`: for each test camera, its nearest training camera: distance (median,
     90th percentile, max; metres when the scene is metric) and the angle between their optical
     axes (median). LENS's virtual cameras stay within d_max of a training camera (0.5 m indoors),
-    so this says whether they can reach the test path.
+    so this says whether they can reach the test path. `--check` decodes every image (a truncated file is
+    otherwise found only when training reaches it).
     """
     try:
-        loaded = load_scene(path, format=format_)
+        loaded = load_scene(path, format=format_, downscale=downscale)
     except SceneError as exc:
         raise click.ClickException(str(exc)) from None
-    click.echo(json.dumps(scene_info(loaded), indent=2))
+    summary = scene_info(loaded)
+    failures = []
+    if check:
+        with click.progressbar(length=len(loaded), label="reading images", file=sys.stderr) as bar:
+            failures = loaded.check_images(on_image=lambda _: bar.update(1))
+        summary["image_check"] = {"images": len(loaded), "unreadable": [str(f) for f in failures]}
+    click.echo(json.dumps(summary, indent=2))
+    if failures:
+        raise click.ClickException(f"{len(failures)} of {len(loaded)} images cannot be read; first: {failures[0]}")
 
 
 def scene_info(loaded: Scene) -> dict:

@@ -122,3 +122,25 @@ def test_not_an_image_names_its_file(tmp_path: Path) -> None:
     (llff_root / "images" / "IMG_0000.png").write_bytes(b"not a png at all")
     with pytest.raises(SceneError, match=r"IMG_0000\.png: cannot read image"):
         load_scene(llff_root)
+
+
+def test_lens_scene_info_downscale_and_check(tmp_path: Path) -> None:
+    from click.testing import CliRunner
+
+    from lens_core.cli import main
+
+    root = llff_scene(tmp_path / "fern", {"images": (4032, 3024), "images_8": (504, 378)}, count=2)
+    runner = CliRunner()
+    shrunk = runner.invoke(main, ["scene", "info", str(root), "--downscale", "8"])
+    assert shrunk.exit_code == 0, shrunk.output
+    # images_8 of the 4032x3024 originals: 504x378.
+    assert json.loads(shrunk.stdout)["resolutions"] == [[504, 378]]
+    checked = runner.invoke(main, ["scene", "info", str(root), "--downscale", "8", "--check"])
+    assert checked.exit_code == 0 and json.loads(checked.stdout)["image_check"] == {"images": 2, "unreadable": []}
+    broken = root / "images_8" / "IMG_0001.png"
+    broken.write_bytes(broken.read_bytes()[:60])  # the header survives, the pixels do not
+    failed = runner.invoke(main, ["scene", "info", str(root), "--downscale", "8", "--check"])
+    assert failed.exit_code == 1 and "1 of 2 images cannot be read" in failed.output
+    assert "IMG_0001.png: cannot read image" in failed.output and "Traceback" not in failed.output
+    refused = runner.invoke(main, ["scene", "info", str(root), "--downscale", "0"])
+    assert refused.exit_code == 2 and "--downscale" in refused.output
