@@ -35,7 +35,9 @@ def pipeline_body(scene_id: str, nerf_steps: int, epochs: int) -> dict:
         "kind": "pipeline",
         "scene_id": scene_id,
         "nerf": {"preset": "small", "steps": nerf_steps},
-        "poses": {"preset": "indoor", "ratio": 5, "seed": 0},
+        # The indoor preset's distances (DESIGN.md) on the demo's r_v = 32 density grid (lens_core.pipeline.DemoConfig).
+        "poses": {"parameters": {"grid": "3d", "r_v": 32, "t_sigma": 20.0, "d_max_m": 0.5, "d_sigma_m": 0.2,
+                                 "e_max_m": 0.2, "theta_deg": 20.0}, "ratio": 5, "seed": 0},
         "render": {"resolution": {"width": 80, "height": 60}, "chunk_size": 25},
         "regressor": {"backbone": "mobilenet_v3_small", "epochs": epochs, "batch_size": 32},
     }

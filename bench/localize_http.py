@@ -105,16 +105,18 @@ async def drive(base_url: str, path: str, key: str, png: bytes, clients: int, re
                 warmup: int) -> tuple[list[float], int, float]:
     latencies: list[float] = []
     errors = 0
-    ready = asyncio.Barrier(clients + 1)
-    go = asyncio.Event()
+    warmed = 0
+    all_warm, go = asyncio.Event(), asyncio.Event()  # every client warmed up; then they start together
     shares = [requests // clients + (i < requests % clients) for i in range(clients)]
 
     async def client(count: int) -> None:
-        nonlocal errors
+        nonlocal errors, warmed
         async with ImageClient(base_url, path, key, png) as http:
             for _ in range(warmup):
                 await http.post()
-            await ready.wait()
+            warmed += 1
+            if warmed == clients:
+                all_warm.set()
             await go.wait()
             for _ in range(count):
                 sent = time.perf_counter()
@@ -123,7 +125,7 @@ async def drive(base_url: str, path: str, key: str, png: bytes, clients: int, re
                 errors += status != 200
 
     tasks = [asyncio.create_task(client(share)) for share in shares]
-    await ready.wait()
+    await all_warm.wait()
     start = time.perf_counter()
     go.set()
     await asyncio.gather(*tasks)

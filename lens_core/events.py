@@ -23,7 +23,7 @@ import uuid
 from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import IO, Any
 
@@ -50,7 +50,7 @@ COMMON_FIELDS = ("id", "type", "job_id", "time")
 
 def iso_time(at: datetime) -> str:
     """`at` (naive means UTC) as ISO 8601 with a `Z`, millisecond precision."""
-    aware = at.replace(tzinfo=UTC) if at.tzinfo is None else at.astimezone(UTC)
+    aware = at.replace(tzinfo=timezone.utc) if at.tzinfo is None else at.astimezone(timezone.utc)
     return aware.isoformat(timespec="milliseconds").replace("+00:00", "Z")
 
 
@@ -160,7 +160,7 @@ class EventLog:
     def emit(self, kind: str, **fields: Any) -> dict[str, Any]:
         """Write one event now (flushed) and return it."""
         self._count += 1
-        event = job_event(str(self._count), kind, self.job_id, datetime.now(UTC), **fields)
+        event = job_event(str(self._count), kind, self.job_id, datetime.now(timezone.utc), **fields)
         if self._file is not None:
             self._file.write(json.dumps(event, separators=(",", ":")) + "\n")
             self._file.flush()

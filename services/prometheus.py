@@ -31,13 +31,18 @@ UNACKED_KEY = "unacked"
 
 
 def _alive(pid: int) -> bool:
+    """Whether `pid` runs: a killed worker its supervisor has not reaped yet (a zombie) counts as dead."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:
         return True
-    return True
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return True  # no procfs (macOS): the signal said it exists
+    return state not in ("Z", "X")
 
 
 def remove_dead_processes(path: Path) -> list[int]:

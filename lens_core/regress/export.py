@@ -199,15 +199,6 @@ def export_torchscript(checkpoint_path: str | Path, out: str | Path, scene_id: s
     return out
 
 
-def load_torchscript(path: str | Path) -> tuple[torch.jit.ScriptModule, ModelMetadata]:
-    """A TorchScript export and its metadata (only for files you made: TorchScript archives hold code)."""
-    extra = {TORCHSCRIPT_METADATA_FILE: ""}
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
-    return module.eval(), ModelMetadata.from_json(extra[TORCHSCRIPT_METADATA_FILE], path)
-
-
 def export_model(checkpoint_path: str | Path, out: str | Path, format: str, scene_id: str | None = None,
                  metrics: dict[str, Any] | None = None) -> Path:
     """`export_onnx` or `export_torchscript` by name."""

@@ -48,6 +48,7 @@ class ErrorResponse(BaseModel):
 
 
 _WHEN = {
+    400: "The request body cannot be parsed (a malformed multipart form).",
     401: "No valid API key: `Authorization: Bearer <key>` missing, malformed, unknown or revoked.",
     404: "No such resource (the error names it).",
     409: "The resource's state forbids this now (the error says which state).",

@@ -22,7 +22,7 @@ def test_the_client_installs_alone_without_the_farms_dependencies(tmp_path):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
     python = venv / "bin" / "python"
-    source = tmp_path / "lens_client"  # a copy: building writes build/ and *.egg-info beside the sources
+    source = tmp_path / "src" / "lens_client"  # a copy: building writes build/ and *.egg-info beside the sources
     shutil.copytree(REPO_ROOT / "lens_client", source, ignore=shutil.ignore_patterns("__pycache__"))
     install = subprocess.run([str(python), "-m", "pip", "install", "--quiet", str(source)],
                              capture_output=True, text=True, timeout=600)

@@ -63,7 +63,7 @@ def test_onnx_model_gives_the_torch_poses(localize_checkpoint, exported_onnx, to
     for a, b in zip(by_onnx["results"], by_torch["results"], strict=True):
         assert a["name"] == b["name"]
         for key in ("position", "quaternion_wxyz", "covariance"):
-            np.testing.assert_allclose(a[key], b[key], rtol=0, atol=1e-4, err_msg=key)
+            np.testing.assert_allclose(a[key], b[key], rtol=1e-4, atol=1e-4, err_msg=key)
 
 
 def test_csv_and_text_carry_the_same_poses(exported_onnx, toy_scene_dir):

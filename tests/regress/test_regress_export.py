@@ -17,7 +17,13 @@ from lens_core.cli import main
 from lens_core.localizer import OnnxLocalizer, read_image, resize_image
 from lens_core.regress import RegressError, load_regressor, read_checkpoint
 from lens_core.regress.data import image_to_tensor
-from lens_core.regress.export import LocalizerModule, TorchLocalizer, export_torchscript, load_torchscript
+from lens_core.regress.export import (
+    TORCHSCRIPT_METADATA_FILE,
+    LocalizerModule,
+    ModelMetadata,
+    TorchLocalizer,
+    export_torchscript,
+)
 
 torch.set_num_threads(1)
 
@@ -38,7 +44,8 @@ def test_onnx_runtime_matches_torch_on_real_frames(localize_checkpoint, exported
         expected, got = torch_runner.run(batch), onnx_runner.run(batch)
         for name, a, b in zip(("position", "quaternion", "covariance"), got, expected, strict=True):
             assert a.shape == b.shape and a.dtype == np.float32, name
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-4, err_msg=name)
+            # 1e-4 absolute, or relative for values of several metres (MobileNetV2 float32 sums differ that much).
+            np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4, err_msg=name)
         one = onnx_runner.run(batch[2:3])  # the batch dimension is free: one image alone gives the same pose
         np.testing.assert_allclose(one[0], got[0][2:3], rtol=0, atol=1e-5)
 
@@ -92,6 +99,14 @@ def test_training_resize_and_the_torch_free_resize_agree(kitchen_frames):
         for frame in kitchen_frames:
             gap = np.abs(resize_image(frame, size) - image_to_tensor(frame, size).numpy())
             assert gap.max() < bound, (size, gap.max())
+
+
+def load_torchscript(path):
+    """The module and metadata of a TorchScript file this test wrote. torch.jit.load runs the file's code, so the
+    product never loads TorchScript (a user loads their own export in their own code); tests do, on their files."""
+    extra = {TORCHSCRIPT_METADATA_FILE: ""}
+    module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    return module.eval(), ModelMetadata.from_json(extra[TORCHSCRIPT_METADATA_FILE], path)
 
 
 def test_torchscript_round_trip(localize_checkpoint, exported_onnx, kitchen_frames, tmp_path):

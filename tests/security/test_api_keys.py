@@ -41,8 +41,11 @@ def app_and_routes(tmp_path) -> tuple[object, list[tuple[str, str]]]:
 
 
 def documentation(app) -> set[str]:
-    """The API's own description: the OpenAPI document and the pages that render it (public, like its README)."""
-    return {path for path in (app.openapi_url, app.docs_url, app.redoc_url, app.swagger_ui_oauth2_redirect_url) if path}
+    """The API's own description: the OpenAPI document and the pages that render it, Swagger UI and ReDoc with
+    their assets served by the API itself (services/api/routes/docs.py; public, like its README)."""
+    from services.api.routes.docs import ASSETS_PATH
+
+    return {app.openapi_url, "/docs", "/redoc", f"{ASSETS_PATH}/{{name}}"}
 
 
 @pytest.fixture(scope="module")
@@ -115,7 +118,8 @@ def test_every_route_but_health_and_docs_needs_a_valid_key(secure_api, records, 
         assert response.status_code != 401, (method, url, response.text)
     for method, path in routes:  # what answers without a key holds no data
         if path in public:
-            response = secure_api.anonymous.request(method, concrete(path, {"name": "dashboard.js"}))
+            name = "favicon.png" if path.startswith("/docs/assets/") else "dashboard.js"  # a file each route serves
+            response = secure_api.anonymous.request(method, concrete(path, {"name": name}))
             assert response.status_code == 200, path
             assert not {records["scene_id"], records["job_id"], "private"} & set(re.findall(r"[\w-]+", response.text))
 

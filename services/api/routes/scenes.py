@@ -244,7 +244,7 @@ async def _read_json_body(request: Request, limit: int) -> bytes:
     "/scenes",
     status_code=201,
     response_model=ScenePublic,
-    responses=error_responses(401, 413, 415, 422, 503),
+    responses=error_responses(400, 401, 413, 415, 422, 503),
     openapi_extra=_UPLOAD_OPENAPI,
 )
 async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyDep) -> JSONResponse:
