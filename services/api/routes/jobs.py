@@ -307,7 +307,7 @@ def _replay(services: ServicesDep, session: Session, job: Job, request_hash: str
     return _accepted(job, replayed=True)
 
 
-@router.post("/jobs", status_code=202, response_model=JobPublic, responses=error_responses(401, 413, 422, 503))
+@router.post("/jobs", status_code=202, response_model=JobPublic, responses=error_responses(400, 401, 413, 422, 503))
 def create_job(
     body: Annotated[JobCreate, Body()],
     services: ServicesDep,
