@@ -2,7 +2,9 @@
 
 The model is the CPU preset's CoordiNet (EfficientNet-B0, 60x80 input), trained for one epoch on 8 toy-world
 frames (the weights do not change the cost of a forward pass) and exported by lens_core.regress.export. The API
-(SQLite, local store) runs it with ONNX Runtime, LENS_LOCALIZE_THREADS=1 intra-op thread per run. Each client
+(SQLite, local store) runs it with ONNX Runtime, LENS_LOCALIZE_THREADS=1 intra-op thread per run, first as one
+uvicorn process and then as two (`lens serve --workers 2`: one process per core, so that the Python half of each
+request, which holds the GIL, runs on both cores). Each client
 holds one keep-alive connection and sends one PNG at the model's input size as the raw body, as soon as its last
 answer came back (closed loop): with 8 clients on a 2-core machine the latency includes queueing behind the
 others. The first requests of each client (the model load and warm-up) are not timed. Two images: a toy-world
@@ -47,10 +49,12 @@ from services.storage.keys import regressor_key  # noqa: E402
 RESULTS = REPO_ROOT / "bench" / "results" / "localize_latency.json"
 GOAL_P99_MS = 50.0
 CLIENT_COUNTS = (1, 8)
+API_WORKERS = (1, 2)
 
 
 @dataclass
 class Row:
+    api_workers: int
     image: str
     clients: int
     requests: int
@@ -132,6 +136,49 @@ async def drive(base_url: str, path: str, key: str, png: bytes, clients: int, re
     return latencies, errors, time.perf_counter() - start
 
 
+def serve_and_drive(work: Path, model: Path, png: bytes, size: tuple[int, int], workers: int,
+                    args: argparse.Namespace) -> list[Row]:
+    """Start an API with `workers` uvicorn processes holding the model, and time both images with 1 and 8
+    clients."""
+    rows: list[Row] = []
+    api_folder = work / f"api-{workers}"
+    api_folder.mkdir()
+    server = ApiServer(api_folder, f"sqlite:///{api_folder / 'lens.db'}", {"LENS_LOCALIZE_THREADS": "1"},
+                       workers=workers)
+    try:
+        key = server.create_key("bench")
+        auth = {"Authorization": f"Bearer {key}"}
+        archive = io.BytesIO()
+        with zipfile.ZipFile(archive, "w") as zipped:
+            zipped.writestr("bench/transforms.json", "{}")
+        scene = httpx.post(f"{server.base_url}/v1/scenes", files={"archive": ("b.zip", archive.getvalue())},
+                           headers=auth)
+        scene.raise_for_status()
+        job = httpx.post(f"{server.base_url}/v1/jobs", headers=auth,
+                         json={"kind": "train_regressor", "scene_id": scene.json()["id"], "epochs": 1})
+        job.raise_for_status()
+        job_id = job.json()["id"]
+        LocalStore(api_folder / "storage").put_bytes(regressor_key(job_id, "regressor.onnx"), model.read_bytes())
+        path = f"/v1/regressors/{job_id}/localize"
+        images = {f"input size {size[1]}x{size[0]}": png, "7-Scenes 640x480": SEVEN_SCENES_FRAME.read_bytes()}
+        for (image, data), clients in ((item, c) for item in images.items() for c in CLIENT_COUNTS):
+            latencies, errors, seconds = asyncio.run(
+                drive(server.base_url, path, key, data, clients, args.requests, args.warmup))
+            ordered = sorted(latencies)
+            row = Row(api_workers=workers, image=image, clients=clients, requests=len(ordered), errors=errors,
+                      throughput_rps=round(len(ordered) / seconds, 1),
+                      p50_ms=round(percentile(ordered, 50), 2), p90_ms=round(percentile(ordered, 90), 2),
+                      p99_ms=round(percentile(ordered, 99), 2), max_ms=round(ordered[-1], 2))
+            rows.append(row)
+            print(f"{row.api_workers:>7} {row.image:<20}{row.clients:>8}{row.requests:>6}{row.errors:>5}"
+                  f"{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}"
+                  f"{row.max_ms:>9.2f}", flush=True)
+    finally:
+        server.stop()
+        server.clear_broker()
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--requests", type=int, default=400, help="timed requests per client count")
@@ -143,44 +190,22 @@ def main() -> None:
         work = Path(workdir)
         model, png, size = cpu_preset_model(work)
         load_before = os.getloadavg()[0]
-        api_folder = work / "api"
-        api_folder.mkdir()
-        server = ApiServer(api_folder, f"sqlite:///{api_folder / 'lens.db'}", {"LENS_LOCALIZE_THREADS": "1"})
-        try:
-            key = server.create_key("bench")
-            auth = {"Authorization": f"Bearer {key}"}
-            archive = io.BytesIO()
-            with zipfile.ZipFile(archive, "w") as zipped:
-                zipped.writestr("bench/transforms.json", "{}")
-            scene = httpx.post(f"{server.base_url}/v1/scenes", files={"archive": ("b.zip", archive.getvalue())},
-                               headers=auth)
-            scene.raise_for_status()
-            job = httpx.post(f"{server.base_url}/v1/jobs", headers=auth,
-                             json={"kind": "train_regressor", "scene_id": scene.json()["id"], "epochs": 1})
-            job.raise_for_status()
-            job_id = job.json()["id"]
-            LocalStore(api_folder / "storage").put_bytes(regressor_key(job_id, "regressor.onnx"), model.read_bytes())
-            path = f"/v1/regressors/{job_id}/localize"
-            images = {f"input size {size[1]}x{size[0]}": png, "7-Scenes 640x480": SEVEN_SCENES_FRAME.read_bytes()}
-            print(f"{'image':<20}{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}"
-                  f"{'max ms':>9}")
-            for (image, data), clients in ((item, c) for item in images.items() for c in CLIENT_COUNTS):
-                latencies, errors, seconds = asyncio.run(
-                    drive(server.base_url, path, key, data, clients, args.requests, args.warmup))
-                ordered = sorted(latencies)
-                row = Row(image=image, clients=clients, requests=len(ordered), errors=errors,
-                          throughput_rps=round(len(ordered) / seconds, 1),
-                          p50_ms=round(percentile(ordered, 50), 2), p90_ms=round(percentile(ordered, 90), 2),
-                          p99_ms=round(percentile(ordered, 99), 2), max_ms=round(ordered[-1], 2))
-                rows.append(row)
-                print(f"{row.image:<20}{row.clients:>8}{row.requests:>6}{row.errors:>5}{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}"
-                      f"{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}{row.max_ms:>9.2f}", flush=True)
-        finally:
-            server.stop()
-            server.clear_broker()
-    by_clients = {row.clients: row for row in rows if row.image.startswith("input size")}
-    full = {row.clients: row for row in rows if row.image.startswith("7-Scenes")}
-    p99_8 = by_clients[8].p99_ms
+        print(f"{'workers':>7} {'image':<20}{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}{'p50 ms':>9}{'p90 ms':>9}"
+              f"{'p99 ms':>9}{'max ms':>9}")
+        for workers in API_WORKERS:
+            rows += serve_and_drive(work, model, png, size, workers, args)
+    from lens_core.regress import regress_preset
+
+    def headline(workers: int) -> dict[str, object]:
+        at_size = {row.clients: row for row in rows if row.api_workers == workers and row.image.startswith("input")}
+        full = {row.clients: row for row in rows if row.api_workers == workers and row.image.startswith("7-Scenes")}
+        return {"p99_ms_1_client": at_size[1].p99_ms, "p99_ms_8_clients": at_size[8].p99_ms,
+                "p99_ms_1_client_640x480": full[1].p99_ms, "p99_ms_8_clients_640x480": full[8].p99_ms,
+                "goal_met": at_size[8].p99_ms < GOAL_P99_MS,
+                "ratio_p99_8_over_1": round(at_size[8].p99_ms / at_size[1].p99_ms, 2)}
+
+    by_workers = {str(workers): headline(workers) for workers in API_WORKERS}
+    default, per_core = by_workers["1"], by_workers[str(API_WORKERS[-1])]
     section = {
         "machine": {
             "platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
@@ -189,31 +214,39 @@ def main() -> None:
                     "with other work",
         },
         "command": " ".join(["python", *sys.argv]),
-        "model": {"preset": "cpu", "backbone": "efficientnet_b0", "input_size": list(size),
+        "model": {"preset": "cpu", "backbone": regress_preset("cpu").model.backbone, "input_size": list(size),
                   "localize_threads": 1},
         "image": "one PNG per request as the raw body: a toy-world frame at the input size, and a 640x480 "
                  "7-Scenes test frame (seq-02/frame-000000) that the server decodes and resizes",
         "rows": [asdict(row) for row in rows],
-        "p99_ms_1_client": by_clients[1].p99_ms,
-        "p99_ms_8_clients": p99_8,
-        "p99_ms_1_client_640x480": full[1].p99_ms,
-        "p99_ms_8_clients_640x480": full[8].p99_ms,
+        "by_api_workers": by_workers,
+        "note": "api_workers 1 is `lens serve`'s default; 2 is one uvicorn process per core of this machine "
+                "(`lens serve --workers 2`), reported beside it",
+        "p99_ms_1_client": default["p99_ms_1_client"],
+        "p99_ms_8_clients": default["p99_ms_8_clients"],
+        "p99_ms_8_clients_one_process_per_core": per_core["p99_ms_8_clients"],
         "p99_goal_ms": GOAL_P99_MS,
-        "goal_met": p99_8 < GOAL_P99_MS,
-        "ratio_p99_8_over_1": round(p99_8 / by_clients[1].p99_ms, 2),
+        "goal_met": default["goal_met"],
+        "goal_met_one_process_per_core": per_core["goal_met"],
     }
+    p99_8 = section["p99_ms_8_clients"]
     document = json.loads(args.out.read_text()) if args.out.is_file() else {}
     document["http"] = section
     # bench/localize_latency.py copies the HTTP headline to the top level; keep those copies current.
     document["http_p99_ms_1_client"] = section["p99_ms_1_client"]
     document["http_p99_ms_8_clients"] = p99_8
+    document["http_p99_ms_8_clients_one_process_per_core"] = section["p99_ms_8_clients_one_process_per_core"]
     if isinstance(document.get("goals_met"), dict):
         document["goals_met"]["http_p99_8_clients"] = section["goal_met"]
+        document["goals_met"]["http_p99_8_clients_one_process_per_core"] = section["goal_met_one_process_per_core"]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document, indent=2) + "\n")
-    verdict = "met" if section["goal_met"] else "MISSED"
-    print(f"p99 with 8 clients {p99_8} ms at the input size, {full[8].p99_ms} ms for 640x480 frames (goal < "
-          f"{GOAL_P99_MS} ms at the input size: {verdict}); wrote the http section of {args.out}")
+    for workers, figures in by_workers.items():
+        verdict = "met" if figures["goal_met"] else "MISSED"
+        print(f"{workers} uvicorn process(es): p99 with 8 clients {figures['p99_ms_8_clients']} ms at the input size, "
+              f"{figures['p99_ms_8_clients_640x480']} ms for 640x480 frames (goal < {GOAL_P99_MS} ms at the input "
+              f"size: {verdict})")
+    print(f"wrote the http section of {args.out}")
 
 
 if __name__ == "__main__":

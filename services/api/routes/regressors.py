@@ -15,6 +15,7 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
+from sqlalchemy import select
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -94,10 +95,12 @@ def image_limits(settings: Settings) -> ImageLimits:
 
 
 def _load_regressor(services: ServicesDep, regressors: RegressorCache, job_id: str) -> tuple[Regressor, str]:
-    """The job's regressor (from the cache, else from the store); 404 for an unknown job or one with no model."""
-    with services.db.sessions() as session:
-        job = session.get(Job, job_id)
-        kind, state = (job.kind, job.state) if job is not None else (None, None)
+    """The job's regressor (from the cache, else from the store); 404 for an unknown job or one with no model.
+    The job is read as two columns on a pooled connection, not as an ORM `Job` (whose stages load eagerly): on
+    the hot path that ORM load cost about as much CPU as a third of the model's forward pass."""
+    with services.db.engine.connect() as connection:
+        row = connection.execute(select(Job.kind, Job.state).where(Job.id == job_id)).first()
+    kind, state = (row.kind, row.state) if row is not None else (None, None)
     if kind is None:
         raise ApiError(404, "not_found", f"no job with id {job_id!r}")
     if kind not in REGRESSOR_KINDS:
@@ -196,6 +199,14 @@ def _localize(regressor: Regressor, uploads: list[_Upload], limits: ImageLimits)
     return answers
 
 
+def _find_and_localize(services: ServicesDep, regressors: RegressorCache, job_id: str,
+                       uploads: list[_Upload]) -> tuple[Regressor, str, list[LocalizedImage]]:
+    """The job's regressor and its answers for `uploads`: one trip to the thread pool per request (the body has
+    been read; a job with no model still answers 404 before any image is decoded)."""
+    regressor, key = _load_regressor(services, regressors, job_id)
+    return regressor, key, _localize(regressor, uploads, image_limits(services.settings))
+
+
 def _answer(item: _Prepared, position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, share: float,
             loc: tuple[str | int, ...]) -> LocalizedImage:
     if not (np.isfinite(position).all() and np.isfinite(quaternion).all() and np.isfinite(covariance).all()):
@@ -244,7 +255,6 @@ async def localize(
     `detail` names every bad file.
     """
     started = time.perf_counter()
-    regressor, key = await run_in_threadpool(_load_regressor, services, regressors, job_id)
     settings = services.settings
     content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if content_type == "multipart/form-data":
@@ -255,7 +265,7 @@ async def localize(
         raise ApiError(415, "unsupported_media_type",
                        f"send an image ({', '.join(IMAGE_MEDIA_TYPES)}) or multipart/form-data with image files; "
                        f"got {content_type or 'no Content-Type'}")
-    images = await run_in_threadpool(_localize, regressor, uploads, image_limits(settings))
+    regressor, key, images = await run_in_threadpool(_find_and_localize, services, regressors, job_id, uploads)
     info = regressor.info
     model = RegressorModel(key=key, input_width=info.input_width, input_height=info.input_height,
                            format_version=MODEL_FORMAT_VERSION, position_unit=info.position_unit,
