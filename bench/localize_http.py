@@ -143,8 +143,11 @@ def serve_and_drive(work: Path, model: Path, png: bytes, size: tuple[int, int], 
     rows: list[Row] = []
     api_folder = work / f"api-{workers}"
     api_folder.mkdir()
-    server = ApiServer(api_folder, f"sqlite:///{api_folder / 'lens.db'}", {"LENS_LOCALIZE_THREADS": "1"},
-                       workers=workers)
+    env = {"LENS_LOCALIZE_THREADS": "1"}
+    if workers > 1:  # as `lens serve --workers N` runs them: the processes share their metrics through files
+        (api_folder / "prometheus").mkdir()
+        env["PROMETHEUS_MULTIPROC_DIR"] = str(api_folder / "prometheus")
+    server = ApiServer(api_folder, f"sqlite:///{api_folder / 'lens.db'}", env, workers=workers)
     try:
         key = server.create_key("bench")
         auth = {"Authorization": f"Bearer {key}"}
