@@ -2,8 +2,11 @@
 
 Checks run before an archive is accepted and again while a worker extracts it: no absolute paths, no `..`
 segments, no links or device files, a member count limit, a total uncompressed size limit and a per-member
-compression ratio limit (decompression bombs), and a pixel limit on every image header. Format detection reads
-member names only, with the same rules as the `lens_core.datasets` readers' `detect` functions.
+compression ratio limit (decompression bombs) and one on the whole archive, a pixel limit on every image
+header, a size limit on every array of a `.npy` or `.npz` member read from its header (an `.npz` is a zip
+itself: its arrays count towards the total as they expand), and one path per member (no duplicate names, no
+file that is also a folder). Format detection reads member names only, with the same rules as the
+`lens_core.datasets` readers' `detect` functions.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO, Literal
 
+import numpy as np
 from PIL import Image
 
 ArchiveKind = Literal["zip", "tar"]
@@ -28,6 +32,9 @@ _IGNORED_PARTS = ("__MACOSX",)
 _SMALL_MEMBER_BYTES = 1024 * 1024
 """Members below this size are not held to the compression ratio limit (tiny files compress arbitrarily well)."""
 _COPY_CHUNK = 1024 * 1024
+ARRAY_SUFFIXES = (".npy", ".npz")
+_NPY_HEADER_BYTES = 64 * 1024
+"""Longest `.npy` header read (numpy's own default cap is 10,000 bytes)."""
 
 
 @dataclass(frozen=True)
@@ -42,6 +49,8 @@ class ArchiveLimits:
     """Largest uncompressed / compressed size of one zip member above 1 MiB."""
     max_image_pixels: int = 50_000_000
     """Largest width x height of an image member."""
+    max_array_bytes: int = 1024**3
+    """Largest array in a `.npy` member or inside an `.npz` member, from its header's shape and dtype."""
 
 
 class ArchiveError(ValueError):
@@ -108,12 +117,7 @@ def archive_kind(source: ArchiveSource) -> ArchiveKind:
     """zip or tar, from the content; NotAnArchiveError otherwise."""
     if not isinstance(source, (str, Path)):
         source.seek(0)
-    is_zip = zipfile.is_zipfile(source)
-    if not isinstance(source, (str, Path)):
-        source.seek(0)
-    if is_zip:
-        return "zip"
-    try:
+    try:  # tar first: a tar whose last member is a zip (an .npz) also ends in a zip's central directory
         is_tar = tarfile.is_tarfile(source)
     except (OSError, tarfile.TarError, EOFError):
         is_tar = False
@@ -121,7 +125,20 @@ def archive_kind(source: ArchiveSource) -> ArchiveKind:
         source.seek(0)
     if is_tar:
         return "tar"
+    is_zip = zipfile.is_zipfile(source)
+    if not isinstance(source, (str, Path)):
+        source.seek(0)
+    if is_zip:
+        return "zip"
     raise NotAnArchiveError("not a zip or tar archive")
+
+
+def _archive_bytes(source: ArchiveSource) -> int:
+    if isinstance(source, (str, Path)):
+        return Path(source).stat().st_size
+    size = source.seek(0, 2)
+    source.seek(0)
+    return size
 
 
 def _open_zip(source: ArchiveSource) -> zipfile.ZipFile:
@@ -164,6 +181,18 @@ def check_image_header(fileobj: BinaryIO, name: str, max_pixels: int) -> tuple[i
     return width, height
 
 
+def _checked(name: str) -> bool:
+    """Whether a member's content is checked beyond its size: images (pixel count) and arrays (shape, dtype)."""
+    return not _ignored(name) and (_is_image(name) or name.lower().endswith(ARRAY_SUFFIXES))
+
+
+def _check_member(member: BinaryIO, name: str, limits: ArchiveLimits, budget: _Budget) -> None:
+    if _is_image(name):
+        check_image_header(member, name, limits.max_image_pixels)
+    else:
+        check_array_member(member, name, limits, budget)
+
+
 def _is_image(name: str) -> bool:
     return name.lower().endswith(IMAGE_SUFFIXES)
 
@@ -173,6 +202,88 @@ def _ignored(name: str) -> bool:
     return any(part in _IGNORED_PARTS for part in parts) or parts[-1].startswith("._")
 
 
+class _MemberPaths:
+    """The paths of the files seen so far: a second member with the same name, or a file that is also another
+    member's folder (`a` and `a/b`), would overwrite or fail to extract, so both are refused."""
+
+    def __init__(self) -> None:
+        self.files: set[str] = set()
+        self.folders: set[str] = set()
+
+    def add(self, name: str, original: str) -> None:
+        if name in self.files:
+            raise UnsafeArchiveError("duplicate member name", original)
+        if name in self.folders:
+            raise UnsafeArchiveError("a file with the path of another member's folder", original)
+        parts = name.split("/")
+        for depth in range(1, len(parts)):
+            folder = "/".join(parts[:depth])
+            if folder in self.files:
+                raise UnsafeArchiveError(f"its folder {folder!r} is also a file member", original)
+            self.folders.add(folder)
+        self.files.add(name)
+
+
+def _npy_header(fileobj: BinaryIO, name: str) -> tuple[tuple[int, ...], np.dtype]:
+    """(shape, dtype) from the header of the `.npy` stream `fileobj`, read without its data."""
+    try:
+        version = np.lib.format.read_magic(fileobj)
+        if version == (1, 0):
+            shape, _, dtype = np.lib.format.read_array_header_1_0(fileobj, max_header_size=_NPY_HEADER_BYTES)
+        elif version in ((2, 0), (3, 0)):
+            shape, _, dtype = np.lib.format.read_array_header_2_0(fileobj, max_header_size=_NPY_HEADER_BYTES)
+        else:
+            raise UnsafeArchiveError(f"unknown .npy format version {version}", name)
+    except ValueError as exc:
+        raise UnsafeArchiveError(f"not a readable .npy array ({exc})", name) from None
+    return tuple(shape), dtype
+
+
+def check_array(fileobj: BinaryIO, name: str, limits: ArchiveLimits) -> int:
+    """Check the `.npy` stream `fileobj` from its header: no object dtype (loading one needs pickle) and at most
+    `limits.max_array_bytes`; returns the array's size in bytes."""
+    shape, dtype = _npy_header(fileobj, name)
+    if dtype.hasobject:
+        raise UnsafeArchiveError("array of Python objects (loading it would need pickle)", name)
+    count = 1
+    for extent in shape:
+        count *= extent
+    size = count * dtype.itemsize
+    if size > limits.max_array_bytes:
+        raise ArchiveTooLargeError(f"array of shape {shape} and dtype {dtype} is {size} bytes, limit "
+                                   f"{limits.max_array_bytes}", name)
+    return size
+
+
+def check_array_member(fileobj: BinaryIO, name: str, limits: ArchiveLimits, budget: _Budget) -> None:
+    """Check a `.npy` member, or each array of an `.npz` member (a zip of `.npy` files, whose expanded sizes
+    count towards the archive's total), before anything loads it."""
+    if name.lower().endswith(".npy"):
+        check_array(fileobj, name, limits)
+        return
+    try:
+        with zipfile.ZipFile(fileobj) as arrays:
+            for info in arrays.infolist():
+                inner = f"{name}/{info.filename}"
+                budget.add_bytes(info.file_size, inner)
+                _check_ratio(info, inner, limits)
+                with arrays.open(info) as array:
+                    if check_array(array, inner, limits) > info.file_size:
+                        raise UnsafeArchiveError("array header claims more data than the member holds", inner)
+    except (zipfile.BadZipFile, EOFError) as exc:
+        raise UnsafeArchiveError(f"not a readable .npz file ({exc})", name) from None
+
+
+def _check_ratio(info: zipfile.ZipInfo, name: str, limits: ArchiveLimits) -> None:
+    if info.file_size > _SMALL_MEMBER_BYTES and info.file_size > limits.max_compression_ratio * max(
+            info.compress_size, 1):
+        raise ArchiveTooLargeError(
+            f"compression ratio {info.file_size / max(info.compress_size, 1):.0f} exceeds "
+            f"{limits.max_compression_ratio:.0f} (decompression bomb?)",
+            name,
+        )
+
+
 class _Budget:
     """Counts members and bytes against the limits."""
 
@@ -180,6 +291,7 @@ class _Budget:
         self.limits = limits
         self.members = 0
         self.bytes = 0
+        self.paths = _MemberPaths()
 
     def add_member(self, name: str) -> None:
         self.members += 1
@@ -207,13 +319,8 @@ def _zip_members(archive: zipfile.ZipFile, budget: _Budget) -> Iterator[tuple[st
         if info.is_dir() or not name:
             continue
         budget.add_bytes(info.file_size, info.filename)
-        ratio_limit = budget.limits.max_compression_ratio
-        if info.file_size > _SMALL_MEMBER_BYTES and info.file_size > ratio_limit * max(info.compress_size, 1):
-            raise ArchiveTooLargeError(
-                f"compression ratio {info.file_size / max(info.compress_size, 1):.0f} exceeds {ratio_limit:.0f} "
-                "(decompression bomb?)",
-                info.filename,
-            )
+        _check_ratio(info, info.filename, budget.limits)
+        budget.paths.add(name, info.filename)
         yield name, info
 
 
@@ -229,6 +336,7 @@ def _tar_members(archive: tarfile.TarFile, budget: _Budget) -> Iterator[tuple[st
         if not info.isfile():
             raise UnsafeArchiveError("device, FIFO or other special member", info.name)
         budget.add_bytes(info.size, info.name)
+        budget.paths.add(name, info.name)
         yield name, info
 
 
@@ -242,20 +350,24 @@ def inspect_archive(source: ArchiveSource, limits: ArchiveLimits = ArchiveLimits
             with _open_zip(source) as archive:
                 for name, info in _zip_members(archive, budget):
                     files.append(name)
-                    if _is_image(name) and not _ignored(name):
+                    if _checked(name):
                         with archive.open(info) as member:
-                            check_image_header(member, name, limits.max_image_pixels)
+                            _check_member(member, name, limits, budget)
         else:
             with _open_tar(source) as archive:
                 for name, info in _tar_members(archive, budget):
                     files.append(name)
-                    if _is_image(name) and not _ignored(name):
-                        member = archive.extractfile(info)
-                        if member is not None:
-                            with member:
-                                check_image_header(member, name, limits.max_image_pixels)
+                    member = archive.extractfile(info) if _checked(name) else None
+                    if member is not None:
+                        with member:
+                            _check_member(member, name, limits, budget)
     except (zipfile.BadZipFile, tarfile.TarError, EOFError, OSError) as exc:
         raise NotAnArchiveError(f"corrupt {kind} archive: {exc}") from None
+    packed = _archive_bytes(source)
+    if budget.bytes > _SMALL_MEMBER_BYTES and budget.bytes > limits.max_compression_ratio * max(packed, 1):
+        raise ArchiveTooLargeError(f"{budget.bytes} bytes once extracted from {packed}: a compression ratio of "
+                                   f"{budget.bytes / max(packed, 1):.0f} over the whole archive exceeds "
+                                   f"{limits.max_compression_ratio:.0f} (decompression bomb?)")
     scene_format, scene_root = detect_scene_format(files)
     return ArchiveSummary(kind, tuple(files), budget.members, budget.bytes, scene_format, scene_root)
 
@@ -352,6 +464,6 @@ def _write_member(member: BinaryIO, dest: Path, name: str, written: _Budget, lim
         while chunk := member.read(_COPY_CHUNK):
             written.add_bytes(len(chunk), name)
             out.write(chunk)
-    if _is_image(name) and not _ignored(name):
-        with target.open("rb") as image:
-            check_image_header(image, name, limits.max_image_pixels)
+    if _checked(name):
+        with target.open("rb") as written_member:
+            _check_member(written_member, name, limits, written)

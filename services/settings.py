@@ -69,6 +69,9 @@ class Settings(BaseSettings):
     """Largest uncompressed / compressed size of one zip member (decompression-bomb limit)."""
     max_image_pixels: int = Field(50_000_000, ge=1)
     """Largest width x height of any image in a scene (decompression-bomb limit)."""
+    max_array_bytes: int = Field(1024**3, ge=1024)
+    """Largest array in a scene's `.npy` or `.npz` files, read from the array's header before it is loaded (422
+    above; 413 when the archive's total is what is over)."""
     max_poses: int = Field(100_000, ge=1)
     """Most poses in one render job."""
     max_resolution: int = Field(4096, ge=16)

@@ -83,6 +83,7 @@ class WorkerSettings(Settings):
             max_uncompressed_bytes=self.max_archive_uncompressed_bytes,
             max_compression_ratio=self.max_compression_ratio,
             max_image_pixels=self.max_image_pixels,
+            max_array_bytes=self.max_array_bytes,
         )
 
 

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import io
+import warnings
 import zipfile
 
+import numpy as np
 import pytest
 from scene_archives import png_bytes, seven_scenes_files, tar_bytes, tar_with_link, zip_bytes
 
@@ -133,3 +135,112 @@ def test_image_pixel_limit():
     assert inspect_archive(io.BytesIO(data), ArchiveLimits(max_image_pixels=5000)).scene_format == "nerfstudio"
     with pytest.raises(ImageTooLargeError, match="100x50 = 5000 pixels"):
         inspect_archive(io.BytesIO(data), ArchiveLimits(max_image_pixels=4999))
+
+
+def _npz(arrays: dict[str, np.ndarray], compressed: bool = False) -> bytes:
+    buffer = io.BytesIO()
+    (np.savez_compressed if compressed else np.savez)(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def _npy(array: np.ndarray) -> bytes:
+    buffer = io.BytesIO()
+    np.save(buffer, array, allow_pickle=True)
+    return buffer.getvalue()
+
+
+def test_array_size_limit_reads_the_header():
+    # A (100, 100) float64 array is 100 * 100 * 8 = 80,000 bytes: a limit of 80,000 passes, 79,999 refuses.
+    data = zip_bytes({"scene/transforms.json": b"{}", "scene/depth.npz": _npz({"d": np.ones((100, 100))})},
+                     compression=zipfile.ZIP_STORED)
+    assert inspect_archive(io.BytesIO(data), ArchiveLimits(max_array_bytes=80_000)).scene_format == "nerfstudio"
+    with pytest.raises(ArchiveTooLargeError, match=r"scene/depth.npz/d.npy: array of shape \(100, 100\) and "
+                                                    r"dtype float64 is 80000 bytes, limit 79999"):
+        inspect_archive(io.BytesIO(data), ArchiveLimits(max_array_bytes=79_999))
+    npy = zip_bytes({"scene/transforms.json": b"{}", "scene/poses.npy": _npy(np.ones((100, 100)))})
+    with pytest.raises(ArchiveTooLargeError, match="scene/poses.npy: array of shape"):
+        inspect_archive(io.BytesIO(npy), ArchiveLimits(max_array_bytes=79_999))
+
+
+def test_npz_of_compressed_zeros_stored_in_the_archive_is_a_bomb():
+    # The archive stores the .npz as it is (no compression at this level, ratio 1), but the .npz deflates a
+    # (1024, 1024, 3) float32 array of zeros: 12 MiB = 12,582,912 bytes in about 12 KiB, a ratio near 1000,
+    # over 200. Its expanded size also counts towards the archive's total.
+    bomb = _npz({"images": np.zeros((1024, 1024, 3), np.float32)}, compressed=True)
+    data = zip_bytes({"data/tiny_nerf_data.npz": bomb}, compression=zipfile.ZIP_STORED)
+    with pytest.raises(ArchiveTooLargeError, match=r"data/tiny_nerf_data.npz/images.npy: compression ratio"):
+        inspect_archive(io.BytesIO(data))
+    with pytest.raises(ArchiveTooLargeError, match="uncompressed size exceeds 4194304 bytes"):
+        inspect_archive(io.BytesIO(data), ArchiveLimits(max_uncompressed_bytes=4 * 1024**2,
+                                                        max_compression_ratio=10_000))
+
+
+def test_object_arrays_and_lying_headers_are_refused():
+    objects = zip_bytes({"scene/transforms.json": b"{}", "scene/x.npy": _npy(np.array([{"a": 1}], dtype=object))})
+    with pytest.raises(UnsafeArchiveError, match="scene/x.npy: array of Python objects"):
+        inspect_archive(io.BytesIO(objects))
+    # An .npz member whose header claims (1000000,) float64 = 8,000,000 bytes while it holds 128 + 8 bytes.
+    header = np.lib.format.header_data_from_array_1_0(np.ones(1))
+    header["shape"] = (1_000_000,)
+    fake = io.BytesIO()
+    np.lib.format.write_array_header_1_0(fake, header)
+    fake.write(np.ones(1).tobytes())
+    inner = io.BytesIO()
+    with zipfile.ZipFile(inner, "w") as npz:
+        npz.writestr("big.npy", fake.getvalue())
+    lying = zip_bytes({"scene/transforms.json": b"{}", "scene/a.npz": inner.getvalue()})
+    with pytest.raises(UnsafeArchiveError, match="scene/a.npz/big.npy: array header claims more data"):
+        inspect_archive(io.BytesIO(lying))
+    garbage = zip_bytes({"scene/transforms.json": b"{}", "scene/b.npy": b"not numpy"})
+    with pytest.raises(UnsafeArchiveError, match="scene/b.npy: not a readable .npy array"):
+        inspect_archive(io.BytesIO(garbage))
+
+
+def _zip_entries(entries: list[tuple[str, bytes]]) -> bytes:
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # zipfile warns about the duplicate name it is asked to write
+        with zipfile.ZipFile(buffer, "w") as archive:
+            for name, data in entries:
+                archive.writestr(name, data)
+    return buffer.getvalue()
+
+
+@pytest.mark.parametrize(
+    "entries, problem",
+    [
+        ([("scene/transforms.json", b"{}"), ("scene/transforms.json", b"[]")],
+         "scene/transforms.json: duplicate member name"),
+        ([("scene/transforms.json", b"{}"), ("scene/a", b"x"), ("scene/a/b", b"y")],
+         "scene/a/b: its folder 'scene/a' is also a file member"),
+        ([("scene/transforms.json", b"{}"), ("scene/a/b", b"y"), ("scene/a", b"x")],
+         "scene/a: a file with the path of another member's folder"),
+    ],
+    ids=["duplicate", "file-then-folder", "folder-then-file"],
+)
+def test_one_path_per_member(entries, problem, tmp_path):
+    data = _zip_entries(entries)
+    with pytest.raises(UnsafeArchiveError) as refused:
+        inspect_archive(io.BytesIO(data))
+    assert str(refused.value) == problem
+    with pytest.raises(UnsafeArchiveError):  # a worker refuses it too, rather than failing half-way
+        safe_extract(io.BytesIO(data), tmp_path / "out")
+
+
+def test_tar_ending_in_an_npz_is_a_tar():
+    # A zip's end-of-central-directory record is the last 22 bytes of an .npz; a tar holding one as its last
+    # member (before the tar's zero padding) used to be taken for a zip.
+    arrays = {"images": np.random.default_rng(0).random((2, 8, 8, 3)).astype(np.float32),
+              "poses": np.tile(np.eye(4, dtype=np.float32), (2, 1, 1)), "focal": np.array(10.0)}
+    data = tar_bytes({"data/tiny_nerf_data.npz": _npz(arrays)}, compression="")
+    summary = inspect_archive(io.BytesIO(data))
+    assert (summary.kind, summary.scene_format, summary.scene_root) == ("tar", "tiny_nerf", "data/tiny_nerf_data.npz")
+
+
+def test_whole_archive_compression_ratio():
+    # Three members of exactly 1 MiB of zeros: each is at the small-member size, so no member is held to the
+    # ratio, but together 3 MiB = 3,145,728 bytes come from a zip of about 3 x 1 KiB: a ratio over 200.
+    data = zip_bytes({"scene/transforms.json": b"{}", **{f"scene/z{i}.bin": b"\0" * 1024**2 for i in range(3)}})
+    assert len(data) * 200 < 3 * 1024**2
+    with pytest.raises(ArchiveTooLargeError, match="over the whole archive exceeds 200"):
+        inspect_archive(io.BytesIO(data))

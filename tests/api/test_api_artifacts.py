@@ -9,6 +9,7 @@ import pytest
 from farm_servers import AWS_TEST_ENV
 from scene_archives import seven_scenes_files, zip_bytes
 
+from services.api.routes.artifacts import UNSATISFIABLE, parse_range
 from services.storage import LocalStore
 from services.storage.keys import (
     checkpoint_key,
@@ -152,3 +153,35 @@ def test_s3_artifacts_have_presigned_urls(s3_api, shared_data, monkeypatch):
             assert fetched.content == outputs[item["key"]]
     streamed = s3_api.client.get(f"/v1/artifacts/{view_key(job_id, 2)}")
     assert streamed.content == b"\x89PNG view 2"
+
+
+@pytest.mark.parametrize(
+    "header, size, expected",
+    [
+        ("bytes=0-3", 10, (0, 3)),
+        ("bytes=4-", 10, (4, 9)),
+        ("bytes=-3", 10, (7, 9)),  # the last 3 of 10 bytes: positions 7, 8, 9
+        ("bytes=5-100", 10, (5, 9)),  # an end past the object is clamped to its last byte
+        ("bytes=10-", 10, UNSATISFIABLE),  # starts at the end
+        ("bytes=" + "9" * 4301 + "-", 10, UNSATISFIABLE),  # a 4,301-digit start is past any object
+        ("bytes=0-" + "9" * 4301, 10, (0, 9)),  # a 4,301-digit end is clamped
+        ("bytes=-" + "9" * 4301, 10, (0, 9)),  # a 4,301-digit suffix is the whole object
+        ("bytes=" + "9" * 19 + "-" + "9" * 18, 10, None),  # end (10^18 - 1) before start (read as 10^18): ignored
+        ("bytes=3-1", 10, None),
+        ("items=0-3", 10, None),
+    ],
+)
+def test_parse_range(header, size, expected):
+    assert parse_range(header, size) == expected
+
+
+def test_huge_range_is_416_not_500(sqlite_api, shared_data):
+    job_id = _job(sqlite_api, shared_data)
+    outputs = _write_outputs(LocalStore(sqlite_api.server.workdir / "storage"), job_id)
+    key = metrics_key(job_id)
+    response = sqlite_api.client.get(f"/v1/artifacts/{key}", headers={"Range": "bytes=" + "1" * 4301 + "-"})
+    assert response.status_code == 416, response.text
+    assert response.headers["content-range"] == f"bytes */{len(outputs[key])}"
+    error = response.json()["error"]
+    assert error["code"] == "range_not_satisfiable" and error["field"] == "range"
+    assert len(error["message"]) < 200  # the header is quoted cut short, not 4,301 digits long

@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
+import io
 import json
+import warnings
+import zipfile
 
 import httpx
+import numpy as np
 import pytest
 from scene_archives import (
     png_bytes,
@@ -131,6 +135,25 @@ def test_register_uri_over_upload_limit_is_413(sqlite_api):
 SCENE_MARKER = {"scene/transforms.json": b"{}"}
 
 
+def _zip_with_duplicate(name: str) -> bytes:
+    buffer = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # zipfile warns about the duplicate name it is asked to write
+        with zipfile.ZipFile(buffer, "w") as archive:
+            archive.writestr("scene/transforms.json", b"{}")
+            archive.writestr(name, b"x")
+            archive.writestr(name, b"y")
+    return buffer.getvalue()
+
+
+def _stored_npz_of_zeros() -> bytes:
+    # np.savez_compressed deflates 1024 * 1024 * 3 float32 zeros (12 MiB) to about 12 KiB; the archive stores
+    # the .npz as it is, so only its inner member shows the ratio (about 1000, over 200).
+    npz = io.BytesIO()
+    np.savez_compressed(npz, images=np.zeros((1024, 1024, 3), np.float32))
+    return zip_bytes({"data/tiny_nerf_data.npz": npz.getvalue()}, compression=zipfile.ZIP_STORED)
+
+
 @pytest.mark.parametrize(
     "data, code, member",
     [
@@ -144,6 +167,8 @@ SCENE_MARKER = {"scene/transforms.json": b"{}"}
         (zip_with_symlink("scene/link", "/etc/passwd"), "unsafe_archive", "scene/link"),
         (zip_bytes({"notes/readme.txt": b"no scene here"}), "unknown_scene_format", None),
         (b"just some bytes, not an archive", "not_an_archive", None),
+        (_zip_with_duplicate("scene/notes.txt"), "unsafe_archive", "scene/notes.txt"),
+        (zip_bytes({**SCENE_MARKER, "scene/a": b"x", "scene/a/b": b"y"}), "unsafe_archive", "scene/a/b"),
     ],
     ids=[
         "zip-dotdot",
@@ -156,6 +181,8 @@ SCENE_MARKER = {"scene/transforms.json": b"{}"}
         "zip-symlink",
         "no-scene",
         "not-archive",
+        "duplicate-member",
+        "file-and-folder",
     ],
 )
 def test_refused_archives_are_422(sqlite_api, data, code, member):
@@ -181,8 +208,9 @@ def test_refused_archives_are_422(sqlite_api, data, code, member):
         # 1000 x 1000 = 1,000,000 pixels against LENS_MAX_IMAGE_PIXELS = 400,000 (a few KiB as PNG).
         (zip_bytes({**SCENE_MARKER, "scene/images/big.png": png_bytes(1000, 1000)}), "image_too_large"),
         (tar_bytes({**SCENE_MARKER, "scene/images/big.png": png_bytes(1000, 1000)}), "image_too_large"),
+        (_stored_npz_of_zeros(), "archive_too_large"),
     ],
-    ids=["total-size", "ratio", "members", "zip-image-pixels", "tar-image-pixels"],
+    ids=["total-size", "ratio", "members", "zip-image-pixels", "tar-image-pixels", "npz-inner-ratio"],
 )
 def test_decompression_bombs_are_413(sqlite_api, data, code):
     response = upload(sqlite_api.client, data)

@@ -112,8 +112,9 @@ def download_artifact(
         **validators,
     }
     if wanted is UNSATISFIABLE:
-        raise ApiError(416, "range_not_satisfiable", f"range {range_header!r}: the artifact has {info.size} bytes",
-                       "range", headers={"Content-Range": f"bytes */{info.size}"})
+        raise ApiError(416, "range_not_satisfiable",
+                       f"range {_shown(range_header)}: the artifact has {info.size} bytes", "range",
+                       headers={"Content-Range": f"bytes */{info.size}"})
     try:
         chunks = services.store.iter_chunks(key)
     except ObjectNotFound:
@@ -136,6 +137,21 @@ UNSATISFIABLE = (-1, -1)
 _BYTE_RANGE = re.compile(r"bytes=(\d*)-(\d*)")
 
 
+_HUGE_POSITION = 10**18
+"""Byte positions longer than 18 digits are read as this (past any object), not parsed: Python refuses to turn a
+string of over 4,300 digits into an int."""
+
+
+def _shown(header: str | None, limit: int = 64) -> str:
+    """The header as an error message quotes it: at most `limit` characters."""
+    text = repr(header)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def _position(digits: str) -> int:
+    return int(digits) if len(digits) <= 18 else _HUGE_POSITION
+
+
 def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
     """The inclusive byte span (start, end) of a single-range `Range` header, UNSATISFIABLE, or None to send
     the whole object (no header, a malformed one, or several ranges, which RFC 9110 lets a server ignore)."""
@@ -146,13 +162,13 @@ def parse_range(header: str | None, size: int) -> tuple[int, int] | None:
         return None
     first, last = match.group(1), match.group(2)
     if not first:  # bytes=-N: the last N bytes
-        suffix = int(last)
+        suffix = _position(last)
         if suffix == 0:
             return UNSATISFIABLE
         return (max(0, size - suffix), size - 1) if size else UNSATISFIABLE
-    start = int(first)
-    end = min(int(last), size - 1) if last else size - 1
-    if last and int(last) < start:
+    start = _position(first)
+    end = min(_position(last), size - 1) if last else size - 1
+    if last and _position(last) < start:
         return None  # an invalid range is ignored
     if start >= size:
         return UNSATISFIABLE

@@ -84,6 +84,7 @@ def archive_limits(settings: Settings) -> ArchiveLimits:
         max_uncompressed_bytes=settings.max_archive_uncompressed_bytes,
         max_compression_ratio=settings.max_compression_ratio,
         max_image_pixels=settings.max_image_pixels,
+        max_array_bytes=settings.max_array_bytes,
     )
 
 
