@@ -14,6 +14,7 @@ from pydantic import BaseModel
 
 from lens_core import __version__
 from services.api.deps import AppServices
+from services.api.edge import ControlCharacterMiddleware
 from services.api.errors import install_error_handlers
 from services.api.limits import BodyLimitMiddleware, RouteLimit
 from services.api.metrics import MetricsMiddleware
@@ -62,6 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             RouteLimit("POST", regressors.LOCALIZE_PATH, settings.localize_max_request_bytes),
         ),
     )
+    app.add_middleware(ControlCharacterMiddleware)
     app.add_middleware(MetricsMiddleware, metrics=services.metrics)
     app.include_router(health.router)
     app.include_router(scenes.router)

@@ -8,7 +8,6 @@ from __future__ import annotations
 import ast
 import io
 import os
-import time
 import zipfile
 from pathlib import Path
 
@@ -109,23 +108,33 @@ def hostile_scenes(marker: Path) -> dict[str, dict[str, bytes]]:
     }
 
 
-@pytest.mark.slow
 def test_pickled_scene_arrays_are_refused_unopened(secure_api, tmp_path):
+    # The arrays' headers say dtype object (a pickle): the upload is refused from the header, before anything
+    # loads the data, and a worker extracting such an archive refuses it the same way.
     from scene_archives import zip_bytes
 
+    from lens_core.datasets import load_scene
+    from services.archives import UnsafeArchiveError, safe_extract
+
     marker = tmp_path / "unpickled"
-    ids = {}
+    before = secure_api.client.get("/v1/scenes").json()["total"]
     for kind, files in hostile_scenes(marker).items():
-        response = secure_api.client.post("/v1/scenes", files={"archive": (f"{kind}.zip", zip_bytes(files))})
-        assert response.status_code == 201, response.text
-        ids[kind] = response.json()["id"]
-    for kind, scene_id in ids.items():
-        deadline = time.monotonic() + 60
-        while (scene := secure_api.client.get(f"/v1/scenes/{scene_id}").json())["validation"]["status"] == "pending":
-            assert time.monotonic() < deadline, scene
-            time.sleep(0.1)
-        assert scene["validation"]["status"] == "invalid", (kind, scene)
-        assert "allow_pickle=False" in scene["validation"]["error"] or "pickle" in scene["validation"]["error"]
+        archive = zip_bytes(files)
+        response = secure_api.client.post("/v1/scenes", files={"archive": (f"{kind}.zip", archive)})
+        assert response.status_code == 422, (kind, response.text)
+        error = response.json()["error"]
+        member = next(iter(files))
+        assert error["code"] == "unsafe_archive" and error["field"] == "archive", error
+        assert error["message"].startswith(member) and "pickle" in error["message"], error
+        with pytest.raises(UnsafeArchiveError, match="pickle"):
+            safe_extract(io.BytesIO(archive), tmp_path / kind)
+        folder = tmp_path / f"{kind}-files"  # the readers themselves, on the files as they are
+        for name, data in files.items():
+            (folder / name).parent.mkdir(parents=True, exist_ok=True)
+            (folder / name).write_bytes(data)
+        with pytest.raises(Exception, match="allow_pickle=False|pickle"):
+            load_scene(folder / next(iter(files)).split("/")[0])
+    assert secure_api.client.get("/v1/scenes").json()["total"] == before
     assert not marker.exists()
 
 

@@ -230,7 +230,7 @@ def _answer(item: _Prepared, position: np.ndarray, quaternion: np.ndarray, covar
     "/regressors/{job_id}/localize",
     response_model=LocalizeResult,
     responses={
-        **error_responses(401, 404, 413, 422, 503),
+        **error_responses(400, 401, 404, 413, 422, 503),
         409: {"model": ErrorResponse, "description": "the job's stored model is not one this API can run"},
         415: {"model": ErrorResponse, "description": "neither an image media type nor multipart/form-data"},
     },

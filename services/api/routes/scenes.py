@@ -20,8 +20,10 @@ from sqlalchemy.orm import Session
 from starlette.datastructures import UploadFile
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
+from services.api.edge import CONTROL_CHARACTERS, control_character
 from services.api.errors import (
     ApiError,
+    FieldError,
     error_responses,
     not_found,
     validation_error_response,
@@ -188,9 +190,14 @@ def register_archive(
 
 
 def _name_from(filename: str | None, given: str | None) -> str:
+    """The scene's name: `given` (422 when it holds a control character), else the upload's file name without
+    its archive suffix, control characters replaced by `_`."""
     if given:
+        found = control_character(given)
+        if found:
+            raise FieldError(("body", "name"), f"the name holds the control character {found}", "control_character")
         return given
-    stem = PurePosixPath((filename or "scene").replace("\\", "/")).name
+    stem = PurePosixPath(CONTROL_CHARACTERS.sub("_", filename or "scene").replace("\\", "/")).name
     for suffix in (".tar.gz", ".tar.bz2", ".tar.xz", ".tgz", ".zip", ".tar"):
         stem = stem.removesuffix(suffix)
     return (stem or "scene")[:200]
