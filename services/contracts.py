@@ -1,97 +1,37 @@
-"""What crosses the broker: stable task names, queue names and the payloads (ids only). Torch-free.
+"""What crosses the broker: the payloads (ids only), priorities and transport options. Torch-free.
 
-The API sends these tasks by name (`services.dispatch`); the workers register functions under the same
-names and validate their keyword arguments with the payload models here.
+The task names, queues and stage graph are `services.domain.stages`; the API sends these tasks by name
+(`services.dispatch`), the workers register functions under the same names and validate their keyword arguments
+with the payload models here.
 """
 
 from __future__ import annotations
 
 from pydantic import BaseModel, ConfigDict, Field
 
-try:
-    from enum import StrEnum  # novermin (the fallback below serves 3.10)
-except ImportError:  # Python 3.10
-    from backports.strenum import StrEnum
+from services.domain.stages import ENTRY_TASKS, PIPELINE_STAGES, STAGE_TASKS, TASK_QUEUES, Queue, TaskName
+from services.domain.vocabulary import TERMINAL_STATES, JobKind, JobState, ValidationStatus
 
-
-class Queue(StrEnum):
-    """Celery queues: `gpu` for NeRF training and render chunks, `cpu` for the rest, `train` for CoordiNet."""
-
-    gpu = "gpu"
-    cpu = "cpu"
-    train = "train"
-
-
-class TaskName(StrEnum):
-    """Registered Celery task names."""
-
-    validate_scene = "lens.validate_scene"
-    nerf_train = "lens.nerf_train"
-    poses = "lens.poses"
-    plan_render = "lens.plan_render"
-    render_chunk = "lens.render_chunk"
-    finalize_render = "lens.finalize_render"
-    train_regressor = "lens.train_regressor"
-    pipeline = "lens.pipeline"
-
-
-TASK_QUEUES: dict[TaskName, Queue] = {
-    TaskName.validate_scene: Queue.cpu,
-    TaskName.nerf_train: Queue.gpu,
-    TaskName.poses: Queue.cpu,
-    TaskName.plan_render: Queue.cpu,
-    TaskName.render_chunk: Queue.gpu,
-    TaskName.finalize_render: Queue.cpu,
-    TaskName.train_regressor: Queue.train,
-    TaskName.pipeline: Queue.cpu,
-}
-"""The queue each task is sent to."""
-
-
-class JobKind(StrEnum):
-    """Kinds of job in the job store. `validate_scene` jobs are created by scene uploads, not by POST /v1/jobs."""
-
-    validate_scene = "validate_scene"
-    nerf_train = "nerf_train"
-    poses = "poses"
-    render = "render"
-    train_regressor = "train_regressor"
-    pipeline = "pipeline"
-
-
-ENTRY_TASKS: dict[JobKind, TaskName] = {
-    JobKind.validate_scene: TaskName.validate_scene,
-    JobKind.nerf_train: TaskName.nerf_train,
-    JobKind.poses: TaskName.poses,
-    JobKind.render: TaskName.plan_render,
-    JobKind.train_regressor: TaskName.train_regressor,
-    JobKind.pipeline: TaskName.pipeline,
-}
-"""The task the API sends when a job of each kind is created. `plan_render` reads the poses, writes the render
-chunk ledger and fans out `render_chunk` tasks; the last chunk triggers `finalize_render`."""
-
-PIPELINE_STAGES = ("nerf_train", "poses", "render", "train_regressor")
-"""Stages of a `pipeline` job, in order. Every other kind has the single stage named after it."""
-
-
-class JobState(StrEnum):
-    queued = "queued"
-    running = "running"
-    succeeded = "succeeded"
-    failed = "failed"
-    cancelled = "cancelled"
-
-
-TERMINAL_STATES = frozenset({JobState.succeeded, JobState.failed, JobState.cancelled})
-
-
-class ValidationStatus(StrEnum):
-    """Validation state of an uploaded scene."""
-
-    pending = "pending"
-    valid = "valid"
-    invalid = "invalid"
-
+__all__ = [
+    "BROKER_TRANSPORT_OPTIONS",
+    "ENTRY_TASKS",
+    "MAX_PRIORITY",
+    "PIPELINE_STAGES",
+    "STAGE_TASKS",
+    "TASK_QUEUES",
+    "TERMINAL_STATES",
+    "JobKind",
+    "JobPayload",
+    "JobState",
+    "Queue",
+    "RenderChunkPayload",
+    "TaskName",
+    "ValidateScenePayload",
+    "ValidationStatus",
+    "celery_priority",
+]
+"""The vocabulary and the task registry live in `services.domain`; they are named here too because they are
+what crosses the broker."""
 
 MAX_PRIORITY = 9
 """Job priorities run 0 (lowest) to MAX_PRIORITY (most urgent)."""

@@ -31,17 +31,10 @@ from pydantic import BaseModel, ValidationError
 from sqlalchemy.exc import DBAPIError, OperationalError
 from sqlalchemy.orm import Session
 
-from services.contracts import (
-    PIPELINE_STAGES,
-    TASK_QUEUES,
-    TERMINAL_STATES,
-    JobKind,
-    JobPayload,
-    JobState,
-    TaskName,
-    celery_priority,
-)
+from services.contracts import JobPayload, celery_priority
 from services.db import Scene, utcnow
+from services.domain.stages import STAGE_TASKS, TASK_QUEUES, TaskName, next_stage, stage_task_id
+from services.domain.vocabulary import TERMINAL_STATES, ErrorReason, JobState, Stage
 from services.storage import ObjectNotFound, ObjectStore, StorageError
 from services.storage.keys import job_manifest_key, job_prefix
 from services.storage.manifest import write_manifest
@@ -56,20 +49,6 @@ except ImportError:  # Python 3.10
     from backports.strenum import StrEnum
 
 log = logging.getLogger("lens.workers")
-
-STAGE_TASKS: dict[str, TaskName] = {
-    "nerf_train": TaskName.nerf_train,
-    "poses": TaskName.poses,
-    "render": TaskName.plan_render,
-    "train_regressor": TaskName.train_regressor,
-}
-"""The task that opens each pipeline stage."""
-
-
-def stage_task_id(job_id: str, stage: str) -> str:
-    """Task id of the task that opens a pipeline's `stage` (a job of any other kind opens it with its id)."""
-    return f"{job_id}-{stage}"
-
 
 SENT_AT_HEADER = "lens_sent_at"
 """Message header: when the task was sent (epoch seconds), to measure queueing."""
@@ -110,7 +89,7 @@ TRANSIENT_ERRORS = (StorageError, OperationalError, DBAPIError)
 """Errors worth a retry: the store, the database or the broker could not be reached."""
 
 
-def error_reason(exc: BaseException) -> str | None:
+def error_reason(exc: BaseException) -> ErrorReason | None:
     """The stable reason for an error; None for a transient one (retried)."""
     from kombu.exceptions import OperationalError as BrokerError
 
@@ -118,23 +97,23 @@ def error_reason(exc: BaseException) -> str | None:
     from services.archives import ArchiveError
 
     if isinstance(exc, ObjectNotFound):
-        return "input_missing"
+        return ErrorReason.input_missing
     if isinstance(exc, TRANSIENT_ERRORS + (BrokerError,)):
         return None
     if isinstance(exc, SceneError | ArchiveError):
-        return "scene_invalid"
+        return ErrorReason.scene_invalid
     if isinstance(exc, ValueError):  # every lens_core input error is one, and names the field and the problem
-        return "invalid_input"
-    return "worker_error"
+        return ErrorReason.invalid_input
+    return ErrorReason.worker_error
 
 
-def transient_reason(exc: BaseException) -> str:
+def transient_reason(exc: BaseException) -> ErrorReason:
     """The stable reason of a transient error (the store, the database or the broker unreachable)."""
     if isinstance(exc, StorageError):
-        return "storage_unavailable"
+        return ErrorReason.storage_unavailable
     if isinstance(exc, OperationalError | DBAPIError):
-        return "database_unavailable"
-    return "broker_unavailable"
+        return ErrorReason.database_unavailable
+    return ErrorReason.broker_unavailable
 
 
 @dataclass(frozen=True)
@@ -360,14 +339,10 @@ class JobTask(Task):
         if waiting:
             raise WaitForDependencies(", ".join(waiting))
 
-    def next_stage(self, job: JobRecord) -> str | None:
-        """The pipeline stage after this task's, or None when this stage ends the job."""
-        if job.kind != JobKind.pipeline:
-            return None
-        if self.stage is None:
-            return PIPELINE_STAGES[0]
-        position = PIPELINE_STAGES.index(self.stage)
-        return PIPELINE_STAGES[position + 1] if position + 1 < len(PIPELINE_STAGES) else None
+    def next_stage(self, job: JobRecord) -> Stage | None:
+        """The stage after this task's in the job's stage graph (`services.domain.stages`), or None when this
+        stage ends the job."""
+        return next_stage(job.kind, self.stage)
 
     def end(self, ctx: JobContext, outcome: Outcome | None) -> None:
         """Record the adapter's outcome (see Outcome)."""
@@ -435,7 +410,7 @@ class JobTask(Task):
                 raise self.retry(countdown=delay, max_retries=ctx.settings.task_max_retries) from exc
             reason = transient_reason(exc)
         self.failed(ctx, JobFailure(reason, message))
-        if reason == "worker_error":
+        if reason == ErrorReason.worker_error:
             raise exc
 
 

@@ -1,25 +1,57 @@
-"""Job, stage and render-ledger transitions in the job store, each one conditional UPDATE.
+"""What tasks read and count in the job store: the job record, states, progress and the render ledger's rows.
 
-Every transition names the states it may leave (`WHERE state IN ...`), so a concurrent cancel from the API is
-never overwritten, a redelivered task cannot finish a stage twice, and exactly one of several racing finalisers
-wins (its UPDATE reports one row). Functions take an open session; the caller commits.
+State transitions (job, stage and chunk) are `services.domain.states`, named here too so that a task finds every
+job-store call in one module. Functions take an open session; the caller commits.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from datetime import datetime, timedelta
+from datetime import datetime
 from typing import Any
 
-from sqlalchemy import and_, case, func, literal, or_, select, update
+from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
-from services.contracts import JobKind, JobState
 from services.db import Job, JobStage, RenderChunk, utcnow
-from services.db.models import UTCDateTime
+from services.domain.states import (
+    ChunkClaim,
+    claim_chunk,
+    end_chunk,
+    fail_job,
+    finish_stage,
+    mark_running,
+    succeed_job,
+    touch_chunk,
+)
+from services.domain.vocabulary import ACTIVE_STATES, JobKind, JobState
 
-ACTIVE = (JobState.queued.value, JobState.running.value)
+__all__ = [
+    "ACTIVE",
+    "ChunkClaim",
+    "JobRecord",
+    "add_progress",
+    "chunk_state",
+    "chunks_in",
+    "claim_chunk",
+    "end_chunk",
+    "ensure_chunks",
+    "fail_job",
+    "finish_stage",
+    "job_state",
+    "job_states",
+    "load_job",
+    "mark_running",
+    "set_progress",
+    "set_total",
+    "stage_started_at",
+    "succeed_job",
+    "touch_chunk",
+    "unfinished_chunks",
+]
+
+ACTIVE = tuple(state.value for state in ACTIVE_STATES)
 """States a job, stage or chunk can still leave."""
 
 
@@ -36,28 +68,6 @@ class JobRecord:
     depends_on: tuple[str, ...]
     stages: dict[str, JobState]
     """State of each stage by name."""
-
-
-@dataclass(frozen=True)
-class ChunkClaim:
-    """A render chunk a task now owns."""
-
-    index: int
-    first_pose: int
-    pose_count: int
-    attempts: int
-    """Starts of this chunk, this one included."""
-    last_error: str | None
-    """Why the previous attempt ended, when it recorded a reason."""
-
-
-def _time(now: datetime):
-    return literal(now, UTCDateTime())
-
-
-def _complete(done, total):
-    """Progress of something finished: all of its items when their count is known, else what was counted."""
-    return case((total > 0, total), else_=done)
 
 
 def load_job(session: Session, job_id: str) -> JobRecord | None:
@@ -84,30 +94,6 @@ def job_states(session: Session, job_ids: Sequence[str]) -> dict[str, JobState]:
 def job_state(session: Session, job_id: str) -> JobState | None:
     state = session.scalar(select(Job.state).where(Job.id == job_id))
     return None if state is None else JobState(state)
-
-
-def mark_running(session: Session, job_id: str, stage: str | None, now: datetime) -> bool:
-    """Job (and `stage`) running, one more start of its current stage (`Job.attempts`: above 1 means a retry or
-    a redelivery); False when the job already finished or was cancelled."""
-    values: dict[str, Any] = {
-        "state": JobState.running.value,
-        "started_at": func.coalesce(Job.started_at, _time(now)),
-        "attempts": Job.attempts + 1,
-        "error_reason": None,
-        "error_message": None,
-    }
-    if stage is not None:
-        values["stage"] = stage
-    result = session.execute(update(Job).where(Job.id == job_id, Job.state.in_(ACTIVE)).values(**values))
-    if result.rowcount == 0:
-        return False
-    if stage is not None:
-        session.execute(
-            update(JobStage)
-            .where(JobStage.job_id == job_id, JobStage.name == stage, JobStage.state.in_(ACTIVE))
-            .values(state=JobState.running.value, started_at=func.coalesce(JobStage.started_at, _time(now)))
-        )
-    return True
 
 
 def set_progress(session: Session, job_id: str, stage: str, done: int, total: int) -> JobState | None:
@@ -145,74 +131,9 @@ def add_progress(session: Session, job_id: str, stage: str, count: int = 1) -> J
     return None if state is None else JobState(state)
 
 
-def finish_stage(session: Session, job_id: str, stage: str | None, next_stage: str | None, now: datetime) -> bool:
-    """`stage` succeeded (its progress complete) and the job moves to `next_stage` (whose progress and attempt
-    count start from zero); False when another task finished the stage first or the job is no longer running."""
-    if stage is not None:
-        result = session.execute(
-            update(JobStage)
-            .where(JobStage.job_id == job_id, JobStage.name == stage, JobStage.state == JobState.running.value)
-            .values(
-                state=JobState.succeeded.value,
-                finished_at=now,
-                progress_done=_complete(JobStage.progress_done, JobStage.progress_total),
-            )
-        )
-        if result.rowcount == 0:
-            return False
-    if next_stage is None:
-        return True
-    result = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.state == JobState.running.value)
-        .values(stage=next_stage, progress_done=0, progress_total=0, attempts=0)
-    )
-    return result.rowcount == 1
-
-
 def stage_started_at(session: Session, job_id: str, stage: str) -> datetime | None:
     """When `stage` of the job started (None before it did)."""
     return session.scalar(select(JobStage.started_at).where(JobStage.job_id == job_id, JobStage.name == stage))
-
-
-def succeed_job(session: Session, job_id: str, now: datetime) -> bool:
-    result = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.state == JobState.running.value)
-        .values(
-            state=JobState.succeeded.value,
-            finished_at=now,
-            progress_done=_complete(Job.progress_done, Job.progress_total),
-        )
-    )
-    return result.rowcount == 1
-
-
-def fail_job(session: Session, job_id: str, stage: str | None, reason: str, message: str, now: datetime) -> bool:
-    """The job failed with `reason` (a stable name) and `message`; False when it had already finished."""
-    result = session.execute(
-        update(Job)
-        .where(Job.id == job_id, Job.state.in_(ACTIVE))
-        .values(state=JobState.failed.value, finished_at=now, error_reason=reason, error_message=message)
-    )
-    if result.rowcount == 0:
-        return False
-    stage_filter = [JobStage.job_id == job_id, JobStage.state.in_(ACTIVE)]
-    if stage is not None:
-        session.execute(
-            update(JobStage)
-            .where(*stage_filter, JobStage.name == stage)
-            .values(state=JobState.failed.value, finished_at=now, error_message=message)
-        )
-    session.execute(
-        update(JobStage).where(*stage_filter).values(state=JobState.cancelled.value, finished_at=now)
-    )
-    session.execute(
-        update(RenderChunk)
-        .where(RenderChunk.job_id == job_id, RenderChunk.state == JobState.queued.value)
-        .values(state=JobState.cancelled.value, finished_at=now)
-    )
-    return True
 
 
 # ---- the render ledger -----------------------------------------------------------------------------------------
@@ -253,67 +174,6 @@ def unfinished_chunks(session: Session, job_id: str) -> int:
     )
 
 
-def claim_chunk(
-    session: Session, job_id: str, index: int, worker: str, now: datetime, lease_s: float, redelivered: bool = False
-) -> ChunkClaim | None:
-    """Mark the chunk running for `worker`, one more attempt, its heartbeat now; None unless it was queued, or
-    running with a lost worker: its heartbeat older than `lease_s`, or the broker `redelivered` the message (it
-    does so only when the consumer that had it is gone). A duplicate message for a chunk another worker is
-    rendering gets None, so a chunk has one owner at a time."""
-    last_error = session.scalar(
-        select(RenderChunk.error_message).where(RenderChunk.job_id == job_id, RenderChunk.index == index)
-    )
-    lost = or_(RenderChunk.heartbeat_at.is_(None), RenderChunk.heartbeat_at < _time(now - timedelta(seconds=lease_s)))
-    claimable = or_(
-        RenderChunk.state == JobState.queued.value,
-        and_(RenderChunk.state == JobState.running.value, or_(lost, literal(redelivered))),
-    )
-    row = session.execute(
-        update(RenderChunk)
-        .where(RenderChunk.job_id == job_id, RenderChunk.index == index, claimable)
-        .values(state=JobState.running.value, attempts=RenderChunk.attempts + 1, worker=worker, started_at=now,
-                finished_at=None, heartbeat_at=now)
-        .returning(RenderChunk.first_pose, RenderChunk.pose_count, RenderChunk.attempts)
-    ).one_or_none()
-    if row is None:
-        return None
-    return ChunkClaim(index, row.first_pose, row.pose_count, row.attempts, last_error)
-
-
-def touch_chunk(session: Session, job_id: str, index: int, worker: str, now: datetime) -> bool:
-    """Renew `worker`'s lease on its running chunk; False when the chunk is no longer its own (the reconciler
-    handed it to another worker, or the job ended): the caller stops."""
-    result = session.execute(
-        update(RenderChunk)
-        .where(RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.worker == worker,
-               RenderChunk.state == JobState.running.value)
-        .values(heartbeat_at=now)
-    )
-    return result.rowcount == 1
-
-
 def chunk_state(session: Session, job_id: str, index: int) -> JobState | None:
     state = session.scalar(select(RenderChunk.state).where(RenderChunk.job_id == job_id, RenderChunk.index == index))
     return None if state is None else JobState(state)
-
-
-def end_chunk(
-    session: Session, job_id: str, index: int, state: JobState, now: datetime, error: str | None = None,
-    worker: str | None = None,
-) -> bool:
-    """A running chunk succeeded, failed, was cancelled, or (state queued) waits for its retry; with `worker`,
-    only while that worker still owns it."""
-    conditions = [RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.state == JobState.running.value]
-    if worker is not None:
-        conditions.append(RenderChunk.worker == worker)
-    result = session.execute(
-        update(RenderChunk)
-        .where(*conditions)
-        .values(
-            state=state.value,
-            finished_at=None if state == JobState.queued else now,
-            error_message=error,
-            heartbeat_at=now,
-        )
-    )
-    return result.rowcount == 1

@@ -18,7 +18,7 @@ the task ids present in the broker (waiting in a queue, or delivered and not yet
 
 Each re-send is claimed first by a conditional UPDATE (the row still stale), so several reconcilers (one in
 every worker consuming `cpu`) send a lost message once; a duplicate that slips through is harmless, because
-tasks are idempotent and a chunk has one owner at a time (`workers.jobstate.claim_chunk`).
+tasks are idempotent and a chunk has one owner at a time (`services.domain.states.claim_chunk`).
 
 Not reconciled: a running stage other than rendering (NeRF-W training, virtual cameras, CoordiNet) with no
 message. Its worker may still be running it after a broker restart; a killed one is redelivered by the broker
@@ -46,24 +46,15 @@ from datetime import datetime, timedelta
 import redis
 from celery import bootsteps
 from pydantic import BaseModel
-from sqlalchemy import case, func, or_, select, update
+from sqlalchemy import case, func, select, update
 from sqlalchemy.orm import Session
 
-from services.contracts import (
-    BROKER_TRANSPORT_OPTIONS,
-    ENTRY_TASKS,
-    JobKind,
-    JobPayload,
-    JobState,
-    Queue,
-    RenderChunkPayload,
-    TaskName,
-    ValidateScenePayload,
-)
+from services.contracts import BROKER_TRANSPORT_OPTIONS, JobPayload, RenderChunkPayload, ValidateScenePayload
 from services.db import Database, Job, JobStage, RenderChunk, utcnow
 from services.dispatch import Dispatcher
-from workers import jobstate
-from workers.base import STAGE_TASKS, stage_task_id
+from services.domain import states
+from services.domain.stages import ENTRY_TASKS, STAGE_TASKS, Queue, TaskName, stage_task_id
+from services.domain.vocabulary import ErrorReason, JobKind, JobState
 from workers.settings import WorkerSettings, load_worker_settings
 from workers.tasks.render import RENDER_STAGE, chunk_cap_message, chunk_task_id, finalize_task_id
 
@@ -210,7 +201,7 @@ class Reconciler:
             select(RenderChunk.job_id, RenderChunk.index, RenderChunk.first_pose, RenderChunk.pose_count,
                    RenderChunk.attempts, RenderChunk.worker, RenderChunk.heartbeat_at, Job.state, Job.priority)
             .join(Job, Job.id == RenderChunk.job_id)
-            .where(RenderChunk.state == state.value, _stale(RenderChunk.heartbeat_at, cutoff))
+            .where(RenderChunk.state == state.value, states.stale(RenderChunk.heartbeat_at, cutoff))
             .order_by(RenderChunk.job_id, RenderChunk.index)
         ).all()
         return [_Chunk(*row) for row in rows]
@@ -231,23 +222,17 @@ class Reconciler:
                 .group_by(RenderChunk.job_id)
             )
         }
-        states: dict[str, dict[str, tuple[str, int, int]]] = {}
+        by_job: dict[str, dict[str, tuple[str, int, int]]] = {}
         for row in stages:
             total, unfinished = ledger.get(row.job_id, (0, 0))
-            states.setdefault(row.job_id, {})[row.name] = (row.state, int(total), int(unfinished or 0))
-        return states
+            by_job.setdefault(row.job_id, {})[row.name] = (row.state, int(total), int(unfinished or 0))
+        return by_job
 
     # ---- acting ------------------------------------------------------------------------------------------------------
-    def _claim_chunk(self, chunk: _Chunk, cutoff: datetime, state: JobState, values: dict) -> bool:
-        """Update a chunk still in `state` and still stale (so one reconciler of several acts on it)."""
+    def _end_lost_chunk(self, chunk: _Chunk, state: JobState, cutoff: datetime, now: datetime, error: str) -> bool:
+        """Move a running chunk still stale (so one reconciler of several acts on it) to `state`."""
         with self.db.session() as session:
-            result = session.execute(
-                update(RenderChunk)
-                .where(RenderChunk.job_id == chunk.job_id, RenderChunk.index == chunk.index,
-                       RenderChunk.state == state.value, _stale(RenderChunk.heartbeat_at, cutoff))
-                .values(**values)
-            )
-            return result.rowcount == 1
+            return states.end_lost_chunk(session, chunk.job_id, chunk.index, state, cutoff, now, error)
 
     def _lost_chunk(self, chunk: _Chunk, now: datetime, cutoff: datetime, report: ReconcileReport) -> None:
         task_id = chunk_task_id(chunk.job_id, chunk.index)
@@ -255,24 +240,19 @@ class Reconciler:
             f"no heartbeat for {(now - chunk.heartbeat_at).total_seconds():.1f} s"
         reason = f"worker {chunk.worker} lost: {silent} (lease {self.settings.chunk_lease_s:g} s)"
         if chunk.job_state != JobState.running.value:
-            if self._claim_chunk(chunk, cutoff, JobState.running,
-                                 {"state": JobState.cancelled.value, "finished_at": now, "heartbeat_at": now,
-                                  "error_message": reason}):
+            if self._end_lost_chunk(chunk, JobState.cancelled, cutoff, now, reason):
                 report.orphaned_chunks.append(task_id)
             return
         cap = self.settings.chunk_max_attempts
         if chunk.attempts >= cap:
             message = chunk_cap_message(chunk.index, chunk.first_pose, chunk.pose_count, cap, reason)
-            if self._claim_chunk(chunk, cutoff, JobState.running,
-                                 {"state": JobState.failed.value, "finished_at": now, "heartbeat_at": now,
-                                  "error_message": reason}):
+            if self._end_lost_chunk(chunk, JobState.failed, cutoff, now, reason):
                 with self.db.session() as session:
-                    jobstate.fail_job(session, chunk.job_id, RENDER_STAGE, "chunk_failed", message, now)
+                    states.fail_job(session, chunk.job_id, RENDER_STAGE, ErrorReason.chunk_failed, message, now)
                 log.error("reconciler: job %s failed: %s", chunk.job_id, message)
                 report.failed_chunks.append(task_id)
             return
-        if self._claim_chunk(chunk, cutoff, JobState.running,
-                             {"state": JobState.queued.value, "heartbeat_at": now, "error_message": reason}):
+        if self._end_lost_chunk(chunk, JobState.queued, cutoff, now, reason):
             log.warning("reconciler: %s: %s; sent again", task_id, reason)
             self._send(TaskName.render_chunk, RenderChunkPayload(job_id=chunk.job_id, chunk_index=chunk.index),
                        task_id, chunk.priority)
@@ -280,7 +260,9 @@ class Reconciler:
 
     def _resend_queued_chunk(self, chunk: _Chunk, now: datetime, cutoff: datetime, report: ReconcileReport) -> None:
         task_id = chunk_task_id(chunk.job_id, chunk.index)
-        if self._claim_chunk(chunk, cutoff, JobState.queued, {"heartbeat_at": now}):
+        with self.db.session() as session:
+            claimed = states.touch_stale_queued_chunk(session, chunk.job_id, chunk.index, cutoff, now)
+        if claimed:
             log.warning("reconciler: %s is queued but not in the broker; sent again", task_id)
             self._send(TaskName.render_chunk, RenderChunkPayload(job_id=chunk.job_id, chunk_index=chunk.index),
                        task_id, chunk.priority)
@@ -336,11 +318,6 @@ class Reconciler:
 
     def _send(self, task: TaskName, payload: BaseModel, task_id: str, priority: int) -> None:
         self.dispatcher.send(task, payload, task_id, priority)
-
-
-def _stale(column, cutoff: datetime):
-    """`column` is NULL or older than `cutoff`."""
-    return or_(column.is_(None), column < cutoff)
 
 
 class ReconcilerLoop:

@@ -20,7 +20,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from services.contracts import JobState, ValidationStatus
+from services.domain.vocabulary import ErrorReason, JobKind, JobState, Stage, ValidationStatus, Vocabulary
 
 
 def new_id() -> str:
@@ -50,6 +50,31 @@ class UTCDateTime(TypeDecorator):
         if value is None:
             return None
         return value.replace(tzinfo=timezone.utc) if value.tzinfo is None else value.astimezone(timezone.utc)
+
+
+class VocabularyType(TypeDecorator):
+    """A column of one of the farm's enums (`services.domain.vocabulary`), stored as its string in a VARCHAR of
+    `length`: the rows keep the same text, reads give the enum member, and a write of a word outside the enum is
+    refused (ValueError naming the column's enum)."""
+
+    impl = String
+    cache_ok = True
+
+    def __init__(self, enum: type[Vocabulary], length: int) -> None:
+        super().__init__(length)
+        self.enum = enum
+
+    def process_bind_param(self, value: str | None, dialect) -> str | None:
+        if value is None:
+            return None
+        try:
+            return self.enum(value).value
+        except ValueError:
+            words = ", ".join(member.value for member in self.enum)
+            raise ValueError(f"{value!r} is not a {self.enum.__name__} (one of {words})") from None
+
+    def process_result_value(self, value: str | None, dialect) -> Vocabulary | None:
+        return None if value is None else self.enum(value)
 
 
 class Base(DeclarativeBase):
@@ -84,7 +109,9 @@ class Scene(Base):
     archive_members: Mapped[int] = mapped_column(Integer)
     source_uri: Mapped[str | None] = mapped_column(String(2048), default=None)
     api_key_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), default=None)
-    validation_status: Mapped[str] = mapped_column(String(16), default=ValidationStatus.pending.value)
+    validation_status: Mapped[ValidationStatus] = mapped_column(
+        VocabularyType(ValidationStatus, 16), default=ValidationStatus.pending
+    )
     validation_error: Mapped[str | None] = mapped_column(Text, default=None)
     validation_job_id: Mapped[str | None] = mapped_column(String(36), default=None)
     frames: Mapped[int | None] = mapped_column(Integer, default=None)
@@ -103,8 +130,8 @@ class Job(Base):
     __tablename__ = "jobs"
 
     id: Mapped[str] = mapped_column(String(36), primary_key=True, default=new_id)
-    kind: Mapped[str] = mapped_column(String(32))
-    state: Mapped[str] = mapped_column(String(16), default=JobState.queued.value)
+    kind: Mapped[JobKind] = mapped_column(VocabularyType(JobKind, 32))
+    state: Mapped[JobState] = mapped_column(VocabularyType(JobState, 16), default=JobState.queued)
     priority: Mapped[int] = mapped_column(Integer, default=5)
     scene_id: Mapped[str | None] = mapped_column(ForeignKey("scenes.id", ondelete="SET NULL"), default=None)
     depends_on: Mapped[list[Any]] = mapped_column(default=list)
@@ -112,10 +139,10 @@ class Job(Base):
     request_hash: Mapped[str] = mapped_column(String(64))
     idempotency_key: Mapped[str | None] = mapped_column(String(255), default=None)
     api_key_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), default=None)
-    stage: Mapped[str | None] = mapped_column(String(64), default=None)
+    stage: Mapped[Stage | None] = mapped_column(VocabularyType(Stage, 64), default=None)
     progress_done: Mapped[int] = mapped_column(BigInteger, default=0)
     progress_total: Mapped[int] = mapped_column(BigInteger, default=0)
-    error_reason: Mapped[str | None] = mapped_column(String(64), default=None)
+    error_reason: Mapped[ErrorReason | None] = mapped_column(VocabularyType(ErrorReason, 64), default=None)
     error_message: Mapped[str | None] = mapped_column(Text, default=None)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
@@ -144,8 +171,8 @@ class JobStage(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
     position: Mapped[int] = mapped_column(Integer)
-    name: Mapped[str] = mapped_column(String(64))
-    state: Mapped[str] = mapped_column(String(16), default=JobState.queued.value)
+    name: Mapped[Stage] = mapped_column(VocabularyType(Stage, 64))
+    state: Mapped[JobState] = mapped_column(VocabularyType(JobState, 16), default=JobState.queued)
     progress_done: Mapped[int] = mapped_column(BigInteger, default=0)
     progress_total: Mapped[int] = mapped_column(BigInteger, default=0)
     started_at: Mapped[datetime | None] = mapped_column(default=None)
@@ -167,7 +194,7 @@ class RenderChunk(Base):
     index: Mapped[int] = mapped_column(Integer)
     first_pose: Mapped[int] = mapped_column(Integer)
     pose_count: Mapped[int] = mapped_column(Integer)
-    state: Mapped[str] = mapped_column(String(16), default=JobState.queued.value)
+    state: Mapped[JobState] = mapped_column(VocabularyType(JobState, 16), default=JobState.queued)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     worker: Mapped[str | None] = mapped_column(String(255), default=None)
     started_at: Mapped[datetime | None] = mapped_column(default=None)

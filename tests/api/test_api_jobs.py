@@ -64,7 +64,7 @@ def test_nerf_train_job_is_accepted_and_dispatched(api, scene_id, broker):
     assert response.headers["location"] == f"/v1/jobs/{job['id']}"
     assert (job["kind"], job["state"], job["scene_id"], job["priority"]) == ("nerf_train", "queued", scene_id, 9)
     assert [stage["name"] for stage in job["stages"]] == ["nerf_train"]
-    assert job["request"]["preset"] == "vanilla"  # the default is filled in and stored
+    assert job["request"]["preset"] == "paper"  # the default is filled in and stored
     messages = broker_messages(broker, api.server.broker_key_prefix, "gpu")
     assert len(messages) == 1
     headers = messages[0]["headers"]
@@ -164,6 +164,24 @@ def test_idempotency_key(api, scene_id, broker):
     assert other.json()["detail"][0]["loc"] == ["header", "Idempotency-Key"]
     fresh = submit(api, body, **{"Idempotency-Key": str(uuid.uuid4())})
     assert fresh.json()["id"] != first.json()["id"]
+
+
+def test_nerf_presets_are_the_cores_and_the_old_names_still_work(api, scene_id):
+    # `paper` and `fast` are lens_core.nerf.config's presets; `vanilla` and `small` were the farm's names for them
+    # and are stored under the current name, so an old client's body is the same request as a new one's.
+    stored = {}
+    for preset in ("paper", "fast", "vanilla", "small"):
+        response = submit(api, {"kind": "nerf_train", "scene_id": scene_id, "preset": preset})
+        assert response.status_code == 202, response.text
+        stored[preset] = response.json()["request"]["preset"]
+    assert stored == {"paper": "paper", "fast": "fast", "vanilla": "paper", "small": "fast"}
+    key = str(uuid.uuid4())
+    new = submit(api, {"kind": "nerf_train", "scene_id": scene_id, "preset": "fast"}, **{"Idempotency-Key": key})
+    old = submit(api, {"kind": "nerf_train", "scene_id": scene_id, "preset": "small"}, **{"Idempotency-Key": key})
+    assert old.json()["id"] == new.json()["id"] and old.headers["idempotent-replayed"] == "true"
+    refused = submit(api, {"kind": "nerf_train", "scene_id": scene_id, "preset": "huge"})
+    assert refused.status_code == 422
+    assert refused.json()["detail"][0]["loc"] == ["body", "preset"]
 
 
 def test_idempotency_key_is_per_api_key(api, scene_id):

@@ -2,39 +2,25 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 from celery import shared_task
 
-from services.api.schemas.jobs import NerfParams
-from services.contracts import TaskName
+from services.domain.specs import NerfTrainJob, PipelineJob
+from services.domain.stages import TaskName
+from services.domain.vocabulary import Stage
 from services.storage.keys import checkpoint_prefix
 from workers.base import JobContext, JobTask, Outcome
 from workers.files import upload_folder
-from workers.job_requests import nerf_params
+from workers.job_requests import nerf_spec, parse_request
 
-NERF_PRESETS = {"vanilla": "paper", "small": "fast"}
-"""API preset -> lens_core.nerf preset: the paper's NeRF-W, or the 4x64 MLP with an occupancy grid."""
 CHECKPOINT_METADATA = "checkpoint.json"
 
 
-def nerf_config(params: NerfParams):
-    """The lens_core NerfConfig of a request (its preset, `steps` as the iteration count)."""
-    from lens_core.nerf.config import preset
-
-    config = preset(NERF_PRESETS[params.preset])
-    train = dataclasses.replace(config.train, checkpoint_every=0)  # one checkpoint, at the end
-    if params.steps is not None:
-        train = dataclasses.replace(train, iterations=params.steps)
-    return config.replace(train=train)
-
-
-@shared_task(base=JobTask, name=TaskName.nerf_train.value, stage="nerf_train")
+@shared_task(base=JobTask, name=TaskName.nerf_train.value, stage=Stage.nerf_train)
 def nerf_train(ctx: JobContext) -> Outcome:
     """Progress: 0 of the iterations at the start, all of them once the checkpoint is stored."""
     from lens_core.nerf.train import train_nerf
 
-    config = nerf_config(nerf_params(ctx.job))
+    config = nerf_spec(parse_request(ctx.job, NerfTrainJob, PipelineJob)).to_core()
     scene = ctx.load_scene(ctx.job.scene_id)
     ctx.progress(0, config.train.iterations)
     with ctx.workdir() as work:

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from celery import shared_task
 
-from services.contracts import TaskName
+from services.domain.stages import TaskName
 from workers.base import JobContext, JobTask, Outcome
 
 

@@ -27,9 +27,19 @@ import time
 import numpy as np
 from celery import shared_task
 
-from services.api.schemas.jobs import AppearancePlan, Pose
-from services.contracts import JobPayload, JobState, RenderChunkPayload, TaskName
+from services.contracts import JobPayload, RenderChunkPayload
 from services.db import utcnow
+from services.domain.documents import (
+    ChunkReport,
+    DatasetManifest,
+    RealFrame,
+    RealScene,
+    SyntheticFrame,
+    SyntheticViews,
+)
+from services.domain.specs import PipelineJob, RenderJob, RenderSpec, render_spec
+from services.domain.stages import TaskName
+from services.domain.vocabulary import ErrorReason, JobState, Stage
 from services.storage.keys import (
     cambridge_poses_key,
     chunk_report_key,
@@ -44,14 +54,12 @@ from services.storage.keys import (
 from services.storage.manifest import write_manifest
 from workers import faults, jobstate
 from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason, transient_reason
-from workers.job_requests import checkpoint_location, poses_location, render_settings
+from workers.job_requests import checkpoint_location, parse_request, poses_location
 from workers.leases import LeaseKeeper
 
-RENDER_STAGE = "render"
+RENDER_STAGE = Stage.render
 DEFAULT_FOV_X_DEG = 60.0
 """Horizontal field of view of explicit poses when the job has no scene to copy a camera from."""
-DATASET_FORMAT = "lens-dataset"
-DATASET_VERSION = 1
 VIRTUAL_NAME = "virtual/{index:06d}.png"
 CONTACT_SHEET = "contact_sheet.png"
 CONTACT_SHEET_VIEWS = 16
@@ -81,44 +89,31 @@ def describe_chunk(index: int, first_pose: int, pose_count: int) -> str:
 # ---- the views to render -----------------------------------------------------------------------------------------
 
 
-def pose_matrix(pose: Pose) -> np.ndarray:
-    """(4, 4) camera-to-world of an API pose (a matrix, or a position and a w-first quaternion)."""
-    from lens_core.cameras import make_pose, quaternion_to_matrix
+def appearances(spec: RenderSpec, train_ids, count: int) -> tuple:
+    """One AppearanceSpec per view (`AppearancePlan.to_core`); a plan that does not fit the training ids fails
+    the job (invalid_input)."""
+    from lens_core.lens.pose_query import PoseQueryError
 
-    if pose.matrix is not None:
-        return np.asarray(pose.matrix, dtype=np.float64)
-    return make_pose(quaternion_to_matrix(np.asarray(pose.quaternion)), np.asarray(pose.position))
-
-
-def appearances(plan: AppearancePlan, train_ids, count: int) -> tuple:
-    """One AppearanceSpec per view: LENS's random interpolation of two training embeddings (sec. 3.4), one
-    fixed training appearance, or the mean of all (equal weights)."""
-    from lens_core.lens.pose_query import AppearanceSpec, PoseQueryError, appearance_plan
-
-    ids = sorted({int(i) for i in train_ids})
-    if plan.mode == "mean":
-        return tuple(AppearanceSpec(tuple(ids), tuple([1.0 / len(ids)] * len(ids))) for _ in range(count))
     try:
-        return appearance_plan(ids, count, np.random.default_rng(plan.seed),
-                               plan.embedding if plan.mode == "fixed" else None)
+        return spec.to_core(train_ids, count)
     except PoseQueryError as exc:
-        raise JobFailure("invalid_input", f"appearance: {exc}") from None
+        raise JobFailure(ErrorReason.invalid_input, f"appearance: {exc}") from None
 
 
-def render_query(ctx: JobContext, train_ids):
+def render_query(ctx: JobContext, request: RenderJob | PipelineJob, train_ids):
     """The job's views as a PoseQuery: poses and cameras resized to the requested resolution, appearances drawn."""
     from lens_core.cameras import Intrinsics
     from lens_core.lens.pose_query import PoseQuery
 
-    settings = render_settings(ctx.job)
-    width, height = settings.resolution.width, settings.resolution.height
-    source = poses_location(ctx.job)
+    spec = render_spec(request)
+    width, height = spec.resolution.width, spec.resolution.height
+    source = poses_location(ctx.job_id, request)
     if source is not None:
         base = PoseQuery.from_dict(json.loads(ctx.store.get_bytes(source)))
         names, poses, metric_scale, scene_name = base.names, base.poses, base.metric_scale, base.scene_name
         cameras = tuple(camera.resized(width, height) for camera in base.intrinsics)
     else:
-        explicit = [pose_matrix(pose) for pose in _explicit_poses(ctx)]
+        explicit = [pose.to_core() for pose in request.poses or []]  # a render job that lists its poses
         names = tuple(VIRTUAL_NAME.format(index=i) for i in range(len(explicit)))
         poses = np.stack(explicit)
         if ctx.job.scene_id is not None:
@@ -130,14 +125,8 @@ def render_query(ctx: JobContext, train_ids):
             metric_scale, scene_name = None, ""
         cameras = (camera,) * len(explicit)
     return PoseQuery(scene_name=scene_name, names=names, poses=poses, intrinsics=cameras,
-                     appearance=appearances(settings.appearance, train_ids, len(names)),
-                     metric_scale=metric_scale, seed=settings.appearance.seed)
-
-
-def _explicit_poses(ctx: JobContext) -> list[Pose]:
-    from services.api.schemas.jobs import RenderJobCreate
-
-    return RenderJobCreate.model_validate(ctx.job.request).poses or []
+                     appearance=appearances(spec, train_ids, len(names)),
+                     metric_scale=metric_scale, seed=spec.appearance.seed)
 
 
 @shared_task(base=JobTask, name=TaskName.plan_render.value, stage=RENDER_STAGE, closes_stage=False)
@@ -145,11 +134,12 @@ def plan_render(ctx: JobContext) -> Outcome:
     """Store the render query, write the ledger, send a render_chunk task per chunk still queued."""
     from lens_core.nerf.checkpoint import read_metadata
 
-    prefix = checkpoint_location(ctx.job, ctx.store)
+    request = parse_request(ctx.job, RenderJob, PipelineJob)
+    prefix = checkpoint_location(ctx.job_id, request, ctx.store)
     train_ids = read_metadata(ctx.services.files.fetch(prefix + "checkpoint.json"))["appearance_ids"]
-    query = render_query(ctx, train_ids)
+    query = render_query(ctx, request, train_ids)
     ctx.store.put_bytes(render_query_key(ctx.job_id), json.dumps(query.to_dict()).encode(), "application/json")
-    chunk_size = render_settings(ctx.job).chunk_size
+    chunk_size = render_spec(request).chunk_size
     with ctx.session() as session:
         chunks = jobstate.ensure_chunks(session, ctx.job_id, len(query), chunk_size, utcnow())
         jobstate.set_total(session, ctx.job_id, RENDER_STAGE, len(query))
@@ -209,8 +199,8 @@ class ChunkTask(JobTask):
         cap = ctx.settings.chunk_max_attempts
         if ctx.chunk.attempts > cap:
             chunk = ctx.chunk
-            raise JobFailure("chunk_failed", chunk_cap_message(chunk.index, chunk.first_pose, chunk.pose_count, cap,
-                                                               chunk.last_error))
+            raise JobFailure(ErrorReason.chunk_failed, chunk_cap_message(chunk.index, chunk.first_pose,
+                                                                         chunk.pose_count, cap, chunk.last_error))
         return True
 
     def holding(self, ctx: JobContext) -> LeaseKeeper:
@@ -289,7 +279,8 @@ def render_chunk(ctx: JobContext) -> Outcome:
     faults.before_chunk(ctx.settings, ctx.job_id, chunk.index)
     timer = time.perf_counter()
     query = ctx.services.queries.get(render_query_key(ctx.job_id))
-    renderer = ctx.services.renderers.get(checkpoint_location(ctx.job, store))
+    checkpoint = checkpoint_location(ctx.job_id, parse_request(ctx.job, RenderJob, PipelineJob), store)
+    renderer = ctx.services.renderers.get(checkpoint)
     load_s = time.perf_counter() - timer
     keys = [view_key(ctx.job_id, i) for i in range(chunk.first_pose, chunk.first_pose + chunk.pose_count)]
     after = view_key(ctx.job_id, chunk.first_pose - 1) if chunk.first_pose > 0 else None
@@ -313,15 +304,15 @@ def render_chunk(ctx: JobContext) -> Outcome:
         ctx.advance_chunk()  # lease + progress + the cancel flag, one transaction
         bookkeeping_s += time.perf_counter() - timer
     sent_at = ctx.task.request.get(SENT_AT_HEADER)
-    report = {
-        "job_id": ctx.job_id, "index": chunk.index, "worker": ctx.worker, "attempt": chunk.attempts,
-        "first_pose": chunk.first_pose, "pose_count": chunk.pose_count, "rendered": rendered,
-        "skipped": len(keys) - rendered, "sent_at": sent_at, "task_started_at": ctx.started_at, "began_at": began,
-        "views_done_at": time.time(), "load_s": load_s, "render_s": render_s, "store_s": store_s,
-        "bookkeeping_s": bookkeeping_s,
-    }
-    store.put_bytes(chunk_report_key(ctx.job_id, chunk.index), json.dumps(report).encode(), "application/json")
-    metrics.chunk_duration.observe(report["views_done_at"] - began)
+    report = ChunkReport(
+        job_id=ctx.job_id, index=chunk.index, worker=ctx.worker, attempt=chunk.attempts,
+        first_pose=chunk.first_pose, pose_count=chunk.pose_count, rendered=rendered,
+        skipped=len(keys) - rendered, sent_at=sent_at, task_started_at=ctx.started_at, began_at=began,
+        views_done_at=time.time(), load_s=load_s, render_s=render_s, store_s=store_s,
+        bookkeeping_s=bookkeeping_s,
+    )
+    store.put_bytes(chunk_report_key(ctx.job_id, chunk.index), report.to_json(), "application/json")
+    metrics.chunk_duration.observe(report.views_done_at - began)
     ctx.info(f"{ctx.task.describe(ctx)}: {rendered} rendered, {len(keys) - rendered} already stored, "
              f"{render_s:.2f} s rendering")
     return Outcome.continues
@@ -330,18 +321,18 @@ def render_chunk(ctx: JobContext) -> Outcome:
 # ---- the dataset -----------------------------------------------------------------------------------------------
 
 
-def real_split(ctx: JobContext) -> dict | None:
+def real_split(ctx: JobContext) -> RealScene | None:
     """The real scene's frames per split (name and pose), for the dataset manifest."""
     if ctx.job.scene_id is None:
         return None
     record = ctx.scene_record(ctx.job.scene_id)
     scene = ctx.load_scene(record.id)
     splits = {
-        split: [{"name": scene.image_names[i], "c2w": scene.poses[i].tolist()} for i in scene.indices(split)]
+        split: [RealFrame(name=scene.image_names[i], c2w=scene.poses[i].tolist()) for i in scene.indices(split)]
         for split in ("train", "val", "test")
     }
-    return {"scene_id": record.id, "archive_key": record.archive_key, "format": record.format,
-            "metric_scale": scene.metric_scale, "splits": splits}
+    return RealScene(scene_id=record.id, archive_key=record.archive_key, format=record.format,
+                     metric_scale=scene.metric_scale, splits=splits)
 
 
 def store_contact_sheet(ctx: JobContext, keys: list[str]) -> None:
@@ -370,7 +361,8 @@ def finalize_render(ctx: JobContext) -> Outcome | None:
     stored = {info.key: info for info in store.list(views_prefix(ctx.job_id))}
     missing = [key for key in keys if key not in stored]
     if missing:
-        raise JobFailure("views_missing", f"{len(missing)} rendered views are not in the store, e.g. {missing[0]}")
+        raise JobFailure(ErrorReason.views_missing,
+                         f"{len(missing)} rendered views are not in the store, e.g. {missing[0]}")
     store_contact_sheet(ctx, keys[:CONTACT_SHEET_VIEWS])
     relative = [key[len(prefix):] for key in keys]  # views/000000.png, beside transforms.json
     with ctx.workdir() as work:
@@ -381,15 +373,15 @@ def finalize_render(ctx: JobContext) -> Outcome | None:
         for path, key in ((transforms, transforms_key(ctx.job_id)), (cambridge, cambridge_poses_key(ctx.job_id))):
             with path.open("rb") as data:
                 written.append(store.put_file(key, data))
-    frames = [{"key": key, "name": name, "c2w": pose.tolist()}
+    frames = [SyntheticFrame(key=key, name=name, c2w=pose.tolist())
               for key, name, pose in zip(keys, query.names, query.poses, strict=True)]
-    metadata = {
-        "format": DATASET_FORMAT, "version": DATASET_VERSION, "job_id": ctx.job_id, "scene_name": query.scene_name,
-        "metric_scale": query.metric_scale,
-        "synthetic": {"count": len(keys), "transforms_key": written[0].key, "cambridge_key": written[1].key,
-                      "render_query_key": render_query_key(ctx.job_id), "frames": frames},
-        "real": real_split(ctx),
-    }
-    write_manifest(store, dataset_manifest_key(ctx.job_id), [stored[key] for key in keys] + written, metadata)
+    dataset = DatasetManifest(
+        job_id=ctx.job_id, scene_name=query.scene_name, metric_scale=query.metric_scale,
+        synthetic=SyntheticViews(count=len(keys), transforms_key=written[0].key, cambridge_key=written[1].key,
+                                 render_query_key=render_query_key(ctx.job_id), frames=frames),
+        real=real_split(ctx),
+    )
+    write_manifest(store, dataset_manifest_key(ctx.job_id), [stored[key] for key in keys] + written,
+                   dataset.model_dump(mode="json"))
     ctx.info(f"dataset of {len(keys)} synthetic views written")
     return Outcome.stage_done

@@ -6,8 +6,10 @@ import re
 
 from celery import shared_task
 
-from services.contracts import TaskName, ValidateScenePayload, ValidationStatus
+from services.contracts import ValidateScenePayload
 from services.db import Scene, utcnow
+from services.domain.stages import TaskName
+from services.domain.vocabulary import Stage, ValidationStatus
 from workers.base import JobContext, JobFailure, JobTask, Outcome
 
 
@@ -37,7 +39,7 @@ def archive_relative(message: str, cache_root: str) -> str:
     return re.sub(re.escape(cache_root) + r"/scenes/[^/\s]+/tree/", "", message)
 
 
-@shared_task(base=JobTask, name=TaskName.validate_scene.value, stage="validate_scene",
+@shared_task(base=JobTask, name=TaskName.validate_scene.value, stage=Stage.validate_scene,
              payload_model=ValidateScenePayload)
 def validate_scene(ctx: JobContext) -> Outcome:
     """Fill the scene record: frames, split sizes, bounds of the training camera centres, metric scale."""

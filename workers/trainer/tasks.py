@@ -7,15 +7,16 @@ cancel stops training before the next step."""
 from __future__ import annotations
 
 import dataclasses
-import json
 
 from celery import shared_task
 
-from services.api.schemas.jobs import RegressorParams
-from services.contracts import TaskName
+from services.domain.documents import RegressorMetrics
+from services.domain.specs import PipelineJob, TrainRegressorJob
+from services.domain.stages import TaskName
+from services.domain.vocabulary import Stage
 from services.storage.keys import metrics_key, plot_key, regressor_key
 from workers.base import JobCancelled, JobContext, JobTask, Outcome
-from workers.job_requests import regressor_params, synthetic_manifests
+from workers.job_requests import parse_request, regressor_spec, synthetic_manifests
 from workers.trainer.datasets import synthetic_scene
 
 METADATA_FILE = "regress.json"
@@ -23,44 +24,26 @@ ONNX_FILE = "regressor.onnx"
 PLOT_SUFFIX = ".png"
 
 
-def regress_config(params: RegressorParams, synthetic_frames: int):
-    """The lens_core RegressConfig of a request: the "paper" preset on CUDA, else "cpu", with the request's
-    backbone, epochs, batch size, seed and real / synthetic mix. The backbone starts from ImageNet weights where
-    the preset's does and the requested backbone has them (lens_core.regress.config.backbone_overrides)."""
-    import torch
-
-    from lens_core.regress import regress_preset
-    from lens_core.regress.config import backbone_overrides
-
-    base = regress_preset("paper" if torch.cuda.is_available() else "cpu")
-    real_probability = 1.0 - params.synthetic_fraction if synthetic_frames else None
-    return base.replace(
-        model=backbone_overrides(base.model, params.backbone, None),
-        train={"epochs": params.epochs, "batch_size": params.batch_size, "seed": params.seed,
-               "real_probability": real_probability},
-    )
-
-
-def metrics_document(ctx: JobContext, result, real, synthetic_keys: list[str], synthetic_frames: int) -> dict:
+def metrics_document(ctx: JobContext, result, real, synthetic_keys: list[str], synthetic_frames: int
+                     ) -> RegressorMetrics:
     """metrics.json: test-split errors (metres, degrees), the data used and the per-epoch history."""
     errors = result.test_errors
     config = result.config
-    document = {
-        "job_id": ctx.job_id, "scene_id": ctx.job.scene_id, "split": config.train.eval_split,
-        "metric": real.metric_scale is not None, "real_frames": len(real.indices("train")),
-        "synthetic_frames": synthetic_frames, "synthetic_datasets": synthetic_keys,
-        "backbone": config.model.backbone, "image_size": list(config.model.image_size), "epochs": result.epoch,
-        "train_seconds": sum(record.seconds for record in result.history),
-        "history": [dataclasses.asdict(record) for record in result.history],
-        "frames": 0, "median_translation_m": None, "median_rotation_deg": None,
-    }
+    per_frame = {}
     if errors is not None:
-        document.update(
-            frames=int(errors.translation_m.size), median_translation_m=errors.median_translation_m,
-            median_rotation_deg=errors.median_rotation_deg, translation_m=errors.translation_m.tolist(),
-            rotation_deg=errors.rotation_deg.tolist(),
-        )
-    return document
+        per_frame = {
+            "frames": int(errors.translation_m.size), "median_translation_m": errors.median_translation_m,
+            "median_rotation_deg": errors.median_rotation_deg, "translation_m": errors.translation_m.tolist(),
+            "rotation_deg": errors.rotation_deg.tolist(),
+        }
+    return RegressorMetrics(
+        job_id=ctx.job_id, scene_id=ctx.job.scene_id, split=config.train.eval_split,
+        metric=real.metric_scale is not None, real_frames=len(real.indices("train")),
+        synthetic_frames=synthetic_frames, synthetic_datasets=synthetic_keys, backbone=config.model.backbone,
+        image_size=list(config.model.image_size), epochs=result.epoch,
+        train_seconds=sum(record.seconds for record in result.history),
+        history=[dataclasses.asdict(record) for record in result.history], **per_frame,
+    )
 
 
 def export_model(ctx: JobContext, folder) -> None:
@@ -77,16 +60,18 @@ def export_model(ctx: JobContext, folder) -> None:
     ctx.info(f"exported {ONNX_FILE} ({path.stat().st_size} bytes)")
 
 
-@shared_task(base=JobTask, name=TaskName.train_regressor.value, stage="train_regressor")
+@shared_task(base=JobTask, name=TaskName.train_regressor.value, stage=Stage.train_regressor)
 def train_regressor(ctx: JobContext) -> Outcome:
+    import torch
+
     from lens_core.regress import train_regressor as fit
 
-    params = regressor_params(ctx.job)
+    request = parse_request(ctx.job, TrainRegressorJob, PipelineJob)
     real = ctx.load_scene(ctx.job.scene_id)
-    keys = synthetic_manifests(ctx.job, ctx.store)
+    keys = synthetic_manifests(ctx.job_id, request, ctx.store)
     synthetic = [synthetic_scene(ctx.services.files, ctx.store, key) for key in keys]
     frames = sum(len(scene) for scene in synthetic)
-    config = regress_config(params, frames)
+    config = regressor_spec(request).to_core(frames, cuda=torch.cuda.is_available())
     ctx.progress(0, config.train.epochs)
     with ctx.workdir() as work:
         result = fit(real, synthetic, config, work / "regressor", progress=False, log=ctx.info,
@@ -102,7 +87,7 @@ def train_regressor(ctx: JobContext) -> Outcome:
             with path.open("rb") as data:
                 ctx.store.put_file(key, data)
     document = metrics_document(ctx, result, real, keys, frames)
-    ctx.store.put_bytes(metrics_key(ctx.job_id), json.dumps(document, indent=2).encode(), "application/json")
-    ctx.info(f"median {document['median_translation_m']} m, {document['median_rotation_deg']} deg on "
-             f"{document['frames']} {document['split']} frames")
+    ctx.store.put_bytes(metrics_key(ctx.job_id), document.to_json(), "application/json")
+    ctx.info(f"median {document.median_translation_m} m, {document.median_rotation_deg} deg on "
+             f"{document.frames} {document.split} frames")
     return Outcome.stage_done

@@ -1,7 +1,8 @@
 """Jobs: submit (202 + Location, Idempotency-Key, priority), list, read, cancel.
 
 The API validates the body and every job or scene it refers to, stores the body as JSON, and sends the kind's
-entry task by name with the job id only (`services.contracts.ENTRY_TASKS`).
+entry task by name with the job id only (`services.domain.stages.ENTRY_TASKS`). Job states are written by the
+domain's state machine (`services.domain.states`).
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Query
-from sqlalchemy import Row, func, insert, inspect, select, update
+from sqlalchemy import Row, func, insert, inspect, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
@@ -38,17 +39,12 @@ from services.api.schemas.jobs import (
     Timings,
     TrainRegressorJobCreate,
 )
-from services.contracts import (
-    ENTRY_TASKS,
-    PIPELINE_STAGES,
-    TERMINAL_STATES,
-    JobKind,
-    JobPayload,
-    JobState,
-    ValidationStatus,
-)
-from services.db import Job, JobStage, RenderChunk, Scene, new_id, utcnow
+from services.contracts import JobPayload
+from services.db import Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
+from services.domain import states
+from services.domain.stages import ENTRY_TASKS, stages_of
+from services.domain.vocabulary import TERMINAL_STATES, JobKind, JobState, ValidationStatus
 from services.settings import Settings
 
 router = APIRouter(prefix="/v1", tags=["jobs"])
@@ -199,10 +195,6 @@ def _check_references(body: JobCreate, session: Session, services: ServicesDep) 
     return refs
 
 
-def _stage_names(kind: JobKind) -> tuple[str, ...]:
-    return PIPELINE_STAGES if kind == JobKind.pipeline else (kind.value,)
-
-
 def _accepted(job: Job, replayed: bool = False) -> ModelResponse:
     headers = {"Location": f"/v1/jobs/{job.id}"}
     if replayed:
@@ -216,11 +208,8 @@ def _dispatch(services: ServicesDep, session: Session, job: Job) -> None:
     try:
         services.dispatcher.send(ENTRY_TASKS[JobKind(job.kind)], JobPayload(job_id=job.id), job.id, job.priority)
     except DispatchError as exc:
-        failure = {"dispatched_at": None, "error_reason": "dispatch_failed", "error_message": str(exc)}
-        if job.idempotency_key is None:
-            # Nobody can retry this job; with a key, a replay of the request sends it again.
-            failure |= {"state": JobState.failed.value, "finished_at": utcnow()}
-        session.execute(update(Job).where(Job.id == job.id).values(**failure))
+        # Without a key nobody can retry this job: it fails; with one, a replay of the request sends it again.
+        states.record_dispatch_failure(session, job.id, str(exc), final=job.idempotency_key is None, now=utcnow())
         session.commit()
         raise ApiError(503, "broker_unavailable", str(exc), headers={"Retry-After": "5"}) from None
 
@@ -266,7 +255,7 @@ def _new_job(
                 finished_at=None,
                 error_message=None,
             )
-            for i, name in enumerate(_stage_names(kind))
+            for i, name in enumerate(stages_of(kind))
         ],
     )
 
@@ -379,19 +368,10 @@ def cancel_job(job_id: IdPath, services: ServicesDep, session: SessionDep, api_k
     job = session.get(Job, job_id, with_for_update=True)
     if job is None:
         raise not_found("job", job_id)
-    if job.state in TERMINAL_STATES:
+    if not states.cancel_job(session, job_id, utcnow()):
         raise ApiError(409, "job_finished", f"job {job_id} is already {job.state}")
-    now = utcnow()
-    job.state, job.finished_at = JobState.cancelled.value, now
-    for stage in job.stages:
-        if stage.state not in TERMINAL_STATES:
-            stage.state, stage.finished_at = JobState.cancelled.value, stage.finished_at or now
-    session.execute(
-        update(RenderChunk)
-        .where(RenderChunk.job_id == job_id, RenderChunk.state == JobState.queued.value)
-        .values(state=JobState.cancelled.value, finished_at=now)
-    )
     session.commit()
+    session.expire_all()  # the job and its stages as the UPDATEs left them
     try:
         services.dispatcher.revoke(job_id)
     except DispatchError:

@@ -37,16 +37,12 @@ from services.api.schemas.scenes import (
     SceneValidation,
 )
 from services.archives import ArchiveError, ArchiveLimits, ArchiveSummary, inspect_archive
-from services.contracts import (
-    TERMINAL_STATES,
-    JobKind,
-    JobState,
-    TaskName,
-    ValidateScenePayload,
-    ValidationStatus,
-)
+from services.contracts import ValidateScenePayload
 from services.db import ApiKey, Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
+from services.domain import states
+from services.domain.stages import TaskName, stages_of
+from services.domain.vocabulary import TERMINAL_STATES, ErrorReason, JobKind, ValidationStatus
 from services.settings import Settings
 from services.storage import ObjectNotFound, StorageError
 from services.storage.keys import scene_archive_key, scene_manifest_key, scene_prefix
@@ -166,7 +162,7 @@ def register_archive(
         request_hash="",
         api_key_id=api_key.id,
         dispatched_at=utcnow(),
-        stages=[JobStage(position=0, name=JobKind.validate_scene.value)],
+        stages=[JobStage(position=i, name=name) for i, name in enumerate(stages_of(JobKind.validate_scene))],
     )
     with services.db.session() as session:
         session.add(scene)
@@ -180,7 +176,8 @@ def register_archive(
     except DispatchError as exc:
         with services.db.session() as session:
             session.delete(session.get(Scene, scene_id))
-            session.execute(update(Job).where(Job.id == job.id).values(scene_id=None, state=JobState.failed.value))
+            session.execute(update(Job).where(Job.id == job.id).values(scene_id=None))
+            states.fail_job(session, job.id, None, ErrorReason.dispatch_failed, str(exc), utcnow())
         store.delete_prefix(scene_prefix(scene_id))
         raise ApiError(503, "broker_unavailable", str(exc), headers={"Retry-After": "5"}) from None
     return scene
@@ -311,15 +308,15 @@ def delete_scene(scene_id: IdPath, services: ServicesDep, session: SessionDep, a
     if users:
         raise ApiError(409, "scene_in_use", f"scene {scene_id} is used by active jobs: {', '.join(users)}")
     now = utcnow()
-    session.execute(
-        update(Job)
-        .where(
+    validations = session.scalars(
+        select(Job.id).where(
             Job.scene_id == scene_id,
             Job.kind == JobKind.validate_scene.value,
             Job.state.not_in([state.value for state in TERMINAL_STATES]),
         )
-        .values(state=JobState.cancelled.value, finished_at=now, error_reason="scene_deleted")
-    )
+    ).all()
+    for job_id in validations:
+        states.cancel_job(session, job_id, now, ErrorReason.scene_deleted)
     session.delete(scene)
     session.commit()
     try:

@@ -5,25 +5,21 @@ from __future__ import annotations
 from typing import Annotated
 
 from fastapi import Path
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, Field
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+from services.domain.specs import FiniteFloat, StrictModel
+
+__all__ = ["DEFAULT_PAGE_SIZE", "MAX_OFFSET", "MAX_PAGE_SIZE", "FiniteFloat", "IdPath", "Page", "StrictModel"]
+
 MAX_ID_LENGTH = 64
 IdPath = Annotated[str, Path(min_length=1, max_length=MAX_ID_LENGTH, description="A scene or job id.")]
 """An id in a URL path (422 when longer than any id the server makes)."""
-"""A float that is neither NaN nor infinite."""
 
 DEFAULT_PAGE_SIZE = 50
 MAX_PAGE_SIZE = 200
 MAX_OFFSET = 1_000_000_000
 """Largest list offset: far past any job store's rows, and within every database's integers (a larger one was a
 500 from SQLite)."""
-
-
-class StrictModel(BaseModel):
-    """Request bodies: unknown fields are errors."""
-
-    model_config = ConfigDict(extra="forbid")
 
 
 class Page(BaseModel):
