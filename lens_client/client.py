@@ -4,7 +4,7 @@
 
     with LensClient("http://farm:8000", api_key="lens_...") as farm:
         scene = farm.wait_for_scene(farm.upload_scene("scenes/kitchen.zip").id)
-        job = farm.create_job({"kind": "nerf_train", "scene_id": scene.id, "preset": "small"})
+        job = farm.create_job({"kind": "nerf_train", "scene_id": scene.id, "preset": "fast"})
         job = farm.wait_for_job(job.id, timeout=3600, on_update=print)
         for artifact in farm.iter_artifacts(job.id):
             farm.download(artifact, f"out/{artifact.name}")

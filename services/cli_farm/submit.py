@@ -23,6 +23,8 @@ from services.cli_farm.common import (
 from services.cli_farm.follow import scene_text, wait_and_report, wait_options
 
 BACKBONES = ("efficientnet_b0", "efficientnet_b3", "mobilenet_v3_small")
+NERF_PRESETS = ("paper", "fast")
+"""NeRF-W presets, lens_core's names (the API still accepts the earlier `vanilla` and `small`)."""
 APPEARANCE_MODES = ("interpolate", "fixed", "mean")
 LENS_PRESETS = ("outdoor", "indoor")
 
@@ -34,7 +36,7 @@ def submit() -> None:
     \b
     lens farm submit scene kitchen.zip --wait          # or a folder, or s3://bucket/key.zip
     lens farm submit job body.yaml --wait               # any job body (see /docs for the schema)
-    lens farm submit nerf-train --scene SCENE --preset small --steps 2000
+    lens farm submit nerf-train --scene SCENE --preset fast --steps 2000
     lens farm submit poses --checkpoint NERF_JOB --preset outdoor --ratio 5
     lens farm submit render --checkpoint NERF_JOB --poses-job POSES_JOB --width 320 --height 240
     lens farm submit train-regressor --scene SCENE --synthetic RENDER_JOB --epochs 30
@@ -187,7 +189,7 @@ def submit_job(body_file: str, **options: Any) -> None:
     \b
     kind: nerf_train
     scene_id: 3f0c...
-    preset: small
+    preset: fast
     steps: 2000
     """
     send_job(read_body(body_file), options)
@@ -195,8 +197,9 @@ def submit_job(body_file: str, **options: Any) -> None:
 
 @submit.command("nerf-train")
 @click.option("--scene", "scene_id", required=True, help="The scene to train on.")
-@click.option("--preset", type=click.Choice(["vanilla", "small"]), default=None,
-              help="vanilla: the paper's NeRF-W (8x256); small: 4x64 with an occupancy grid [default: vanilla].")
+@click.option("--preset", type=click.Choice(NERF_PRESETS), default=None,
+              help="paper: nerf_pl's NeRF-W (8x256, 64+64 samples per ray); fast: a hash grid with a one-layer "
+                   "64-wide trunk, marched through an occupancy grid [default: paper].")
 @click.option("--steps", type=click.IntRange(min=1), default=None, help="Training steps [default: the preset's].")
 @job_options
 def submit_nerf_train(scene_id: str, preset: str | None, steps: int | None, **options: Any) -> None:
@@ -334,7 +337,7 @@ def submit_train_regressor(scene_id: str, synthetic: tuple[str, ...], epochs: in
 
 @submit.command("pipeline")
 @click.option("--scene", "scene_id", required=True, help="The scene.")
-@click.option("--nerf-preset", type=click.Choice(["vanilla", "small"]), default=None, help="[default: vanilla]")
+@click.option("--nerf-preset", type=click.Choice(NERF_PRESETS), default=None, help="paper or fast [default: paper]")
 @click.option("--nerf-steps", type=click.IntRange(min=1), default=None, help="NeRF-W training steps.")
 @lens_options
 @render_options

@@ -93,9 +93,9 @@ def test_flags_build_the_job_bodies_the_api_documents(tmp_path):
                    "--priority", "9") == {
         "kind": "poses", "checkpoint": {"job_id": "J"}, "seed": 0, "parameters": {"grid": "3d", "d_max_m": 0.5},
         "n": 40, "priority": 9}
-    assert dry_run("pipeline", "--scene", "S", "--nerf-preset", "small", "--lens-preset", "outdoor", "--ratio",
+    assert dry_run("pipeline", "--scene", "S", "--nerf-preset", "fast", "--lens-preset", "outdoor", "--ratio",
                    "5", "--width", "320", "--height", "240", "--epochs", "30", "--set", "render.chunk_size=16") == {
-        "kind": "pipeline", "scene_id": "S", "nerf": {"preset": "small"},
+        "kind": "pipeline", "scene_id": "S", "nerf": {"preset": "fast"},
         "poses": {"seed": 0, "preset": "outdoor", "ratio": 5.0},
         "render": {"resolution": {"width": 320, "height": 240}, "appearance": {"mode": "interpolate", "seed": 0},
                    "chunk_size": 16},
