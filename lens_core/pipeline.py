@@ -36,12 +36,12 @@ from lens_core.regress.config import RegressConfig, backbone_overrides, regress_
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
 from lens_core.regress.weights import ensure_pretrained_weights
+from lens_core.stage_graph import PIPELINE, SCENE_STAGE
 
 SYNTHETIC_FOLDER = "lens_views"
-EVENT_STAGES = {"scene": "scene", "nerf": "nerf_train", "lens": "poses", "render": "render",
-                "regress": "train_regressor"}
-"""Stage names in events.jsonl: the farm's pipeline stages (services.contracts.PIPELINE_STAGES), so one reader
-follows a farm job and an embedded run alike."""
+EVENT_STAGES = {stage.step: stage.name for stage in (SCENE_STAGE, *PIPELINE)}
+"""Stage names in events.jsonl by embedded step: the pipeline's stages (lens_core.stage_graph), which the farm's
+pipeline job walks too, so one reader follows a farm job and an embedded run alike."""
 
 
 @dataclass(frozen=True)
@@ -440,8 +440,7 @@ def run_pipeline(scene: Scene, out: Path, config: PipelineConfig, events: EventL
     if run_plan.regress_pretrained:
         ensure_pretrained_weights(run_plan.regress_backbone)
     own = events is None
-    log = events or EventLog(out / EVENTS_FILE, tuple(EVENT_STAGES[s] for s in ("nerf", "lens", "render", "regress")),
-                             progress=config.progress)
+    log = events or EventLog(out / EVENTS_FILE, tuple(stage.name for stage in PIPELINE), progress=config.progress)
     try:
         with log.running() if own else nullcontext():
             report = _pipeline_stages(scene, out, config, log, run_plan)
@@ -453,15 +452,24 @@ def run_pipeline(scene: Scene, out: Path, config: PipelineConfig, events: EventL
 
 def _pipeline_stages(scene: Scene, out: Path, config: PipelineConfig, log: EventLog,
                      run_plan: PipelinePlan) -> PipelineReport:
-    """Every pipeline stage between its events."""
+    """Walk the stage graph (lens_core.stage_graph.PIPELINE), each stage between its events; a stage reads the
+    results of the stages before it (`done`, by step)."""
     inner = dataclasses.replace(config, progress=False)  # the stage bars replace the steps' own
     fixed_size = None if config.render_scale is not None else run_plan.render_size  # a scale applies per view
-    trainer, nerf_record = _logged(log, "nerf", out, lambda on: nerf_stage(scene, out, inner, on))
-    plan, lens_record = _logged(log, "lens", out, lambda on: lens_stage(scene, trainer, out, inner), total=1)
-    dataset, render_record = _logged(log, "render", out,
-                                     lambda on: render_stage(plan, trainer, out, inner, on, fixed_size))
-    _, regress_record = _logged(log, "regress", out, lambda on: regress_stage(scene, dataset.parent, out, inner, on))
-    report = PipelineReport(stages=(nerf_record, lens_record, render_record, regress_record), out=out)
+    runs: dict[str, Callable[[ProgressFn, dict], tuple[object, StageRecord]]] = {
+        "nerf": lambda on, done: nerf_stage(scene, out, inner, on),
+        "lens": lambda on, done: lens_stage(scene, done["nerf"], out, inner),
+        "render": lambda on, done: render_stage(done["lens"], done["nerf"], out, inner, on, fixed_size),
+        "regress": lambda on, done: regress_stage(scene, done["render"].parent, out, inner, on),
+    }
+    totals = {"lens": 1}  # one step: the plan
+    done: dict[str, object] = {}
+    records = []
+    for stage in PIPELINE:
+        done[stage.step], record = _logged(log, stage.step, out, lambda on, step=stage.step: runs[step](on, done),
+                                           total=totals.get(stage.step, 0))
+        records.append(record)
+    report = PipelineReport(stages=tuple(records), out=out)
     report.write()
     return report
 

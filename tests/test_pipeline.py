@@ -26,7 +26,7 @@ from lens_core.pipeline import (
 )
 
 PIPELINE_STAGES = ("nerf_train", "poses", "render", "train_regressor")
-"""The farm's pipeline stages (services.contracts.PIPELINE_STAGES; lens_core tests import no farm code)."""
+"""The pipeline's stages (lens_core.stage_graph, which the farm's pipeline job walks too), written out by hand."""
 MICRO = PipelineConfig(
     nerf_steps=4, lens_preset="indoor", lens_overrides={"resolution": 8, "views_per_image": 2.0},
     regress_epochs=1, regress_steps_per_epoch=2, render_scale=0.5, progress=False,

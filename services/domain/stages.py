@@ -15,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from types import MappingProxyType
 
+from lens_core.stage_graph import PIPELINE_STAGES as CORE_PIPELINE_STAGES
 from services.domain.vocabulary import JobKind, Stage, Vocabulary
 
 
@@ -61,8 +62,8 @@ STAGE_TASKS: Mapping[Stage, TaskName] = MappingProxyType({
 """The task that opens each stage. `plan_render` reads the poses, writes the render chunk ledger and fans out
 `render_chunk` tasks; the last chunk triggers `finalize_render`, which closes the stage."""
 
-PIPELINE_STAGES: tuple[Stage, ...] = (Stage.nerf_train, Stage.poses, Stage.render, Stage.train_regressor)
-"""Stages of a `pipeline` job, in order."""
+PIPELINE_STAGES: tuple[Stage, ...] = tuple(Stage(name) for name in CORE_PIPELINE_STAGES)
+"""Stages of a `pipeline` job, in order: the stage graph the embedded pipeline walks (lens_core.stage_graph)."""
 
 KIND_STAGES: Mapping[JobKind, tuple[Stage, ...]] = MappingProxyType({
     JobKind.validate_scene: (Stage.validate_scene,),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 
+from lens_core import stage_graph
 from services.domain.specs import JOB_REQUEST, NerfSpec, PosesSpec, RegressorSpec
 from services.domain.stages import (
     ENTRY_TASKS,
@@ -64,6 +65,7 @@ def test_the_pipeline_walks_its_stages_in_order():
         walked.append(stage)
         stage = next_stage(JobKind.pipeline, stage)
     assert tuple(walked) == PIPELINE_STAGES == ("nerf_train", "poses", "render", "train_regressor")
+    assert PIPELINE_STAGES == stage_graph.PIPELINE_STAGES  # the graph the embedded pipeline walks
     assert stages_of(JobKind.render) == (Stage.render,)
     assert next_stage(JobKind.render, Stage.render) is None and next_stage(JobKind.render, None) is None
     with pytest.raises(ValueError, match="stage: poses is not a stage of a render job"):
