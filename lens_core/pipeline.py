@@ -16,26 +16,26 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import torch
+from tqdm import tqdm
 
 from lens_core.config_checks import require_positive
 from lens_core.contact_sheet import contact_sheet, save_png
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
-from lens_core.events import EVENTS_FILE, EventLog, ProgressFn, nerf_budget_progress, output_items
+from lens_core.events import EVENTS_FILE, EventLog, ProgressFn, output_items
 from lens_core.lens.cameras import virtual_camera_count
-from lens_core.lens.plan import LensPlan, plan_virtual_views, save_plan
+from lens_core.lens.plan import LensPlan
 from lens_core.lens.presets import lens_preset
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
-from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, iter_pose_query, scene_sigma_fn
+from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays
 from lens_core.nerf.train import Trainer
 from lens_core.plots import RatioErrors, plot_error_vs_ratio
 from lens_core.regress.config import RegressConfig, backbone_overrides, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
-from lens_core.regress.train import train_regressor
 from lens_core.regress.weights import ensure_pretrained_weights
+from lens_core.stage_functions import poses_stage, render_views_stage, train_nerf_stage, train_regressor_stage
 from lens_core.stage_graph import PIPELINE, SCENE_STAGE
 
 SYNTHETIC_FOLDER = "lens_views"
@@ -306,17 +306,12 @@ def scene_stage(scene: Scene, out: Path, progress: bool | None) -> tuple[Scene, 
 def nerf_stage(scene: Scene, out: Path, config: PipelineConfig,
                on_progress: ProgressFn | None = None) -> tuple[Trainer, StageRecord]:
     """Train NeRF-W on the training frames for the step budget (or until the wall-time bound); evaluate on
-    held-out ones."""
+    held-out ones (the stage function `train_nerf_stage`, which the farm's nerf_train runs too)."""
 
     def run():
-        nerf_config = config.nerf_config()
-        if on_progress is not None:
-            on_progress(0, nerf_config.train.iterations)  # as the farm's nerf_train: the stage has begun
-        trainer = Trainer(scene, nerf_config, out=out / "nerf", device=config.device, progress=config.progress)
-        result = trainer.fit(on_step=None if on_progress is None else nerf_budget_progress(nerf_config.train,
-                                                                                           on_progress))
-        if on_progress is not None:
-            on_progress(result.steps, result.steps)
+        staged = train_nerf_stage(scene, config.nerf_config(), out / "nerf", device=config.device,
+                                  progress=config.progress, on_progress=on_progress)
+        trainer, result = staged.trainer, staged.result
         numbers = {"steps": result.steps, "train_rays_per_s": round(result.rays_per_second, 1)}
         if result.eval is not None:
             numbers["test_psnr_db"] = round(result.eval.psnr_db, 2)
@@ -326,14 +321,14 @@ def nerf_stage(scene: Scene, out: Path, config: PipelineConfig,
 
 
 def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig) -> tuple[LensPlan, StageRecord]:
-    """Density volume from the NeRF's own density, then the virtual cameras (LENS sec. 3.2-3.4)."""
+    """Density volume from the NeRF's own density, then the virtual cameras (LENS sec. 3.2-3.4): the stage
+    function `poses_stage`, which the farm's poses task runs too."""
 
     def run():
-        name = _lens_preset_name(scene, config)
-        sigma_fn = scene_sigma_fn(trainer.model.eval(), trainer.bounds)
-        plan = plan_virtual_views(scene, sigma_fn, lens_preset(name, **config.lens_overrides), seed=config.seed,
-                                  progress=config.progress)
-        files = save_plan(plan, out / "poses")
+        lens_config = lens_preset(_lens_preset_name(scene, config), **config.lens_overrides)
+        staged = poses_stage(scene, trainer.model, trainer.bounds, lens_config, out / "poses", seed=config.seed,
+                             progress=config.progress)
+        plan, files = staged.plan, staged.files
         outputs = {"pose_query": str(files.pose_query), "top_down": str(files.top_down_png)}
         numbers = {"virtual_cameras": len(plan.cameras), "dense_points": 0 if plan.volume is None else len(plan.volume)}
         return plan, outputs, numbers
@@ -344,7 +339,8 @@ def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig
 def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineConfig,
                  on_progress: ProgressFn | None = None,
                  render_size: tuple[int, int] | None = None) -> tuple[Path, StageRecord]:
-    """Render every virtual view with the NeRF into a loadable synthetic dataset (transforms.json).
+    """Render every virtual view with the NeRF into a loadable synthetic dataset (transforms.json): the stage
+    function `render_views_stage` over all the views (the farm's render_chunk runs it over one chunk's).
 
     render_size: (height, width) of every view (the plan's); None: config.render_scale of each view's own
     intrinsics, or the intrinsics as they are.
@@ -365,13 +361,16 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
         query = dataclasses.replace(query, intrinsics=tuple(k.resized(w, h) for k, (w, h) in
                                                             zip(query.intrinsics, sizes, strict=True)))
         thumbnails = []
-        with torch.no_grad():
-            for k, (name, view) in enumerate(iter_pose_query(renderer, query, progress=bool(config.progress))):
-                save_png(view.rgb, folder / name)
-                if k < 16:
-                    thumbnails.append(view.rgb)
-                if on_progress is not None:
-                    on_progress(k + 1, len(query))
+
+        def write_view(index: int, view) -> None:
+            save_png(view.rgb, folder / query.names[index])
+            if index < 16:
+                thumbnails.append(view.rgb)
+            if on_progress is not None:
+                on_progress(index + 1, len(query))
+
+        every_view = tqdm(range(len(query)), desc="render", unit="view", disable=not config.progress)
+        render_views_stage(renderer, query, every_view, write_view)
         manifest = write_transforms_json(folder / "transforms.json", query.names, query.poses, query.intrinsics,
                                          metric_scale=query.metric_scale)
         sheet = save_png(contact_sheet(thumbnails, columns=4), out / "lens_views_preview.png")
@@ -384,7 +383,8 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
 
 def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: PipelineConfig,
                   on_progress: ProgressFn | None = None) -> tuple[dict, StageRecord]:
-    """CoordiNet on real only, then on real + LENS views (LENS sec. 3.5), with equal budgets."""
+    """CoordiNet on real only, then on real + LENS views (LENS sec. 3.5), with equal budgets: the stage function
+    `train_regressor_stage` twice (the farm's train_regressor runs it once, on real + LENS)."""
 
     def run():
         regress_config = config.regress_config()
@@ -395,8 +395,8 @@ def regress_stage(scene: Scene, synthetic_dataset: Path, out: Path, config: Pipe
             # Both regressors as one count: run k's step s of n is k * n + s of len(runs) * n.
             on_step = None if on_progress is None else (
                 lambda step, total, k=run_index: on_progress(k * total + step, len(runs) * total))
-            trained = train_regressor(scene, extra, regress_config, out / folder, device=config.device,
-                                      progress=config.progress, on_step=on_step)
+            trained = train_regressor_stage(scene, extra, regress_config, out / folder, device=config.device,
+                                            progress=config.progress, on_step=on_step)
             errors[label] = trained.test_errors
             steps[label] = trained.history[-1].steps
         cdf = out / "error_cdf.png"

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 from celery import shared_task
 
+from lens_core.stage_functions import poses_stage
 from services.domain.specs import PipelineJob, PosesJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
@@ -30,10 +31,10 @@ def _plan_keys(job_id: str, files) -> dict:
 
 @shared_task(base=JobTask, name=TaskName.poses.value, stage=Stage.poses)
 def poses(ctx: JobContext) -> Outcome:
-    """Progress: 0 of 1 while planning, 1 of 1 once the plan is stored."""
-    from lens_core.lens import plan_virtual_views, save_plan
+    """Progress: 0 of 1 while planning, 1 of 1 once the plan is stored. The stage function is the embedded
+    pipeline's (lens_core.stage_functions)."""
     from lens_core.nerf.checkpoint import load_checkpoint
-    from lens_core.nerf.renderer import default_device, scene_sigma_fn
+    from lens_core.nerf.renderer import default_device
 
     request = parse_request(ctx.job, PosesJob, PipelineJob)
     selection = poses_spec(request)
@@ -42,11 +43,10 @@ def poses(ctx: JobContext) -> Outcome:
     ctx.progress(0, 1)
     loaded = load_checkpoint(folder, device=default_device())
     config = selection.to_core(len(scene.indices("train")))
-    plan = plan_virtual_views(scene, scene_sigma_fn(loaded.model, loaded.bounds), config, seed=selection.seed,
-                              progress=False)
-    ctx.check_cancelled()
     with ctx.workdir() as work:
-        files = save_plan(plan, work)
+        staged = poses_stage(scene, loaded.model, loaded.bounds, config, work, seed=selection.seed, progress=False)
+        plan, files = staged.plan, staged.files
+        ctx.check_cancelled()
         pose_query_last = sorted(_plan_keys(ctx.job_id, files).items(), key=lambda item: item[0] == files.pose_query)
         for path, key in pose_query_last:
             with path.open("rb") as data:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from celery import shared_task
 
+from lens_core.stage_functions import train_nerf_stage
 from services.domain.specs import NerfTrainJob, PipelineJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
@@ -17,14 +18,13 @@ CHECKPOINT_METADATA = "checkpoint.json"
 
 @shared_task(base=JobTask, name=TaskName.nerf_train.value, stage=Stage.nerf_train)
 def nerf_train(ctx: JobContext) -> Outcome:
-    """Progress: 0 of the iterations at the start, all of them once the checkpoint is stored."""
-    from lens_core.nerf.train import train_nerf
-
+    """Progress: 0 of the iterations at the start, all of them once the checkpoint is stored. The stage function
+    is the embedded pipeline's (lens_core.stage_functions)."""
     config = nerf_spec(parse_request(ctx.job, NerfTrainJob, PipelineJob)).to_core()
     scene = ctx.load_scene(ctx.job.scene_id)
     ctx.progress(0, config.train.iterations)
     with ctx.workdir() as work:
-        result = train_nerf(scene, config, work / "checkpoint", progress=False, log=ctx.info)
+        result = train_nerf_stage(scene, config, work / "checkpoint", progress=False, log=ctx.info).result
         ctx.check_cancelled()
         upload_folder(ctx.store, result.checkpoint, checkpoint_prefix(ctx.job_id), last=(CHECKPOINT_METADATA,))
     psnr = "n/a" if result.eval is None else f"{result.eval.psnr_db:.2f} dB"

@@ -27,6 +27,7 @@ import time
 import numpy as np
 from celery import shared_task
 
+from lens_core.stage_functions import render_views_stage
 from services.contracts import JobPayload, RenderChunkPayload
 from services.db import utcnow
 from services.domain.documents import (
@@ -273,7 +274,8 @@ class ChunkTask(JobTask):
 
 @shared_task(base=ChunkTask, name=TaskName.render_chunk.value)
 def render_chunk(ctx: JobContext) -> Outcome:
-    """Render the chunk's views that are not stored yet, counting each one (and seeing a cancel) as it lands."""
+    """Render the chunk's views that are not stored yet, counting each one (and seeing a cancel) as it lands. The
+    stage function is the embedded pipeline's (lens_core.stage_functions), over the chunk's missing views."""
     began = time.time()
     chunk, store, metrics = ctx.chunk, ctx.store, ctx.services.metrics
     faults.before_chunk(ctx.settings, ctx.job_id, chunk.index)
@@ -285,24 +287,22 @@ def render_chunk(ctx: JobContext) -> Outcome:
     keys = [view_key(ctx.job_id, i) for i in range(chunk.first_pose, chunk.first_pose + chunk.pose_count)]
     after = view_key(ctx.job_id, chunk.first_pose - 1) if chunk.first_pose > 0 else None
     present = {info.key for info in store.list(views_prefix(ctx.job_id), start_after=after, limit=len(keys))}
-    render_s = store_s = bookkeeping_s = 0.0
-    rendered = 0
-    for index, key in enumerate(keys, start=chunk.first_pose):
-        if key in present:
-            continue
+    missing = [index for index, key in enumerate(keys, start=chunk.first_pose) if key not in present]
+    store_s = bookkeeping_s = 0.0
+
+    def store_view(index: int, view) -> None:
+        nonlocal store_s, bookkeeping_s
         timer = time.perf_counter()
-        view = renderer.render_view(query.poses[index], query.intrinsics[index], query.appearance[index],
-                                    where=f"view[{index}]")
-        render_s += time.perf_counter() - timer
-        timer = time.perf_counter()
-        store.put_bytes(key, png_bytes(view.rgb), "image/png")
+        store.put_bytes(view_key(ctx.job_id, index), png_bytes(view.rgb), "image/png")
         store_s += time.perf_counter() - timer
         timer = time.perf_counter()
-        rendered += 1
         camera = query.intrinsics[index]
         metrics.view_rendered(camera.width, camera.height)
         ctx.advance_chunk()  # lease + progress + the cancel flag, one transaction
         bookkeeping_s += time.perf_counter() - timer
+
+    views = render_views_stage(renderer, query, missing, store_view)
+    rendered, render_s = views.rendered, views.render_seconds
     sent_at = ctx.task.request.get(SENT_AT_HEADER)
     report = ChunkReport(
         job_id=ctx.job_id, index=chunk.index, worker=ctx.worker, attempt=chunk.attempts,

@@ -10,6 +10,7 @@ import dataclasses
 
 from celery import shared_task
 
+from lens_core.stage_functions import train_regressor_stage
 from services.domain.documents import RegressorMetrics
 from services.domain.specs import PipelineJob, TrainRegressorJob
 from services.domain.stages import TaskName
@@ -62,9 +63,8 @@ def export_model(ctx: JobContext, folder) -> None:
 
 @shared_task(base=JobTask, name=TaskName.train_regressor.value, stage=Stage.train_regressor)
 def train_regressor(ctx: JobContext) -> Outcome:
+    """The stage function is the embedded pipeline's (lens_core.stage_functions), run once on real + LENS."""
     import torch
-
-    from lens_core.regress import train_regressor as fit
 
     request = parse_request(ctx.job, TrainRegressorJob, PipelineJob)
     real = ctx.load_scene(ctx.job.scene_id)
@@ -74,9 +74,9 @@ def train_regressor(ctx: JobContext) -> Outcome:
     config = regressor_spec(request).to_core(frames, cuda=torch.cuda.is_available())
     ctx.progress(0, config.train.epochs)
     with ctx.workdir() as work:
-        result = fit(real, synthetic, config, work / "regressor", progress=False, log=ctx.info,
-                     on_epoch=lambda record: ctx.progress(record.epoch, config.train.epochs),
-                     should_stop=ctx.cancel_requested)
+        result = train_regressor_stage(real, synthetic, config, work / "regressor", progress=False, log=ctx.info,
+                                       on_epoch=lambda record: ctx.progress(record.epoch, config.train.epochs),
+                                       should_stop=ctx.cancel_requested)
         if result.stopped:
             raise JobCancelled(ctx.job_id)
         export_model(ctx, result.folder)
