@@ -3,7 +3,9 @@
 Stages, in order (paper sec. 3): scene -> NeRF-W -> density volume + virtual cameras ->
 renders of the virtual views -> CoordiNet trained on real only and on real + LENS views,
 with the same step budget, evaluated on the test split. Each stage writes under `out/`
-and returns a StageRecord; the report lists them as markdown and JSON.
+and returns a StageRecord; the report lists them as markdown and JSON. This is the in-process executor of the
+stage graph (lens_core.stage_graph): each stage calls its function in lens_core.stage_functions, the same one the
+farm's Celery task of that stage calls.
 """
 
 from __future__ import annotations

@@ -2,6 +2,7 @@
 
 The embedded pipeline (`lens pipeline`, `lens demo`: lens_core.pipeline) walks these stages in one process; the
 farm's `pipeline` job walks the same ones on Celery (services.domain.stages builds its registry from this list).
+Both executors run the same function for each stage: lens_core.stage_functions.STAGE_FUNCTIONS, by stage name.
 Each stage's `name` is the farm's stage and the stage in events.jsonl, so one reader follows both; `step` is the
 embedded pipeline's name for it in report.md.
 """
