@@ -17,6 +17,7 @@ COPY pyproject.toml README.md ./
 COPY requirements/api.txt requirements/api.txt
 COPY lens_core lens_core
 COPY lens_client lens_client
+COPY lens_pictures lens_pictures
 COPY services services
 COPY workers workers
 RUN pip install -r requirements/api.txt \

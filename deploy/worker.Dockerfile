@@ -21,6 +21,7 @@ COPY pyproject.toml README.md ./
 COPY requirements/worker.txt requirements/worker.txt
 COPY lens_core lens_core
 COPY lens_client lens_client
+COPY lens_pictures lens_pictures
 COPY services services
 COPY workers workers
 RUN pip install -r requirements/worker.txt \

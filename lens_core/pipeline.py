@@ -31,11 +31,11 @@ from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
 from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
-from lens_core.plots import RatioErrors, plot_error_vs_ratio
 from lens_core.regress.config import RegressConfig, backbone_overrides, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
 from lens_core.regress.weights import ensure_pretrained_weights
+from lens_pictures.ratio_plot import RatioErrors, plot_error_vs_ratio
 
 SYNTHETIC_FOLDER = "lens_views"
 EVENT_STAGES = {"scene": "scene", "nerf": "nerf_train", "lens": "poses", "render": "render",

@@ -230,7 +230,7 @@ def _build_main() -> LensGroup:
         lazy_commands={
             "worker": "workers.cli:worker",
             "trainer": "workers.cli:trainer",
-            "farm": "services.cli_farm:farm",
+            "farm": "lens_client.cli:farm",
         },
     )
 

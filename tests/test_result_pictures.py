@@ -1,5 +1,6 @@
-"""Result pictures, worked by hand: the error-versus-synthetic-ratio plot and its table (lens_core.plots), and the
-contact sheet of encoded views that render jobs store (lens_core.contact_sheet.png_contact_sheet)."""
+"""Result pictures, worked by hand: the error-versus-synthetic-ratio plot and its table
+(lens_pictures.ratio_plot), and the contact sheet of encoded views that render jobs store
+(lens_core.contact_sheet.png_contact_sheet)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from PIL import Image
 
 from lens_core.contact_sheet import png_contact_sheet
 from lens_core.metrics import PoseErrors
-from lens_core.plots import RatioErrors, plot_error_vs_ratio, ratio_rows
+from lens_pictures.ratio_plot import RatioErrors, plot_error_vs_ratio, ratio_rows
 
 
 def errors(translation, rotation) -> PoseErrors:

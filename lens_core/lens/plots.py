@@ -13,12 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from lens_core.lens.cameras import estimate_up, fit_camera_plane
 from lens_core.lens.volume import DensityVolume
-from lens_core.plots import figure_png
+from lens_pictures.png import figure_png
 
 MAX_PLOTTED_POINTS = 150_000
 """Dense points drawn at most (every k-th point beyond that)."""
@@ -85,11 +84,6 @@ def points_at_camera_height(
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     height = frame.height(points)
     return points[(height >= camera_heights.min() - margin) & (height <= camera_heights.max() + margin)]
-
-
-def _png(figure: Figure, path: str | Path | None) -> bytes:
-    FigureCanvasAgg(figure)
-    return figure_png(figure, path)
 
 
 def _legend(axes) -> None:
@@ -169,7 +163,7 @@ def plot_top_down(
     axes.set_title(title)
     _legend(axes)
     figure.tight_layout()
-    return _png(figure, path)
+    return figure_png(figure, path)
 
 
 def _grid_index(volume: DensityVolume, axis: int, level: float) -> int:
@@ -235,4 +229,4 @@ def plot_density_slice(
                    f"(t_sigma = {volume.threshold:.3g})")
     _legend(axes)
     figure.tight_layout()
-    return _png(figure, path)
+    return figure_png(figure, path)

@@ -22,10 +22,10 @@ from tqdm import tqdm
 from lens_core.cameras import SceneNormalization, make_pose, quaternion_to_matrix
 from lens_core.datasets import Scene
 from lens_core.metrics import PoseErrors, pose_errors
-from lens_core.plots import figure_png
 from lens_core.regress.data import image_to_tensor
 from lens_core.regress.errors import RegressError
 from lens_core.regress.model import CoordiNet, PosePrediction
+from lens_pictures.png import figure_png
 
 
 @dataclass(frozen=True, eq=False)

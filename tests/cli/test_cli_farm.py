@@ -43,7 +43,7 @@ def test_help_names_every_command_and_option_and_imports_no_torch(farm):
     for command in ("submit", "status", "wait", "artifacts", "download", "cancel", "scenes", "compare"):
         assert command in top.stdout
     imported = {line.rsplit("|", 1)[-1].strip() for line in top.stderr.splitlines() if line.startswith("import time")}
-    assert "lens_client" in imported and "httpx" in imported
+    assert "lens_client.client" in imported and "httpx" in imported
     assert not {name for name in imported if name.split(".")[0] in ("torch", "torchvision", "celery", "fastapi")}
     from services.cli import main
 

@@ -14,7 +14,7 @@ except ImportError:  # Python 3.10
     import tomli as tomllib
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
-PACKAGES = ("lens_core", "lens_client", "services", "workers", "bench", "tests", "scripts", "deploy")
+PACKAGES = ("lens_core", "lens_client", "lens_pictures", "services", "workers", "bench", "tests", "scripts", "deploy")
 
 
 def test_every_module_runs_on_python_3_10():

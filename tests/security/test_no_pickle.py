@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from farm_servers import REPO_ROOT
 
-SOURCE_FOLDERS = ("lens_core", "services", "workers", "lens_client", "bench")
+SOURCE_FOLDERS = ("lens_core", "services", "workers", "lens_client", "lens_pictures", "bench")
 UNPICKLERS = {"pickle.load", "pickle.loads", "pickle.Unpickler", "cPickle.load", "cPickle.loads", "dill.load",
               "dill.loads", "cloudpickle.load", "cloudpickle.loads", "joblib.load", "shelve.open", "marshal.load",
               "marshal.loads", "pandas.read_pickle", "pd.read_pickle", "torch.jit.load", "jsonpickle.decode"}

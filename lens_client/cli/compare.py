@@ -8,7 +8,7 @@ from pathlib import Path
 import click
 
 from lens_client import NotFound
-from services.cli_farm.common import api_options, echo_json, farm_client, table
+from lens_client.cli.common import api_options, echo_json, farm_client, table
 
 PLOT_FILE = "error_vs_ratio.png"
 TABLE_FILE = "error_vs_ratio.json"
@@ -29,8 +29,7 @@ def compare(job_ids: tuple[str, ...], out: Path, title: str, url: str, api_key: 
     """
     import numpy as np
 
-    from lens_core.metrics import PoseErrors
-    from lens_core.plots import RatioErrors, plot_error_vs_ratio, ratio_rows
+    from lens_pictures.ratio_plot import RatioErrors, ReportedErrors, plot_error_vs_ratio, ratio_rows
 
     points = []
     with farm_client(url, api_key) as client:
@@ -43,7 +42,7 @@ def compare(job_ids: tuple[str, ...], out: Path, title: str, url: str, api_key: 
             if not metrics.get("translation_m"):
                 raise click.ClickException(f"job {job_id}: its metrics hold no test errors")
             ratio = metrics["synthetic_frames"] / max(metrics["real_frames"], 1)
-            errors = PoseErrors(np.asarray(metrics["translation_m"]), np.asarray(metrics["rotation_deg"]))
+            errors = ReportedErrors(np.asarray(metrics["translation_m"]), np.asarray(metrics["rotation_deg"]))
             points.append(RatioErrors(ratio, errors, job_id))
     out.mkdir(parents=True, exist_ok=True)
     plot_error_vs_ratio(points, path=out / PLOT_FILE, title=title)

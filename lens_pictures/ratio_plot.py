@@ -1,6 +1,7 @@
-"""Result pictures that compare runs: the localisation error against the synthetic ratio (how many LENS views
-per real training image a regressor saw). Torch-free (numpy and matplotlib's Agg canvas), so the farm's
-command-line client can draw it from downloaded metrics.
+"""The picture that compares runs: the localisation error against the synthetic ratio (how many LENS views per
+real training image a regressor saw). Torch-free (numpy and matplotlib's Agg canvas) and free of the project's
+other packages, so the embedded pipeline (`lens_core.pipeline`) and the farm's command-line client
+(`lens farm compare`, from downloaded metrics) draw the same picture.
 
     points = [RatioErrors(0.0, errors_real), RatioErrors(2.0, errors_lens)]
     plot_error_vs_ratio(points, path="error_vs_ratio.png", title="outdoor toy world")
@@ -8,19 +9,38 @@ command-line client can draw it from downloaded metrics.
 
 from __future__ import annotations
 
-import io
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from lens_core.metrics import PoseErrors
+from lens_pictures.png import figure_png
 
 QUARTILES = (25.0, 75.0)
 """The band drawn around each median: the interquartile range of the per-frame errors."""
+
+
+class FrameErrors(Protocol):
+    """Per-frame test errors of one run (`lens_core.metrics.PoseErrors` is one)."""
+
+    translation_m: np.ndarray
+    """(N,) distance between estimated and true camera centres, in metres (or the scene's unit)."""
+    rotation_deg: np.ndarray
+    """(N,) angle of the relative rotation, in degrees."""
+
+
+@dataclass(frozen=True)
+class ReportedErrors:
+    """Per-frame test errors read back from a report (for example a farm job's metrics.json)."""
+
+    translation_m: np.ndarray
+    """(N,) translation errors, metres."""
+    rotation_deg: np.ndarray
+    """(N,) rotation errors, degrees."""
 
 
 @dataclass(frozen=True)
@@ -29,7 +49,7 @@ class RatioErrors:
 
     ratio: float
     """Synthetic views per real training image (0: real images only)."""
-    errors: PoseErrors
+    errors: FrameErrors
     """Per-frame translation (m) and rotation (deg) errors on the test split."""
     label: str = ""
     """What to call the run in tables (e.g. a job id); empty for none."""
@@ -87,13 +107,3 @@ def plot_error_vs_ratio(points: Sequence[RatioErrors], path: str | Path | None =
     figure.tight_layout()
     return figure_png(figure, path)
 
-
-def figure_png(figure: Figure, path: str | Path | None = None) -> bytes:
-    """The PNG bytes of `figure`, also written to `path` (its folder created) when one is given."""
-    buffer = io.BytesIO()
-    figure.savefig(buffer, format="png")
-    png = buffer.getvalue()
-    if path is not None:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_bytes(png)
-    return png

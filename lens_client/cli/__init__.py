@@ -15,11 +15,11 @@ from __future__ import annotations
 
 import click
 
-from services.cli_farm.compare import compare
-from services.cli_farm.files import artifacts, download
-from services.cli_farm.follow import cancel, scenes, status, wait
-from services.cli_farm.localize import localize
-from services.cli_farm.submit import submit
+from lens_client.cli.compare import compare
+from lens_client.cli.files import artifacts, download
+from lens_client.cli.follow import cancel, scenes, status, wait
+from lens_client.cli.localize import localize
+from lens_client.cli.submit import submit
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

@@ -11,7 +11,7 @@ from pathlib import Path
 import click
 
 from lens_client import Localization, LocalizedImage
-from services.cli_farm.common import api_options, echo_json, farm_client, table
+from lens_client.cli.common import api_options, echo_json, farm_client, table
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".webp", ".bmp")
 CSV_COLUMNS = ("name", "x", "y", "z", "qw", "qx", "qy", "qz", "var_x", "var_y", "var_z", "var_rot_x", "var_rot_y",

@@ -9,8 +9,7 @@ import click
 from tqdm import tqdm
 
 from lens_client import Job, JobState, LensClient, Scene, WaitTimeout
-from lens_client.models import JobSummary
-from services.cli_farm.common import (
+from lens_client.cli.common import (
     EXIT_FAILED,
     EXIT_TIMEOUT,
     api_options,
@@ -22,6 +21,7 @@ from services.cli_farm.common import (
     show_progress,
     table,
 )
+from lens_client.models import JobSummary
 
 JOB_STATES = [state.value for state in JobState]
 JOB_KINDS = ["validate_scene", "nerf_train", "poses", "render", "train_regressor", "pipeline"]

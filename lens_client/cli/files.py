@@ -10,7 +10,7 @@ import click
 from tqdm import tqdm
 
 from lens_client import Artifact, ArtifactKind
-from services.cli_farm.common import (
+from lens_client.cli.common import (
     api_options,
     echo_json,
     farm_client,

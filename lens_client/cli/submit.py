@@ -12,7 +12,7 @@ from typing import Any
 import click
 
 from lens_client import LensClient, ValidationStatus, WaitTimeout
-from services.cli_farm.common import (
+from lens_client.cli.common import (
     EXIT_FAILED,
     EXIT_TIMEOUT,
     api_options,
@@ -20,7 +20,7 @@ from services.cli_farm.common import (
     farm_client,
     show_progress,
 )
-from services.cli_farm.follow import scene_text, wait_and_report, wait_options
+from lens_client.cli.follow import scene_text, wait_and_report, wait_options
 
 BACKBONES = ("efficientnet_b0", "efficientnet_b3", "mobilenet_v3_small")
 APPEARANCE_MODES = ("interpolate", "fixed", "mean")
