@@ -15,6 +15,7 @@ from lens_core.heap import keep_buffers_in_heap
 from services.db import Database
 from services.storage import ObjectStore, open_store
 from workers.files import LocalFiles
+from workers.hooks import load_chunk_hook
 from workers.metrics import WorkerMetrics
 from workers.render_cache import RenderCache
 from workers.settings import WorkerSettings
@@ -39,6 +40,8 @@ class WorkerServices:
         self.settings = settings
         self.metrics = WorkerMetrics()
         """This worker's Prometheus metrics (per process in a prefork pool: see `workers.metrics`)."""
+        self.before_chunk = load_chunk_hook(settings)
+        """Run with (job id, chunk index) before each render chunk: the test seam of `workers.hooks`."""
         self._handles: _ProcessHandles | None = None
 
     def _open(self) -> _ProcessHandles:

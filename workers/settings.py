@@ -12,7 +12,6 @@ from pydantic import Field, model_validator
 
 from services.archives import ArchiveLimits
 from services.settings import Settings
-from workers.faults import parse_faults
 
 
 class WorkerSettings(Settings):
@@ -58,16 +57,22 @@ class WorkerSettings(Settings):
     off. Workers on one host each need their own."""
     metrics_addr: str = "0.0.0.0"
     """Address the metrics port listens on (`127.0.0.1` to keep it on the host)."""
+    chunk_hook: str = Field("", pattern=r"^$|^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+    """Test seam (`workers.hooks`): `module:factory` of a hook run before each render chunk, which a test harness
+    installs; empty in production, and refused unless LENS_ENV=development."""
     fault_injection: str = ""
-    """Test-only faults (`workers.faults`): `ACTION:JOB_ID:CHUNK_INDEX,...`; refused unless LENS_ENV=development."""
+    """Rules for the fault-injection hook that tests/faults installs through `chunk_hook`
+    (`ACTION:JOB_ID:CHUNK_INDEX,...`); read by that hook only, and refused here unless LENS_ENV=development."""
 
     @model_validator(mode="after")
-    def _check_faults(self) -> WorkerSettings:
-        if self.fault_injection.strip():
-            if self.env != "development":
+    def _test_seams_only_in_development(self) -> WorkerSettings:
+        if self.env != "development":
+            if self.fault_injection.strip():
                 raise ValueError("LENS_FAULT_INJECTION: fault injection is for tests; it is refused unless "
                                  "LENS_ENV=development")
-            parse_faults(self.fault_injection)
+            if self.chunk_hook:
+                raise ValueError("LENS_CHUNK_HOOK: test hooks are for tests; they are refused unless "
+                                 "LENS_ENV=development")
         return self
 
     @property

@@ -53,9 +53,12 @@ WORKER_ENV = {
     "LENS_HEARTBEAT_INTERVAL_S": "1",
     "LENS_TORCH_THREADS": "1",
     "OMP_NUM_THREADS": "1",
+    "LENS_CHUNK_HOOK": "faultinjection:chunk_hook",
+    "PYTHONPATH": str(Path(__file__).resolve().parent),
 }
 """Worker settings of the fault farm: a chunk whose worker is silent for 3 s (its lease, renewed every 0.75 s) is
-handed on within 0.5 s more."""
+handed on within 0.5 s more. The workers install this folder's fault injection (faultinjection.py) as their chunk
+hook; it does nothing until a test arms `LENS_FAULT_INJECTION`."""
 VIEW_WIDTH, VIEW_HEIGHT = 96, 72
 """Render size of the fault tests' views: about 0.1 s per view with the tiny NeRF-W, so a test can stop a
 worker in the middle of a chunk."""

@@ -42,7 +42,7 @@ from services.storage.keys import (
     views_prefix,
 )
 from services.storage.manifest import write_manifest
-from workers import faults, jobstate
+from workers import jobstate
 from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason, transient_reason
 from workers.job_requests import checkpoint_location, poses_location, render_settings
 from workers.leases import LeaseKeeper
@@ -286,7 +286,7 @@ def render_chunk(ctx: JobContext) -> Outcome:
     """Render the chunk's views that are not stored yet, counting each one (and seeing a cancel) as it lands."""
     began = time.time()
     chunk, store, metrics = ctx.chunk, ctx.store, ctx.services.metrics
-    faults.before_chunk(ctx.settings, ctx.job_id, chunk.index)
+    ctx.services.before_chunk(ctx.job_id, chunk.index)
     timer = time.perf_counter()
     query = ctx.services.queries.get(render_query_key(ctx.job_id))
     renderer = ctx.services.renderers.get(checkpoint_location(ctx.job, store))

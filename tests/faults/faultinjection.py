@@ -1,4 +1,6 @@
-"""Test-only fault injection: make chosen render chunks kill their worker or raise, in real worker processes.
+"""Fault injection for the fault tests: make chosen render chunks kill their worker or raise, in real worker
+processes. A test seam, not production code: the fault farm (faultfarm.py) installs it in its workers through
+`LENS_CHUNK_HOOK=faultinjection:chunk_hook` (`workers.hooks`) with this folder on their PYTHONPATH.
 
 `LENS_FAULT_INJECTION` holds comma-separated rules `ACTION:JOB_ID:CHUNK_INDEX`:
 
@@ -6,9 +8,9 @@
   worker: a driver crash, an out-of-memory kill);
 - `raise`: the task raises `InjectedFault` there (a chunk that always fails with a bug).
 
-The setting is honoured only with `LENS_ENV=development` and refused at start in production
-(`workers.settings.WorkerSettings`), so a deployed farm can never run it. The fault tests (tests/faults) start
-workers with it to check that poison chunks fail their job after the attempt cap without stopping other jobs.
+`WorkerSettings` refuses both variables unless `LENS_ENV=development`, so a deployed farm can never run it. The
+fault tests start workers with it to check that poison chunks fail their job after the attempt cap without
+stopping other jobs.
 """
 
 from __future__ import annotations
@@ -16,10 +18,10 @@ from __future__ import annotations
 import os
 import signal
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
-if TYPE_CHECKING:
-    from workers.settings import WorkerSettings
+from workers.hooks import ChunkHook
+from workers.settings import WorkerSettings
 
 FaultAction = Literal["kill", "raise"]
 ACTIONS: tuple[FaultAction, ...] = ("kill", "raise")
@@ -55,12 +57,18 @@ def parse_faults(text: str) -> tuple[FaultRule, ...]:
     return tuple(rules)
 
 
-def before_chunk(settings: WorkerSettings, job_id: str, chunk_index: int) -> None:
-    """Apply the first rule naming this chunk, if any (only in development; production refuses the setting)."""
-    if not settings.fault_injection or settings.env != "development":
-        return
+def chunk_hook(settings: WorkerSettings) -> ChunkHook:
+    """The `workers.hooks` factory: a hook applying the first rule of `settings.fault_injection` that names the
+    chunk, if any (the rules are parsed here, at worker start)."""
+    rules: dict[tuple[str, int], FaultAction] = {}
     for rule in parse_faults(settings.fault_injection):
-        if rule.job_id == job_id and rule.chunk_index == chunk_index:
-            if rule.action == "kill":
-                os.kill(os.getpid(), signal.SIGKILL)
+        rules.setdefault((rule.job_id, rule.chunk_index), rule.action)
+
+    def before_chunk(job_id: str, chunk_index: int) -> None:
+        action = rules.get((job_id, chunk_index))
+        if action == "kill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        if action is not None:
             raise InjectedFault(f"injected fault in render chunk {chunk_index} of job {job_id}")
+
+    return before_chunk
