@@ -69,17 +69,17 @@ from lens_core.cameras import make_pose
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.images import ImageArray
 from lens_core.datasets.toyworld import ToyWorld, make_world
-from lens_core.lens.cameras import VirtualCameraError
 from lens_core.lens.coverage import nearest_camera_distances, nearest_camera_statistics
 from lens_core.lens.plan import LensPlan, plan_virtual_views
 from lens_core.lens.presets import lens_preset
 from lens_core.lens.statistics import paired_bootstrap_reduction, seed_spread
+from lens_core.lens.virtual_cameras import VirtualCameraError
 from lens_core.lens.volume import DensityVolume, DensityVolumeError, build_density_volume, occupancy_agreement
 from lens_core.metrics import PoseErrors, pose_errors
 from lens_core.nerf.checkpoint import load_checkpoint
 from lens_core.nerf.config import preset as nerf_preset
-from lens_core.nerf.renderer import NerfRenderer, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
+from lens_core.nerf.view_renderer import NerfRenderer, iter_pose_query, scene_sigma_fn
 from lens_core.regress.config import RegressConfig, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor

@@ -18,8 +18,8 @@ import torch
 from lens_core.datasets import Scene, load_scene
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.loss import psnr
-from lens_core.nerf.renderer import NerfRenderer
 from lens_core.nerf.train import Trainer
+from lens_core.nerf.view_renderer import NerfRenderer
 
 REPO = Path(__file__).resolve().parents[1]
 RESULTS = REPO / "bench" / "results"

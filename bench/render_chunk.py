@@ -83,7 +83,7 @@ def child(checkpoint: Path, variant: Variant, views: int, out: Path) -> None:
     from farm_scaling import toy_scene
 
     from lens_core.nerf.checkpoint import load_checkpoint
-    from lens_core.nerf.renderer import NerfRenderer
+    from lens_core.nerf.view_renderer import NerfRenderer
 
     torch.set_num_threads(1)
     loaded = load_checkpoint(checkpoint, device="cpu")

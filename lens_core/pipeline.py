@@ -24,13 +24,13 @@ from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
 from lens_core.events import EVENTS_FILE, EventLog, ProgressFn, nerf_budget_progress, output_items
-from lens_core.lens.cameras import virtual_camera_count
 from lens_core.lens.plan import LensPlan, plan_virtual_views, save_plan
 from lens_core.lens.presets import lens_preset
+from lens_core.lens.virtual_cameras import virtual_camera_count
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
-from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, iter_pose_query, scene_sigma_fn
 from lens_core.nerf.train import Trainer
+from lens_core.nerf.view_renderer import NerfRenderer, default_chunk_rays, iter_pose_query, scene_sigma_fn
 from lens_core.regress.config import RegressConfig, backbone_overrides, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor

@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from lens_core.nerf.renderer import default_chunk_rays
+from lens_core.nerf.view_renderer import default_chunk_rays
 
 # In a fresh process: RSS (KiB, /proc/self/statm) before, while and after a 16 MiB buffer is allocated, touched
 # and freed. 16 MiB = 4096 pages of 4 KiB, above glibc's first mmap threshold (128 KiB) and below the kept

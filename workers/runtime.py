@@ -86,7 +86,7 @@ class WorkerServices:
 
     def _load_renderer(self, checkpoint_prefix: str):
         from lens_core.nerf.checkpoint import load_checkpoint
-        from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays, default_device
+        from lens_core.nerf.view_renderer import NerfRenderer, default_chunk_rays, default_device
 
         folder = self.files.fetch_prefix(checkpoint_prefix)
         device = default_device()

@@ -41,7 +41,7 @@ class WorkerSettings(Settings):
     """Least time between two cancellation checks of a long step (CoordiNet training), seconds."""
     render_chunk_rays: int | None = Field(None, ge=64)
     """Rays per forward pass when rendering (bounds GPU memory); None: 1024 on the CPU, 8192 on CUDA
-    (`lens_core.nerf.renderer.default_chunk_rays`)."""
+    (`lens_core.nerf.view_renderer.default_chunk_rays`)."""
     keep_buffers_in_heap: bool = True
     """Raise glibc's mmap and trim thresholds in each worker process (`lens_core.heap`): torch's render buffers
     stay in the heap instead of being page-faulted in again on every forward pass."""

@@ -98,7 +98,7 @@ def render(checkpoint: Path, poses_path: Path, out_dir: Path, chunk: int, write_
     from lens_core.lens.pose_query import PoseQuery, PoseQueryError
     from lens_core.nerf.checkpoint import NerfCheckpointError, load_checkpoint
     from lens_core.nerf.nerf_pl import DEFAULT_FAR, DEFAULT_NEAR, import_nerf_pl
-    from lens_core.nerf.renderer import NerfRenderer, default_device, iter_pose_query
+    from lens_core.nerf.view_renderer import NerfRenderer, default_device, iter_pose_query
 
     device = device or str(default_device())
     try:

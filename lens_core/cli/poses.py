@@ -45,7 +45,7 @@ def checkpoint_sigma_fn(path: Path) -> SigmaFn:
     """The static density of a NeRF-W checkpoint, in scene coordinates (lens_core.nerf)."""
     try:
         from lens_core.nerf.checkpoint import NerfCheckpointError, load_checkpoint
-        from lens_core.nerf.renderer import default_device, scene_sigma_fn
+        from lens_core.nerf.view_renderer import default_device, scene_sigma_fn
     except ImportError as exc:
         raise click.ClickException(f"{path}: NeRF checkpoint support not installed ({exc})") from None
     try:

@@ -4,7 +4,11 @@ Everything works in scene coordinates through a density callback
 `sigma_fn(points (N, 3)) -> (N,) density per scene unit`; config distances are metres.
 """
 
-from lens_core.lens.cameras import (
+from lens_core.lens.plan import LensPlan, PlanFiles, plan_virtual_views, save_plan
+from lens_core.lens.plots import plot_density_slice, plot_top_down
+from lens_core.lens.pose_query import AppearanceSpec, PoseQuery, PoseQueryError, appearance_plan
+from lens_core.lens.presets import PRESET_NAMES, LensConfig, LensConfigError, lens_preset, parse_override
+from lens_core.lens.virtual_cameras import (
     CameraPlane,
     CandidateGrid,
     PrunedCandidates,
@@ -21,10 +25,6 @@ from lens_core.lens.cameras import (
     select_uniform,
     virtual_camera_count,
 )
-from lens_core.lens.plan import LensPlan, PlanFiles, plan_virtual_views, save_plan
-from lens_core.lens.plots import plot_density_slice, plot_top_down
-from lens_core.lens.pose_query import AppearanceSpec, PoseQuery, PoseQueryError, appearance_plan
-from lens_core.lens.presets import PRESET_NAMES, LensConfig, LensConfigError, lens_preset, parse_override
 from lens_core.lens.volume import (
     DensityVolume,
     DensityVolumeConfig,

@@ -18,10 +18,15 @@ import numpy as np
 from lens_core.cameras import SceneNormalization
 from lens_core.datasets import Scene
 from lens_core.datasets.cambridge import write_cambridge_txt
-from lens_core.lens.cameras import VirtualCameraError, VirtualCameras, generate_virtual_cameras, virtual_camera_count
 from lens_core.lens.plots import plot_density_slice, plot_top_down
 from lens_core.lens.pose_query import PoseQuery, appearance_plan
 from lens_core.lens.presets import LensConfig
+from lens_core.lens.virtual_cameras import (
+    VirtualCameraError,
+    VirtualCameras,
+    generate_virtual_cameras,
+    virtual_camera_count,
+)
 from lens_core.lens.volume import DensityVolume, SigmaFn, build_density_volume
 
 POSE_QUERY_FILE = "pose_query.json"

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
-from lens_core.lens.cameras import estimate_up, fit_camera_plane
+from lens_core.lens.virtual_cameras import estimate_up, fit_camera_plane
 from lens_core.lens.volume import DensityVolume
 from lens_pictures.png import figure_png
 

@@ -17,7 +17,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from lens_core.lens.cameras import VirtualCameraConfig
+from lens_core.lens.virtual_cameras import VirtualCameraConfig
 from lens_core.lens.volume import DensityVolumeConfig
 
 PRESET_NAMES = ("outdoor", "indoor")

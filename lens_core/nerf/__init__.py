@@ -13,5 +13,5 @@ One role per module (import them directly; this package imports nothing heavy it
 - bounds: SceneBounds (normalisation, near/far, grid box) fitted to a scene.
 - train: Trainer / train_nerf (batches, checkpoints, resume, held-out PSNR).
 - checkpoint: safetensors + JSON checkpoints; nerf_pl: import of nerf_pl Lightning checkpoints.
-- renderer: NerfRenderer / render_views (static scene, any appearance mix), scene_sigma_fn.
+- view_renderer: NerfRenderer / render_views (static scene, any appearance mix), scene_sigma_fn.
 """

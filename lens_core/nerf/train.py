@@ -37,7 +37,7 @@ from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.loss import NerfWLoss, nerfw_loss, psnr
 from lens_core.nerf.model import NerfW
 from lens_core.nerf.rays import RayBatch
-from lens_core.nerf.renderer import NerfRenderer, default_device
+from lens_core.nerf.view_renderer import NerfRenderer, default_device
 
 
 @dataclass

@@ -8,7 +8,7 @@ from lens_analytic import AnalyticField
 
 from lens_core.cameras import SceneNormalization
 from lens_core.lens import DensityVolume, DensityVolumeConfig, DensityVolumeError, build_density_volume
-from lens_core.lens.cameras import candidate_grid, prune_candidates
+from lens_core.lens.virtual_cameras import candidate_grid, prune_candidates
 from lens_core.lens.volume import camera_box, grow_box, occupancy_agreement, volume_grid
 
 # Two cameras: B = [(0, 0, 0), (2, 1, 1)].

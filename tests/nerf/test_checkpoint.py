@@ -10,8 +10,8 @@ import torch
 from lens_core.cameras import Intrinsics
 from lens_core.nerf.checkpoint import NerfCheckpointError, load_checkpoint, save_checkpoint
 from lens_core.nerf.nerf_pl import import_nerf_pl
-from lens_core.nerf.renderer import NerfRenderer
 from lens_core.nerf.train import Trainer
+from lens_core.nerf.view_renderer import NerfRenderer
 
 
 class CreatesFileWhenUnpickled:

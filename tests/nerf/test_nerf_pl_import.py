@@ -11,7 +11,7 @@ from torch.nn import functional as F
 from lens_core.cameras import Intrinsics, look_at
 from lens_core.nerf.checkpoint import NerfCheckpointError
 from lens_core.nerf.nerf_pl import import_nerf_pl
-from lens_core.nerf.renderer import NerfRenderer
+from lens_core.nerf.view_renderer import NerfRenderer
 
 N_VOCAB = 5
 

@@ -6,8 +6,8 @@ import torch
 
 from lens_core.cameras import Intrinsics
 from lens_core.nerf.occupancy import OccupancyGrid
-from lens_core.nerf.renderer import NerfRenderer
 from lens_core.nerf.train import Trainer
+from lens_core.nerf.view_renderer import NerfRenderer
 
 BOX = (-1.0, -1.0, -1.0, 1.0, 1.0, 1.0)
 

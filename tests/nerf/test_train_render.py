@@ -7,7 +7,8 @@ import torch
 from lens_core.cameras import Intrinsics
 from lens_core.nerf.checkpoint import load_checkpoint
 from lens_core.nerf.loss import nerfw_loss
-from lens_core.nerf.renderer import (
+from lens_core.nerf.train import Trainer
+from lens_core.nerf.view_renderer import (
     NerfRenderer,
     interpolated_appearance,
     random_interpolation,
@@ -15,7 +16,6 @@ from lens_core.nerf.renderer import (
     scene_sigma_fn,
     single_appearance,
 )
-from lens_core.nerf.train import Trainer
 
 
 @pytest.mark.parametrize(("strategy", "encoding"),

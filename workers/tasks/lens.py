@@ -60,7 +60,7 @@ def poses(ctx: JobContext) -> Outcome:
     """Progress: 0 of 1 while planning, 1 of 1 once the plan is stored."""
     from lens_core.lens import plan_virtual_views, save_plan
     from lens_core.nerf.checkpoint import load_checkpoint
-    from lens_core.nerf.renderer import default_device, scene_sigma_fn
+    from lens_core.nerf.view_renderer import default_device, scene_sigma_fn
 
     selection = pose_selection(ctx.job)
     folder = ctx.services.files.fetch_prefix(checkpoint_location(ctx.job, ctx.store))
