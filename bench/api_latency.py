@@ -33,8 +33,10 @@ import sys
 import tempfile
 import time
 import zipfile
+from collections.abc import Awaitable, Callable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 
@@ -143,15 +145,41 @@ class HttpxClient:
 CLIENTS = {"raw": RawClient, "httpx": HttpxClient}
 
 
+async def start_line(open_client: Callable[[], Any], shares: Sequence[Any], warmup: int,
+                     timed: Callable[[Any, Any, float], Awaitable[None]]) -> float:
+    """One client per share: each opens its HTTP client (`open_client()`), sends `warmup` untimed requests and waits
+    for the others; then all start together and run `timed(http, share, start)`. The seconds from that start to the
+    last client's end."""
+    warmed = 0
+    start = 0.0
+    all_warm, go = asyncio.Event(), asyncio.Event()  # every client warmed up; then they start together
+
+    async def client(share: Any) -> None:
+        nonlocal warmed
+        async with open_client() as http:
+            for _ in range(warmup):
+                await http.post()
+            warmed += 1
+            if warmed == len(shares):
+                all_warm.set()
+            await go.wait()
+            await timed(http, share, start)
+
+    tasks = [asyncio.create_task(client(share)) for share in shares]
+    await all_warm.wait()
+    start = time.perf_counter()
+    go.set()
+    await asyncio.gather(*tasks)
+    return time.perf_counter() - start
+
+
 async def drive(
     base_url: str, key: str, body: dict, args: argparse.Namespace, rate: float | None
 ) -> tuple[list[float], int, float]:
     """(latencies in ms, error count, timed seconds) of `args.requests` submissions spread over `args.clients`."""
-    clients, requests, warmup = args.clients, args.requests, args.warmup
+    clients, requests = args.clients, args.requests
     latencies: list[float] = []
     errors = 0
-    warmed = 0
-    all_warm, go = asyncio.Event(), asyncio.Event()  # every client warmed up; then they start together
     # Paced: one Poisson arrival process at `rate` for the whole run, dealt to the clients in turn.
     rng = random.Random(0)
     arrivals, t = [], 0.0
@@ -160,29 +188,19 @@ async def drive(
         arrivals.append(t)
     shares = [arrivals[i::clients] for i in range(clients)]
 
-    async def client(offsets: list[float]) -> None:
-        nonlocal errors, warmed
-        async with CLIENTS[args.client](base_url, "/v1/jobs", key, body) as http:
-            for _ in range(warmup):
-                await http.post()
-            warmed += 1
-            if warmed == clients:
-                all_warm.set()
-            await go.wait()
-            for offset in offsets:
-                if rate is not None:
-                    await asyncio.sleep(max(0.0, start + offset - time.perf_counter()))
-                sent = start + offset if rate is not None else time.perf_counter()
-                status, _ = await http.post()
-                latencies.append((time.perf_counter() - sent) * 1000)
-                errors += status != 202
+    async def timed(http, offsets: list[float], start: float) -> None:
+        nonlocal errors
+        for offset in offsets:
+            if rate is not None:
+                await asyncio.sleep(max(0.0, start + offset - time.perf_counter()))
+            sent = start + offset if rate is not None else time.perf_counter()
+            status, _ = await http.post()
+            latencies.append((time.perf_counter() - sent) * 1000)
+            errors += status != 202
 
-    tasks = [asyncio.create_task(client(share)) for share in shares]
-    await all_warm.wait()
-    start = time.perf_counter()
-    go.set()
-    await asyncio.gather(*tasks)
-    return latencies, errors, time.perf_counter() - start
+    elapsed = await start_line(lambda: CLIENTS[args.client](base_url, "/v1/jobs", key, body), shares, args.warmup,
+                               timed)
+    return latencies, errors, elapsed
 
 
 def measure(backend: str, server_workers: int, args: argparse.Namespace, workdir: Path) -> list[Row]:

@@ -38,7 +38,7 @@ REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT / "tests" / "api"))
 sys.path.insert(0, str(REPO_ROOT / "bench"))
 
-from api_latency import RawClient, percentile  # noqa: E402
+from api_latency import RawClient, percentile, start_line  # noqa: E402
 from farm_servers import ApiServer  # noqa: E402
 
 from services.storage import LocalStore  # noqa: E402
@@ -105,31 +105,18 @@ async def drive(base_url: str, path: str, key: str, png: bytes, clients: int, re
                 warmup: int) -> tuple[list[float], int, float]:
     latencies: list[float] = []
     errors = 0
-    warmed = 0
-    all_warm, go = asyncio.Event(), asyncio.Event()  # every client warmed up; then they start together
     shares = [requests // clients + (i < requests % clients) for i in range(clients)]
 
-    async def client(count: int) -> None:
-        nonlocal errors, warmed
-        async with ImageClient(base_url, path, key, png) as http:
-            for _ in range(warmup):
-                await http.post()
-            warmed += 1
-            if warmed == clients:
-                all_warm.set()
-            await go.wait()
-            for _ in range(count):
-                sent = time.perf_counter()
-                status, _ = await http.post()
-                latencies.append((time.perf_counter() - sent) * 1000)
-                errors += status != 200
+    async def timed(http, count: int, start: float) -> None:
+        nonlocal errors
+        for _ in range(count):
+            sent = time.perf_counter()
+            status, _ = await http.post()
+            latencies.append((time.perf_counter() - sent) * 1000)
+            errors += status != 200
 
-    tasks = [asyncio.create_task(client(share)) for share in shares]
-    await all_warm.wait()
-    start = time.perf_counter()
-    go.set()
-    await asyncio.gather(*tasks)
-    return latencies, errors, time.perf_counter() - start
+    elapsed = await start_line(lambda: ImageClient(base_url, path, key, png), shares, warmup, timed)
+    return latencies, errors, elapsed
 
 
 def main() -> None:

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import io
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from lens_pictures.png import png_bytes, to_uint8
 
 MIN_TILE_WIDTH = 160
 """Contact sheets enlarge smaller images to at least this many pixels wide (16 renders of 40x30 made a
@@ -44,22 +45,6 @@ def contact_sheet(
     return sheet
 
 
-def to_uint8(image: np.ndarray) -> np.ndarray:
-    """Float [0, 1] or uint8 (H, W, 3) -> uint8 (H, W, 3)."""
-    image = np.asarray(image)
-    if image.dtype == np.uint8:
-        return image[..., :3]
-    return (np.clip(image[..., :3], 0.0, 1.0) * 255 + 0.5).astype(np.uint8)
-
-
-def save_png(image: np.ndarray, path: str | Path) -> Path:
-    """Write a float [0, 1] or uint8 (H, W, 3) image as PNG, creating the folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    Image.fromarray(to_uint8(image)).save(path)
-    return path
-
-
 def png_contact_sheet(pngs: Sequence[bytes], columns: int = 4, tile_width: int = 160, gap: int = 2) -> bytes:
     """A contact sheet of encoded images (PNG or JPEG bytes) as PNG bytes, each tile scaled to `tile_width`
     pixels wide (aspect kept), so a sheet of large renders stays small."""
@@ -73,6 +58,4 @@ def png_contact_sheet(pngs: Sequence[bytes], columns: int = 4, tile_width: int =
             rgb = image.convert("RGB")
         height = max(1, round(rgb.height * tile_width / rgb.width))
         tiles.append(np.asarray(rgb.resize((tile_width, height), Image.BILINEAR)))  # (h, tile_width, 3) uint8
-    buffer = io.BytesIO()
-    Image.fromarray(contact_sheet(tiles, columns=columns, gap=gap, min_tile_width=1)).save(buffer, format="PNG")
-    return buffer.getvalue()
+    return png_bytes(contact_sheet(tiles, columns=columns, gap=gap, min_tile_width=1))

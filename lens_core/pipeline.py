@@ -19,7 +19,7 @@ from pathlib import Path
 import torch
 
 from lens_core.config_checks import require_positive
-from lens_core.contact_sheet import contact_sheet, save_png
+from lens_core.contact_sheet import contact_sheet
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
@@ -35,6 +35,7 @@ from lens_core.regress.config import RegressConfig, backbone_overrides, regress_
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.train import train_regressor
 from lens_core.regress.weights import ensure_pretrained_weights
+from lens_pictures.png import save_png
 from lens_pictures.ratio_plot import RatioErrors, plot_error_vs_ratio
 
 SYNTHETIC_FOLDER = "lens_views"

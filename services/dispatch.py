@@ -19,6 +19,21 @@ def broker_transport_options(key_prefix: str = "", connect_timeout_s: float = 2.
     return options
 
 
+def send_task(celery: Celery, task: TaskName, payload: BaseModel, task_id: str, priority: int = 5,
+              headers: dict | None = None):
+    """Send `task` by name to the queue it maps to, `payload` (ids only) as its keyword arguments, at the job's
+    `priority` (0-9, higher first); the AsyncResult. The API's `Dispatcher` and the workers' `JobContext` send
+    through this one function."""
+    return celery.send_task(
+        task.value,
+        kwargs=payload.model_dump(mode="json"),
+        task_id=task_id,
+        queue=TASK_QUEUES[task].value,
+        priority=celery_priority(priority),
+        **({"headers": headers} if headers else {}),
+    )
+
+
 class DispatchError(RuntimeError):
     """The broker could not take the task."""
 
@@ -41,13 +56,7 @@ class Dispatcher:
     def send(self, task: TaskName, payload: BaseModel, task_id: str, priority: int = 5) -> str:
         """Send `task` with `payload` as its keyword arguments; the task id. DispatchError when the broker fails."""
         try:
-            result = self.celery.send_task(
-                task.value,
-                kwargs=payload.model_dump(mode="json"),
-                task_id=task_id,
-                queue=TASK_QUEUES[task].value,
-                priority=celery_priority(priority),
-            )
+            result = send_task(self.celery, task, payload, task_id, priority)
         except Exception as exc:  # kombu raises many transport-specific types
             raise DispatchError(f"broker {self._safe_url()}: could not send {task.value}: {exc}") from exc
         return result.id

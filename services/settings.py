@@ -12,6 +12,8 @@ from typing import Literal
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from services.archives import ArchiveLimits
+
 DEFAULT_SECRET = "lens-development-secret-do-not-use-in-production"
 """The development secret; production refuses to start with it."""
 MIN_PRODUCTION_SECRET_LENGTH = 32
@@ -115,6 +117,16 @@ class Settings(BaseSettings):
     def resolved_storage_url(self) -> str:
         """The object store URL, the local default filled in."""
         return self.storage_url or (self.data_dir / "storage").resolve().as_uri()
+
+    @property
+    def archive_limits(self) -> ArchiveLimits:
+        """Limits of a scene archive: checked by the API on upload, applied again while a worker extracts it."""
+        return ArchiveLimits(
+            max_members=self.max_archive_members,
+            max_uncompressed_bytes=self.max_archive_uncompressed_bytes,
+            max_compression_ratio=self.max_compression_ratio,
+            max_image_pixels=self.max_image_pixels,
+        )
 
 
 def load_settings() -> Settings:

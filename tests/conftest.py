@@ -46,7 +46,8 @@ def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     if before is None or after is None or after <= before:
         return
     written = "\n".join(sorted(after - before))
-    session.config.get_terminal_writer().line(f"\ntests wrote into the checkout (use tmp_path):\n{written}", red=True)
+    message = f"tests wrote into the checkout (use tmp_path), or it was edited during the run:\n{written}"
+    session.config.get_terminal_writer().line(f"\n{message}", red=True)
     session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 

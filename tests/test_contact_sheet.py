@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from lens_core.contact_sheet import contact_sheet, to_uint8
+from lens_core.contact_sheet import contact_sheet
+from lens_pictures.png import to_uint8
 
 
 def test_layout_by_hand():

@@ -33,15 +33,14 @@ from sqlalchemy.orm import Session
 
 from services.contracts import (
     PIPELINE_STAGES,
-    TASK_QUEUES,
     TERMINAL_STATES,
     JobKind,
     JobPayload,
     JobState,
     TaskName,
-    celery_priority,
 )
 from services.db import Scene, utcnow
+from services.dispatch import send_task
 from services.storage import ObjectNotFound, ObjectStore, StorageError
 from services.storage.keys import job_manifest_key, job_prefix
 from services.storage.manifest import write_manifest
@@ -258,14 +257,7 @@ class JobContext:
     def send(self, task: TaskName, payload: BaseModel, task_id: str) -> None:
         """Send `task` (ids only) to its queue at the job's priority."""
         priority = self.job.priority if self.job is not None else 5
-        self.task.app.send_task(
-            task.value,
-            kwargs=payload.model_dump(mode="json"),
-            task_id=task_id,
-            queue=TASK_QUEUES[task].value,
-            priority=celery_priority(priority),
-            headers={SENT_AT_HEADER: time.time()},
-        )
+        send_task(self.task.app, task, payload, task_id, priority, headers={SENT_AT_HEADER: time.time()})
 
     def info(self, message: str) -> None:
         log.info("job %s %s: %s", self.job_id, self.stage or self.task.name, message)

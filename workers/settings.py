@@ -10,7 +10,6 @@ from pathlib import Path
 
 from pydantic import Field, model_validator
 
-from services.archives import ArchiveLimits
 from services.settings import Settings
 
 
@@ -79,16 +78,6 @@ class WorkerSettings(Settings):
     def resolved_cache_dir(self) -> Path:
         """The local cache folder, the default filled in."""
         return (self.cache_dir or self.data_dir / "worker-cache").resolve()
-
-    @property
-    def archive_limits(self) -> ArchiveLimits:
-        """Limits applied again while a worker extracts a scene archive."""
-        return ArchiveLimits(
-            max_members=self.max_archive_members,
-            max_uncompressed_bytes=self.max_archive_uncompressed_bytes,
-            max_compression_ratio=self.max_compression_ratio,
-            max_image_pixels=self.max_image_pixels,
-        )
 
 
 def load_worker_settings() -> WorkerSettings:

@@ -44,7 +44,6 @@ from collections.abc import Sequence
 from pathlib import Path, PurePosixPath
 
 import numpy as np
-from PIL import Image
 from tqdm import tqdm
 
 from lens_core.cameras import Distortion, Intrinsics, check_poses, opencv_to_opengl, opengl_to_opencv
@@ -52,6 +51,7 @@ from lens_core.cameras.rotations import is_rotation
 from lens_core.datasets.errors import SceneFormatError
 from lens_core.datasets.images import ImageFiles, image_size
 from lens_core.datasets.scene import SPLITS, Scene
+from lens_pictures.png import save_png
 
 FORMAT = "nerfstudio"
 TRANSFORMS_FILE = "transforms.json"
@@ -375,11 +375,6 @@ def _output_name(name: str, suffix: str) -> PurePosixPath:
     return relative.with_suffix(suffix)
 
 
-def _save_png(image: np.ndarray, target: Path) -> None:
-    pixels = np.clip(np.round(np.asarray(image, dtype=np.float64) * 255.0), 0, 255).astype(np.uint8)  # (H, W, 3)
-    Image.fromarray(pixels).save(target)
-
-
 def write_nerfstudio(
     scene: Scene, destination: str | Path, *, copy_images: bool = False, show_progress: bool = True
 ) -> Path:
@@ -407,7 +402,7 @@ def write_nerfstudio(
             target = folder / outputs[i]
             target.parent.mkdir(parents=True, exist_ok=True)
             if files is None:
-                _save_png(scene.image(i), target)
+                save_png(scene.image(i), target)
             elif not (target.exists() and os.path.samefile(files[i], target)):
                 shutil.copy2(files[i], target)
         names = [output.as_posix() for output in outputs]

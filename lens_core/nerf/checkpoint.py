@@ -13,16 +13,15 @@ The model is rebuilt from these files alone. kwea123/nerf_pl Lightning checkpoin
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
-from lens_core.checkpoint_metadata import read_metadata_json
+from lens_core import checkpoint_files
+from lens_core.checkpoint_files import read_metadata_json, write_atomic
 from lens_core.nerf.bounds import SceneBounds
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.model import NerfW
@@ -82,10 +81,10 @@ def save_checkpoint(
     folder = Path(path)
     folder.mkdir(parents=True, exist_ok=True)
     tensors = {name: value.detach().cpu().contiguous() for name, value in model.state_dict().items()}
-    _atomic(folder / WEIGHTS_FILE, lambda tmp: save_file(tensors, str(tmp)))
+    write_atomic(folder / WEIGHTS_FILE, lambda tmp: save_file(tensors, str(tmp)))
     if train_state is not None and train_state.tensors:
         state = {name: value.detach().cpu().contiguous() for name, value in train_state.tensors.items()}
-        _atomic(folder / TRAIN_STATE_FILE, lambda tmp: save_file(state, str(tmp)))
+        write_atomic(folder / TRAIN_STATE_FILE, lambda tmp: save_file(state, str(tmp)))
     metadata: dict[str, Any] = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
@@ -98,23 +97,15 @@ def save_checkpoint(
         "step": 0 if train_state is None else train_state.step,
         "train": None if train_state is None else {"elapsed_s": train_state.elapsed_s, "history": train_state.history},
     }
-    _atomic(folder / METADATA_FILE, lambda tmp: tmp.write_text(json.dumps(metadata, indent=2)))
+    write_atomic(folder / METADATA_FILE, lambda tmp: tmp.write_text(json.dumps(metadata, indent=2)))
     return folder
 
 
 def checkpoint_folder(path: str | Path) -> Path:
     """The checkpoint folder for `path` (the folder, or its checkpoint.json / model.safetensors)."""
-    path = Path(path)
-    if path.is_file() and path.name in (METADATA_FILE, WEIGHTS_FILE):
-        path = path.parent
-    if not path.exists():
-        raise NerfCheckpointError(path, "no such file or folder")
-    if not path.is_dir() or not (path / METADATA_FILE).is_file():
-        hint = " (a kwea123/nerf_pl .ckpt file is read with `import_nerf_pl`)" if path.suffix == ".ckpt" else ""
-        raise NerfCheckpointError(
-            path, f"not a LENS NeRF checkpoint: expected a folder with {METADATA_FILE} and {WEIGHTS_FILE}{hint}"
-        )
-    return path
+    hint = " (a kwea123/nerf_pl .ckpt file is read with `import_nerf_pl`)" if Path(path).suffix == ".ckpt" else ""
+    return checkpoint_files.checkpoint_folder(path, METADATA_FILE, WEIGHTS_FILE, "LENS NeRF", NerfCheckpointError,
+                                              hint)
 
 
 def read_metadata(path: str | Path) -> dict[str, Any]:
@@ -144,29 +135,13 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Loa
 
 def load_weights(model: NerfW, weights_path: Path) -> None:
     """Load a safetensors state dict into `model`, naming missing, unexpected or mis-shaped tensors."""
-    tensors = read_safetensors(weights_path)
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    if missing or unexpected:
-        raise NerfCheckpointError(weights_path, f"tensors do not match the config: missing {missing[:5]}, "
-                                                f"unexpected {unexpected[:5]}")
-    for name, value in tensors.items():
-        if value.shape != expected[name].shape:
-            raise NerfCheckpointError(
-                weights_path, f"{name}: shape {tuple(value.shape)} does not match {tuple(expected[name].shape)}"
-            )
-    model.load_state_dict(tensors)
+    checkpoint_files.load_matching_state(model, read_safetensors(weights_path), weights_path, NerfCheckpointError,
+                                         "tensors do not match the config")
 
 
 def read_safetensors(path: Path) -> dict[str, torch.Tensor]:
     """All tensors of a safetensors file (no code runs while reading)."""
-    if not path.is_file():
-        raise NerfCheckpointError(path, "file missing")
-    try:
-        return load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise NerfCheckpointError(path, f"not a readable safetensors file: {exc}") from None
+    return checkpoint_files.read_safetensors(path, NerfCheckpointError)
 
 
 def load_train_state(path: str | Path) -> TrainState | None:
@@ -181,8 +156,3 @@ def load_train_state(path: str | Path) -> TrainState | None:
         tensors=read_safetensors(folder / TRAIN_STATE_FILE), history=list(train.get("history", [])),
     )
 
-
-def _atomic(target: Path, write) -> None:
-    tmp = target.with_name(target.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, target)

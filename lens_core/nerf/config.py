@@ -21,7 +21,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from lens_core.config_checks import require_non_negative, require_positive
+from lens_core.config_checks import build_section, require_non_negative, require_positive
 
 PRESETS = ("paper", "fast", "cpu")
 
@@ -248,7 +248,7 @@ class NerfConfig:
             "autocast_bf16": bool(data.get("autocast_bf16", False)),
         }
         for name, kind in parts.items():
-            kwargs[name] = _build(kind, data.get(name, {}), name)
+            kwargs[name] = build_section(kind, data.get(name, {}), name)
         return cls(**kwargs)
 
     def replace(self, **sections: Any) -> NerfConfig:
@@ -275,13 +275,3 @@ def preset(name: str) -> NerfConfig:
         )
     raise ValueError(f"preset: unknown preset {name!r}, expected one of {PRESETS}")
 
-
-def _build(kind: type, values: Any, where: str) -> Any:
-    if not isinstance(values, dict):
-        raise ValueError(f"config.{where}: expected an object, got {type(values).__name__}")
-    names = {f.name for f in dataclasses.fields(kind)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"config.{where}: unknown key(s) {unknown}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-    return kind(**values)

@@ -11,18 +11,16 @@ Files in the checkpoint folder:
 from __future__ import annotations
 
 import json
-import os
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors.torch import save_file
 
+from lens_core import checkpoint_files
 from lens_core.cameras import SceneNormalization
-from lens_core.checkpoint_metadata import read_metadata_json
+from lens_core.checkpoint_files import read_metadata_json, write_atomic
 from lens_core.regress.config import RegressConfig
 from lens_core.regress.errors import RegressError
 from lens_core.regress.evaluate import PoseRegressor
@@ -70,11 +68,11 @@ def save_checkpoint(
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     weights = {name: value.detach().cpu().contiguous() for name, value in regressor.model.state_dict().items()}
-    _atomic(folder / WEIGHTS_FILE, lambda tmp: save_file(weights, str(tmp)))
+    write_atomic(folder / WEIGHTS_FILE, lambda tmp: save_file(weights, str(tmp)))
     groups = None
     if optimizer is not None:
         tensors, groups = _flatten_optimizer(optimizer)
-        _atomic(folder / OPTIMIZER_FILE, lambda tmp: save_file(tensors, str(tmp)))
+        write_atomic(folder / OPTIMIZER_FILE, lambda tmp: save_file(tensors, str(tmp)))
     metadata = {
         "format": FORMAT,
         "version": FORMAT_VERSION,
@@ -88,22 +86,13 @@ def save_checkpoint(
         "evaluation": evaluation,
         "optimizer_groups": groups,
     }
-    _atomic(folder / METADATA_FILE, lambda tmp: tmp.write_text(json.dumps(metadata, indent=2)))
+    write_atomic(folder / METADATA_FILE, lambda tmp: tmp.write_text(json.dumps(metadata, indent=2)))
     return folder
 
 
 def checkpoint_folder(path: str | Path) -> Path:
     """The checkpoint folder for `path` (the folder, its regress.json or its regress.safetensors)."""
-    path = Path(path)
-    if path.is_file() and path.name in (METADATA_FILE, WEIGHTS_FILE):
-        path = path.parent
-    if not path.exists():
-        raise RegressError(path, "no such file or folder")
-    if not path.is_dir() or not (path / METADATA_FILE).is_file():
-        raise RegressError(
-            path, f"not a CoordiNet checkpoint: expected a folder with {METADATA_FILE} and {WEIGHTS_FILE}"
-        )
-    return path
+    return checkpoint_files.checkpoint_folder(path, METADATA_FILE, WEIGHTS_FILE, "CoordiNet", RegressError)
 
 
 def has_checkpoint(folder: str | Path) -> bool:
@@ -143,16 +132,8 @@ def load_regressor(path: str | Path, device: torch.device | str = "cpu") -> Pose
 
 def load_model_weights(model: CoordiNet, path: Path) -> None:
     """Load regress.safetensors into `model`, naming missing, unexpected or mis-shaped tensors."""
-    tensors = _read_safetensors(path)
-    expected = model.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    if missing or unexpected:
-        raise RegressError(path, f"tensors do not match the config: missing {missing[:4]}, unexpected {unexpected[:4]}")
-    for name, value in tensors.items():
-        if value.shape != expected[name].shape:
-            raise RegressError(path, f"{name}: shape {tuple(value.shape)} does not match {tuple(expected[name].shape)}")
-    model.load_state_dict(tensors)
+    checkpoint_files.load_matching_state(model, checkpoint_files.read_safetensors(path, RegressError), path,
+                                         RegressError, "tensors do not match the config", shown=4)
 
 
 def load_optimizer_state(optimizer: torch.optim.Optimizer, checkpoint: RegressCheckpoint) -> bool:
@@ -160,7 +141,7 @@ def load_optimizer_state(optimizer: torch.optim.Optimizer, checkpoint: RegressCh
     path = checkpoint.folder / OPTIMIZER_FILE
     if checkpoint.optimizer_groups is None or not path.is_file():
         return False
-    tensors = _read_safetensors(path)
+    tensors = checkpoint_files.read_safetensors(path, RegressError)
     state: dict[int, dict[str, torch.Tensor]] = {}
     for key, value in tensors.items():
         _, index, name = key.split(".", 2)
@@ -185,16 +166,3 @@ def _flatten_optimizer(optimizer: torch.optim.Optimizer) -> tuple[dict[str, torc
     return tensors, groups
 
 
-def _read_safetensors(path: Path) -> dict[str, torch.Tensor]:
-    if not path.is_file():
-        raise RegressError(path, "file missing")
-    try:
-        return load_file(str(path))
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise RegressError(path, f"not a readable safetensors file: {exc}") from None
-
-
-def _atomic(target: Path, write: Callable[[Path], object]) -> None:
-    tmp = target.with_name(target.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, target)

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-from lens_core.config_checks import require_non_negative, require_positive
+from lens_core.config_checks import build_section, require_non_negative, require_positive
 from lens_core.regress.weights import PRETRAINED_WEIGHTS
 
 BACKBONES = (
@@ -188,7 +188,7 @@ class TrainConfig:
         if self.eval_split not in ("val", "test"):
             raise ValueError(f"train.eval_split: expected 'val' or 'test', got {self.eval_split!r}")
         if isinstance(self.augment, dict):
-            object.__setattr__(self, "augment", _build(AugmentConfig, self.augment, "train.augment"))
+            object.__setattr__(self, "augment", build_section(AugmentConfig, self.augment, "train.augment"))
 
 
 @dataclass(frozen=True)
@@ -214,8 +214,8 @@ class RegressConfig:
         if unknown:
             raise ValueError(f"config: unknown key(s) {unknown}")
         return cls(
-            model=_build(CoordiNetConfig, data.get("model", {}), "model"),
-            train=_build(TrainConfig, data.get("train", {}), "train"),
+            model=build_section(CoordiNetConfig, data.get("model", {}), "model"),
+            train=build_section(TrainConfig, data.get("train", {}), "train"),
             preset=str(data.get("preset", "custom")),
         )
 
@@ -268,18 +268,6 @@ def parse_image_size(text: str) -> tuple[int, int]:
         raise ValueError(f"image size: height and width must be positive, got {text!r}")
     return height, width
 
-
-def _build(kind: type, values: Any, where: str) -> Any:
-    if isinstance(values, kind):
-        return values
-    if not isinstance(values, dict):
-        raise ValueError(f"config.{where}: expected an object, got {type(values).__name__}")
-    names = {f.name for f in dataclasses.fields(kind)}
-    unknown = sorted(set(values) - names)
-    if unknown:
-        raise ValueError(f"config.{where}: unknown key(s) {unknown}")
-    values = {k: tuple(v) if isinstance(v, list) else v for k, v in values.items()}
-    return kind(**values)
 
 
 def _pair(obj: Any, name: str) -> tuple[float, float]:

@@ -28,6 +28,7 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file
 from torch import nn
 
+from lens_core.checkpoint_files import load_matching_state
 from lens_core.regress.config import BACKBONES, CoordiNetConfig
 from lens_core.regress.efficientnet_lite import (
     LITE0_INPUT_MEAN,
@@ -158,16 +159,8 @@ def load_backbone_weights(features: nn.Module, path: str | Path) -> None:
         tensors = torchvision_keys(tensors, features, str(path))
     if any(key.startswith("features.") for key in tensors):
         tensors = {key.removeprefix("features."): v for key, v in tensors.items() if key.startswith("features.")}
-    expected = features.state_dict()
-    missing = sorted(set(expected) - set(tensors))
-    unexpected = sorted(set(tensors) - set(expected))
-    if missing or unexpected:
-        raise RegressError(path, f"backbone weights do not match the backbone: missing {missing[:4]}, "
-                                 f"unexpected {unexpected[:4]}")
-    for key, value in tensors.items():
-        if value.shape != expected[key].shape:
-            raise RegressError(path, f"{key}: shape {tuple(value.shape)} does not match {tuple(expected[key].shape)}")
-    features.load_state_dict(tensors)
+    load_matching_state(features, tensors, Path(path), RegressError,
+                        "backbone weights do not match the backbone", shown=4)
 
 
 def coordinate_channels(features: torch.Tensor) -> torch.Tensor:

@@ -6,12 +6,31 @@ counted as it arrives; the read that crosses the limit raises `BodyTooLarge`, wh
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 from starlette.exceptions import HTTPException
+from starlette.requests import Request
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from services.api.errors import error_response
+
+
+def media_type(request: Request) -> str:
+    """The request's media type in lower case, parameters dropped (`multipart/form-data`); empty when none."""
+    return request.headers.get("content-type", "").split(";")[0].strip().lower()
+
+
+async def read_body(request: Request, limit: int, too_large: Callable[[], Exception]) -> bytes:
+    """The whole body of `request`, read as it streams; `too_large()` is raised as soon as it passes `limit` bytes
+    (a route's own limit, below the one the middleware enforces)."""
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > limit:
+            raise too_large()
+        chunks.append(chunk)
+    return b"".join(chunks)
 
 
 class BodyTooLarge(HTTPException):

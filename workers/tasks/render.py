@@ -20,13 +20,13 @@
 
 from __future__ import annotations
 
-import io
 import json
 import time
 
 import numpy as np
 from celery import shared_task
 
+from lens_pictures.png import png_bytes
 from services.api.schemas.jobs import AppearancePlan, Pose
 from services.contracts import JobPayload, JobState, RenderChunkPayload, TaskName
 from services.db import utcnow
@@ -170,16 +170,6 @@ def send_finalize(ctx: JobContext) -> None:
 
 
 # ---- one chunk -------------------------------------------------------------------------------------------------
-
-
-def png_bytes(rgb: np.ndarray) -> bytes:
-    """8-bit PNG of an (H, W, 3) image in [0, 1] (the same rounding as `lens nerf render`)."""
-    from PIL import Image
-
-    pixels = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)  # (H, W, 3)
-    buffer = io.BytesIO()
-    Image.fromarray(pixels).save(buffer, format="PNG")
-    return buffer.getvalue()
 
 
 class ChunkTask(JobTask):

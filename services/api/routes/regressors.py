@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
@@ -29,9 +29,10 @@ from services.api.errors import (
     error_responses,
 )
 from services.api.images import ImageLimits, ImageRejected, decode_image, model_input
+from services.api.limits import media_type, read_body
 from services.api.localizer import MODEL_FILE, ModelUnusable, Regressor, RegressorCache, camera_to_world
 from services.api.responses import ModelResponse
-from services.api.schemas.common import IdPath
+from services.api.schemas.common import BINARY_SCHEMA, IdPath, form_request_body
 from services.api.schemas.regressors import LocalizedImage, LocalizeResult, RegressorModel
 from services.contracts import JobKind
 from services.db import Job
@@ -49,27 +50,13 @@ RUN_BATCH = 16
 MAX_NAME_LENGTH = 255
 _MAX_FORM_FIELDS = 8
 _MAX_FORM_TEXT_BYTES = 1024
-_BINARY = {"type": "string", "format": "binary"}
-
-_LOCALIZE_OPENAPI: dict[str, Any] = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            **{media_type: {"schema": _BINARY} for media_type in IMAGE_MEDIA_TYPES},
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["images"],
-                    "properties": {
-                        "images": {"type": "array", "items": _BINARY,
-                                   "description": "Up to LENS_LOCALIZE_MAX_IMAGES (64) images; every file part "
-                                   "counts, whatever its field name."},
-                    },
-                }
-            },
-        },
-    }
-}
+_LOCALIZE_OPENAPI = form_request_body(
+    "images",
+    {"images": {"type": "array", "items": BINARY_SCHEMA,
+                "description": "Up to LENS_LOCALIZE_MAX_IMAGES (64) images; every file part counts, whatever its "
+                "field name."}},
+    {media_type: {"schema": BINARY_SCHEMA} for media_type in IMAGE_MEDIA_TYPES},
+)
 
 
 @dataclass(frozen=True)
@@ -151,15 +138,11 @@ async def _multipart_images(request: Request, settings: Settings) -> list[_Uploa
 
 async def _raw_image(request: Request, settings: Settings, name: str | None) -> _Upload:
     """The request body as one image; 422 as soon as it grows past the per-image limit."""
-    limit, chunks, size = settings.localize_max_image_bytes, [], 0
+    limit = settings.localize_max_image_bytes
     name = _name(name, "image")
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise FieldError(("body",), f"{name}: more than {limit} bytes; the limit is {limit} per image",
-                             "image_too_large")
-        chunks.append(chunk)
-    return _Upload(name, b"".join(chunks), ("body",))
+    data = await read_body(request, limit, lambda: FieldError(
+        ("body",), f"{name}: more than {limit} bytes; the limit is {limit} per image", "image_too_large"))
+    return _Upload(name, data, ("body",))
 
 
 def _prepare(upload: _Upload, limits: ImageLimits, height: int, width: int) -> _Prepared:
@@ -246,7 +229,7 @@ async def localize(
     started = time.perf_counter()
     regressor, key = await run_in_threadpool(_load_regressor, services, regressors, job_id)
     settings = services.settings
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    content_type = media_type(request)
     if content_type == "multipart/form-data":
         uploads = await _multipart_images(request, settings)
     elif content_type in IMAGE_MEDIA_TYPES:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import tempfile
 from pathlib import PurePosixPath
-from typing import Annotated, Any, BinaryIO
+from typing import Annotated, BinaryIO
 
 from fastapi import APIRouter, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
@@ -27,7 +27,15 @@ from services.api.errors import (
     validation_error_response,
     validation_issues,
 )
-from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_OFFSET, MAX_PAGE_SIZE, IdPath
+from services.api.limits import media_type, read_body
+from services.api.schemas.common import (
+    BINARY_SCHEMA,
+    DEFAULT_PAGE_SIZE,
+    MAX_OFFSET,
+    MAX_PAGE_SIZE,
+    IdPath,
+    form_request_body,
+)
 from services.api.schemas.scenes import (
     Bounds,
     SceneArchive,
@@ -47,7 +55,6 @@ from services.contracts import (
 )
 from services.db import ApiKey, Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
-from services.settings import Settings
 from services.storage import ObjectNotFound, StorageError
 from services.storage.keys import scene_archive_key, scene_manifest_key, scene_prefix
 from services.storage.manifest import write_manifest
@@ -58,33 +65,12 @@ _MAX_FORM_FIELDS = 4
 _MAX_FORM_TEXT_BYTES = 4096
 _COPY_CHUNK = 1024 * 1024
 
-_UPLOAD_OPENAPI: dict[str, Any] = {
-    "requestBody": {
-        "required": True,
-        "content": {
-            "multipart/form-data": {
-                "schema": {
-                    "type": "object",
-                    "required": ["archive"],
-                    "properties": {
-                        "archive": {"type": "string", "format": "binary", "description": "zip or tar(.gz|.bz2|.xz)"},
-                        "name": {"type": "string", "maxLength": 200},
-                    },
-                }
-            },
-            "application/json": {"schema": {"$ref": "#/components/schemas/SceneFromUri"}},
-        },
-    }
-}
-
-
-def archive_limits(settings: Settings) -> ArchiveLimits:
-    return ArchiveLimits(
-        max_members=settings.max_archive_members,
-        max_uncompressed_bytes=settings.max_archive_uncompressed_bytes,
-        max_compression_ratio=settings.max_compression_ratio,
-        max_image_pixels=settings.max_image_pixels,
-    )
+_UPLOAD_OPENAPI = form_request_body(
+    "archive",
+    {"archive": {**BINARY_SCHEMA, "description": "zip or tar(.gz|.bz2|.xz)"},
+     "name": {"type": "string", "maxLength": 200}},
+    {"application/json": {"schema": {"$ref": "#/components/schemas/SceneFromUri"}}},
+)
 
 
 def scene_public(scene: Scene) -> ScenePublic:
@@ -124,7 +110,7 @@ def register_archive(
     services: ServicesDep, fileobj: BinaryIO, name: str, api_key: ApiKey, field: str, source_uri: str | None = None
 ) -> Scene:
     """Check the archive, store it and its manifest, record the scene and queue its validation."""
-    summary = _inspect(fileobj, archive_limits(services.settings), field)
+    summary = _inspect(fileobj, services.settings.archive_limits, field)
     scene_id, store = new_id(), services.store
     fileobj.seek(0)
     try:
@@ -229,17 +215,6 @@ def _from_uri(services: ServicesDep, body: SceneFromUri, api_key: ApiKey) -> Sce
         raise ApiError(422, "validation_error", f"uri: no object at {body.uri!r}", "uri") from None
 
 
-async def _read_json_body(request: Request, limit: int) -> bytes:
-    """The body, refused with 413 past `limit` (this route's own limit is the much larger upload one)."""
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > limit:
-            raise ApiError(413, "content_too_large", f"a JSON body is limited to {limit} bytes")
-        chunks.append(chunk)
-    return b"".join(chunks)
-
-
 @router.post(
     "/scenes",
     status_code=201,
@@ -249,11 +224,13 @@ async def _read_json_body(request: Request, limit: int) -> bytes:
 )
 async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyDep) -> JSONResponse:
     """Upload a scene archive (multipart field `archive`) or name one in the object store (JSON `uri`)."""
-    content_type = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    content_type = media_type(request)
     if content_type == "multipart/form-data":
         scene = await _from_upload(request, services, api_key)
     elif content_type == "application/json":
-        raw = await _read_json_body(request, services.settings.max_request_bytes)
+        limit = services.settings.max_request_bytes  # this route's own limit is the much larger upload one
+        raw = await read_body(request, limit, lambda: ApiError(413, "content_too_large",
+                                                              f"a JSON body is limited to {limit} bytes"))
         try:
             body = SceneFromUri.model_validate_json(raw)
         except ValidationError as exc:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import Path
 from pydantic import BaseModel, ConfigDict, Field
@@ -32,3 +32,14 @@ class Page(BaseModel):
     total: int = Field(description="Items matching the filters, over all pages.")
     limit: int = Field(description="Page size asked for.")
     offset: int = Field(description="Items skipped before this page.")
+
+
+BINARY_SCHEMA: dict[str, Any] = {"type": "string", "format": "binary"}
+"""OpenAPI schema of a file part or a raw binary body."""
+
+
+def form_request_body(required: str, properties: dict[str, Any], other_content: dict[str, Any]) -> dict[str, Any]:
+    """`openapi_extra` of a route that reads its body itself: a multipart/form-data form of `properties` (OpenAPI
+    schemas by part name, `required` among them) beside `other_content` (OpenAPI media objects by media type)."""
+    form = {"schema": {"type": "object", "required": [required], "properties": properties}}
+    return {"requestBody": {"required": True, "content": {**other_content, "multipart/form-data": form}}}
