@@ -18,9 +18,12 @@
 
 from __future__ import annotations
 
+import pkgutil
+
 from celery import Celery, signals
 from kombu import Queue as KombuQueue
 
+import workers.tasks as tasks_package
 from services.contracts import TASK_QUEUES, Queue
 from services.dispatch import broker_transport_options
 from workers.heartbeat import HEARTBEAT_FILE_SETTING, HEARTBEAT_INTERVAL_SETTING, HeartbeatStep
@@ -29,14 +32,12 @@ from workers.runtime import WorkerServices, configure_process
 from workers.settings import WorkerSettings, load_worker_settings
 
 TASK_MODULES = (
-    "workers.tasks.scenes",
-    "workers.tasks.nerf",
-    "workers.tasks.lens",
-    "workers.tasks.render",
-    "workers.tasks.pipeline",
+    *(f"workers.tasks.{module.name}" for module in sorted(pkgutil.iter_modules(tasks_package.__path__),
+                                                          key=lambda module: module.name)),
     "workers.trainer.tasks",
 )
-"""Modules defining the farm's tasks (each worker registers all of them and consumes the queues it is given)."""
+"""Modules defining the farm's tasks: every module of workers/tasks (a new job kind's task module is found
+without a list to edit) and the trainer's. Each worker registers all of them and consumes the queues it is given."""
 
 
 def celery_config(settings: WorkerSettings) -> dict:
