@@ -20,8 +20,10 @@ import pytest
 TESTS = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(TESTS / "api"))
 sys.path.insert(0, str(TESTS / "workers"))
+sys.path.insert(0, str(TESTS))
 
 from farm import WorkerProcess  # noqa: E402
+from farm_harness import Harness  # noqa: E402
 from farm_servers import BIN, REPO_ROOT, ApiServer  # noqa: E402
 
 from lens_client import LensClient, RetryPolicy  # noqa: E402
@@ -37,12 +39,12 @@ __all__ = ["BIN", "LENS", "REPO_ROOT", "FinishedJob", "IdleFarm", "MiniFarm", "f
            "mini_farm", "micro_scene"]
 
 
-class MiniFarm:
+class MiniFarm(Harness):
     """The API and one worker on all queues; `client()` makes an authorised `LensClient`."""
 
     def __init__(self, workdir: Path, api_env: dict[str, str] | None = None) -> None:
+        super().__init__()
         self.workdir = workdir
-        self.cleanups = []
         try:
             self.api = ApiServer(workdir, f"sqlite:///{workdir / 'lens.db'}", api_env)
             self.cleanups += [self.api.clear_broker, self.api.stop]
@@ -76,11 +78,6 @@ class MiniFarm:
 
     def logs(self) -> str:
         return self.worker.log.read_text(errors="replace")[-4000:]
-
-    def stop(self) -> None:
-        for cleanup in reversed(self.cleanups):
-            cleanup()
-        self.cleanups = []
 
 
 class IdleFarm:

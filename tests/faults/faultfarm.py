@@ -24,7 +24,9 @@ from sqlalchemy import select
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "api"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "workers"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from farm_harness import JobsOverHttp  # noqa: E402
 from farm_servers import (  # noqa: E402
     AWS_TEST_ENV,
     BIN,
@@ -202,12 +204,14 @@ class Chunk:
     error_message: str | None
 
 
-class FaultFarm:
+class FaultFarm(JobsOverHttp):
     """Every process of the farm, each one breakable; see the module docstring."""
 
+    poll_s = 0.1
+
     def __init__(self, workdir: Path, gpu_workers: int = 2) -> None:
+        super().__init__()
         self.workdir = workdir
-        self.cleanups = []
         try:
             self.postgres = ScratchPostgres()
             self.cleanups.append(self.postgres.drop)
@@ -236,17 +240,10 @@ class FaultFarm:
             self.nerf_job = self.add_checkpoint()
             for worker in (*self.gpu, self.cpu):
                 worker.wait_ready()
-            self.client = httpx.Client(base_url=server.base_url, timeout=30,
-                                       headers={"Authorization": f"Bearer {server.create_key('faults')}"})
-            self.cleanups.append(self.client.close)
+            self.open_client(server.base_url, server.create_key("faults"))
         except BaseException:
             self.stop()
             raise
-
-    def stop(self) -> None:
-        for cleanup in reversed(self.cleanups):
-            cleanup()
-        self.cleanups = []
 
     def stop_workers(self) -> None:
         """Ask every worker to stop at once (warm shutdown), then wait for each."""
@@ -326,25 +323,8 @@ class FaultFarm:
                 "poses": [self.poses[i % len(self.poses)] for i in range(views)],
                 "resolution": {"width": width, "height": height}, "chunk_size": chunk_size}
 
-    def submit(self, body: dict) -> str:
-        response = self.client.post("/v1/jobs", json=body)
-        assert response.status_code == 202, response.text
-        return response.json()["id"]
-
-    def job(self, job_id: str) -> dict:
-        response = self.client.get(f"/v1/jobs/{job_id}")
-        assert response.status_code == 200, response.text
-        return response.json()
-
-    def wait_job(self, job_id: str, timeout_s: float) -> dict:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            job = self.job(job_id)
-            if job["state"] in ("succeeded", "failed", "cancelled"):
-                return job
-            time.sleep(0.1)
-        raise AssertionError(f"job {job_id} not finished after {timeout_s} s: {self.job(job_id)}\n"
-                             f"{self.chunks(job_id)}\n{self.logs()}")
+    def details(self, job_id: str) -> str:
+        return f"{self.chunks(job_id)}\n"
 
     # ---- straight from the stores ----------------------------------------------------------------------------------
     def chunks(self, job_id: str) -> list[Chunk]:
