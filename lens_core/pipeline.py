@@ -21,24 +21,25 @@ from pathlib import Path
 from tqdm import tqdm
 
 from lens_core.config_checks import require_positive
-from lens_core.contact_sheet import contact_sheet, save_png
+from lens_core.contact_sheet import contact_sheet
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
 from lens_core.events import EVENTS_FILE, EventLog, ProgressFn, output_items
-from lens_core.lens.cameras import virtual_camera_count
 from lens_core.lens.plan import LensPlan
 from lens_core.lens.presets import lens_preset
+from lens_core.lens.virtual_cameras import virtual_camera_count
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
-from lens_core.nerf.renderer import NerfRenderer, default_chunk_rays
 from lens_core.nerf.train import Trainer
-from lens_core.plots import RatioErrors, plot_error_vs_ratio
+from lens_core.nerf.view_renderer import NerfRenderer, default_chunk_rays
 from lens_core.regress.config import RegressConfig, backbone_overrides, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.weights import ensure_pretrained_weights
 from lens_core.stage_functions import poses_stage, render_views_stage, train_nerf_stage, train_regressor_stage
 from lens_core.stage_graph import PIPELINE, SCENE_STAGE
+from lens_pictures.png import save_png
+from lens_pictures.ratio_plot import RatioErrors, plot_error_vs_ratio
 
 SYNTHETIC_FOLDER = "lens_views"
 EVENT_STAGES = {stage.step: stage.name for stage in (SCENE_STAGE, *PIPELINE)}

@@ -24,8 +24,8 @@ if TYPE_CHECKING:
     from lens_core.lens.pose_query import PoseQuery
     from lens_core.lens.presets import LensConfig
     from lens_core.nerf.config import NerfConfig
-    from lens_core.nerf.renderer import NerfRenderer, RenderedView
     from lens_core.nerf.train import Trainer, TrainResult
+    from lens_core.nerf.view_renderer import NerfRenderer, RenderedView
     from lens_core.regress.config import RegressConfig
     from lens_core.regress.train import EpochRecord, TrainedRegressor
 
@@ -77,7 +77,7 @@ def poses_stage(scene: Scene, model, bounds, config: LensConfig, folder: Path, s
     sec. 3.2-3.4), saved under `folder`. model, bounds: a NerfW and its SceneBounds (a trainer's or a loaded
     checkpoint's)."""
     from lens_core.lens.plan import plan_virtual_views, save_plan
-    from lens_core.nerf.renderer import scene_sigma_fn
+    from lens_core.nerf.view_renderer import scene_sigma_fn
 
     plan = plan_virtual_views(scene, scene_sigma_fn(model.eval(), bounds), config, seed=seed, progress=progress)
     return PosesStageResult(plan=plan, files=save_plan(plan, folder))

@@ -10,9 +10,7 @@ from pathlib import Path
 
 from pydantic import Field, model_validator
 
-from services.archives import ArchiveLimits
 from services.settings import Settings
-from workers.faults import parse_faults
 
 
 class WorkerSettings(Settings):
@@ -42,7 +40,7 @@ class WorkerSettings(Settings):
     """Least time between two cancellation checks of a long step (CoordiNet training), seconds."""
     render_chunk_rays: int | None = Field(None, ge=64)
     """Rays per forward pass when rendering (bounds GPU memory); None: 1024 on the CPU, 8192 on CUDA
-    (`lens_core.nerf.renderer.default_chunk_rays`)."""
+    (`lens_core.nerf.view_renderer.default_chunk_rays`)."""
     keep_buffers_in_heap: bool = True
     """Raise glibc's mmap and trim thresholds in each worker process (`lens_core.heap`): torch's render buffers
     stay in the heap instead of being page-faulted in again on every forward pass."""
@@ -58,33 +56,28 @@ class WorkerSettings(Settings):
     off. Workers on one host each need their own."""
     metrics_addr: str = "0.0.0.0"
     """Address the metrics port listens on (`127.0.0.1` to keep it on the host)."""
+    chunk_hook: str = Field("", pattern=r"^$|^[A-Za-z_][\w.]*:[A-Za-z_]\w*$")
+    """Test seam (`workers.hooks`): `module:factory` of a hook run before each render chunk, which a test harness
+    installs; empty in production, and refused unless LENS_ENV=development."""
     fault_injection: str = ""
-    """Test-only faults (`workers.faults`): `ACTION:JOB_ID:CHUNK_INDEX,...`; refused unless LENS_ENV=development."""
+    """Rules for the fault-injection hook that tests/faults installs through `chunk_hook`
+    (`ACTION:JOB_ID:CHUNK_INDEX,...`); read by that hook only, and refused here unless LENS_ENV=development."""
 
     @model_validator(mode="after")
-    def _check_faults(self) -> WorkerSettings:
-        if self.fault_injection.strip():
-            if self.env != "development":
+    def _test_seams_only_in_development(self) -> WorkerSettings:
+        if self.env != "development":
+            if self.fault_injection.strip():
                 raise ValueError("LENS_FAULT_INJECTION: fault injection is for tests; it is refused unless "
                                  "LENS_ENV=development")
-            parse_faults(self.fault_injection)
+            if self.chunk_hook:
+                raise ValueError("LENS_CHUNK_HOOK: test hooks are for tests; they are refused unless "
+                                 "LENS_ENV=development")
         return self
 
     @property
     def resolved_cache_dir(self) -> Path:
         """The local cache folder, the default filled in."""
         return (self.cache_dir or self.data_dir / "worker-cache").resolve()
-
-    @property
-    def archive_limits(self) -> ArchiveLimits:
-        """Limits applied again while a worker extracts a scene archive."""
-        return ArchiveLimits(
-            max_members=self.max_archive_members,
-            max_uncompressed_bytes=self.max_archive_uncompressed_bytes,
-            max_compression_ratio=self.max_compression_ratio,
-            max_image_pixels=self.max_image_pixels,
-            max_array_bytes=self.max_array_bytes,
-        )
 
 
 def load_worker_settings() -> WorkerSettings:

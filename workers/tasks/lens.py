@@ -34,7 +34,7 @@ def poses(ctx: JobContext) -> Outcome:
     """Progress: 0 of 1 while planning, 1 of 1 once the plan is stored. The stage function is the embedded
     pipeline's (lens_core.stage_functions)."""
     from lens_core.nerf.checkpoint import load_checkpoint
-    from lens_core.nerf.renderer import default_device
+    from lens_core.nerf.view_renderer import default_device
 
     request = parse_request(ctx.job, PosesJob, PipelineJob)
     selection = poses_spec(request)

@@ -20,7 +20,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 import time
 
@@ -28,6 +27,7 @@ import numpy as np
 from celery import shared_task
 
 from lens_core.stage_functions import render_views_stage
+from lens_pictures.png import png_bytes
 from services.contracts import JobPayload, RenderChunkPayload
 from services.db import utcnow
 from services.domain.documents import (
@@ -53,7 +53,7 @@ from services.storage.keys import (
     views_prefix,
 )
 from services.storage.manifest import write_manifest
-from workers import faults, jobstate
+from workers import jobstate
 from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason, transient_reason
 from workers.job_requests import checkpoint_location, parse_request, poses_location
 from workers.leases import LeaseKeeper
@@ -163,16 +163,6 @@ def send_finalize(ctx: JobContext) -> None:
 # ---- one chunk -------------------------------------------------------------------------------------------------
 
 
-def png_bytes(rgb: np.ndarray) -> bytes:
-    """8-bit PNG of an (H, W, 3) image in [0, 1] (the same rounding as `lens nerf render`)."""
-    from PIL import Image
-
-    pixels = (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)  # (H, W, 3)
-    buffer = io.BytesIO()
-    Image.fromarray(pixels).save(buffer, format="PNG")
-    return buffer.getvalue()
-
-
 class ChunkTask(JobTask):
     """A render chunk: the ledger row, not the stage, is claimed and finished (see the module docstring)."""
 
@@ -278,7 +268,7 @@ def render_chunk(ctx: JobContext) -> Outcome:
     stage function is the embedded pipeline's (lens_core.stage_functions), over the chunk's missing views."""
     began = time.time()
     chunk, store, metrics = ctx.chunk, ctx.store, ctx.services.metrics
-    faults.before_chunk(ctx.settings, ctx.job_id, chunk.index)
+    ctx.services.before_chunk(ctx.job_id, chunk.index)
     timer = time.perf_counter()
     query = ctx.services.queries.get(render_query_key(ctx.job_id))
     checkpoint = checkpoint_location(ctx.job_id, parse_request(ctx.job, RenderJob, PipelineJob), store)
