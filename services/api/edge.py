@@ -2,26 +2,18 @@
 
 Ids, names and query parameters are printable text. A NUL byte (`%00`) or another C0 control character (or DEL)
 in the decoded path or in a query parameter is answered 422 here, naming where it is, instead of reaching
-PostgreSQL (which refuses NUL in text and would turn the request into a 500) or a log line.
+PostgreSQL (which refuses NUL in text and would turn the request into a 500) or a log line. Request bodies
+follow the same rule through `services.domain.text.PrintableStr` in their schemas.
 """
 
 from __future__ import annotations
 
-import re
 from urllib.parse import parse_qsl
 
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from services.api.errors import ValidationIssue, validation_error_response
-
-CONTROL_CHARACTERS = re.compile(r"[\x00-\x1f\x7f]")
-"""C0 controls and DEL."""
-
-
-def control_character(text: str) -> str | None:
-    """The first control character of `text` as `U+XXXX`, or None."""
-    found = CONTROL_CHARACTERS.search(text)
-    return None if found is None else f"U+{ord(found.group()):04X}"
+from services.domain.text import CONTROL_CHARACTERS, control_character
 
 
 def url_issues(path: str, query_string: bytes) -> list[ValidationIssue]:

@@ -4,6 +4,9 @@ and the job requests composed of them (the body of POST /v1/jobs, stored with th
 Poses are camera-to-world in OpenCV axes (DESIGN.md): a 4x4 matrix, or a position plus a unit quaternion
 (w first). Rules that involve two fields are checked on the later field, so the error names it.
 
+Inputs are strict: an integer field takes a JSON integer only (not `"10"`, `10.5` or `true`), a float field a
+JSON number (not a string or a boolean), and ids, names and URIs are printable text (`services.domain.text`).
+
 lens_core is imported inside `to_core()` only: importing this module stays torch-free.
 """
 
@@ -13,9 +16,19 @@ import dataclasses
 import math
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, TypeAdapter, ValidationInfo, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    Strict,
+    TypeAdapter,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from services.contracts import MAX_PRIORITY
+from services.domain.text import PrintableStr
 
 QUATERNION_TOLERANCE = 1e-3
 """A quaternion is unit when | |q| - 1 | <= this."""
@@ -24,10 +37,17 @@ ROTATION_TOLERANCE = 1e-3
 HARD_MAX_RESOLUTION = 65536
 """Schema bound on width and height; the server's LENS_MAX_RESOLUTION is usually lower."""
 
-FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
-"""A float that is neither NaN nor infinite."""
-Priority = Annotated[int, Field(ge=0, le=MAX_PRIORITY, description=f"0 (lowest) to {MAX_PRIORITY} (most urgent).")]
-Id = Annotated[str, Field(min_length=1, max_length=64)]
+StrictInt = Annotated[int, Strict()]
+"""An integer given as one: a string (`"10"`), a float (`10.0`) or a boolean is refused (`int_type`)."""
+FiniteFloat = Annotated[float, Strict(), Field(allow_inf_nan=False)]
+"""A number that is neither NaN nor infinite; an integer is taken, a string or a boolean is refused."""
+Priority = Annotated[
+    StrictInt, Field(ge=0, le=MAX_PRIORITY, description=f"0 (lowest) to {MAX_PRIORITY} (most urgent).")
+]
+Id = Annotated[PrintableStr, Field(min_length=1, max_length=64)]
+"""A scene or job id: 1 to 64 printable characters."""
+Uri = Annotated[PrintableStr, Field(min_length=1, max_length=2048)]
+"""An object-store URI: 1 to 2,048 printable characters."""
 
 NERF_PRESETS = ("paper", "fast")
 """NeRF-W presets, the names lens_core.nerf.config.preset knows."""
@@ -52,7 +72,7 @@ class JobRef(StrictModel):
     """Another farm job's output, or an object-store URI."""
 
     job_id: Id | None = Field(None, description="A farm job whose output this is.")
-    uri: str | None = Field(None, min_length=1, max_length=2048, validate_default=True)
+    uri: Uri | None = Field(None, validate_default=True)
 
     @field_validator("uri")
     @classmethod
@@ -73,7 +93,7 @@ class NerfSpec(StrictModel):
         "occupancy grid (up to 256 samples per ray), 20,000 steps. The earlier names `vanilla` (paper) and "
         "`small` (fast) are still accepted, and deprecated.",
     )
-    steps: int | None = Field(None, ge=1, le=10_000_000, description="Training steps (default: the preset's).")
+    steps: StrictInt | None = Field(None, ge=1, le=10_000_000, description="Training steps (default: the preset's).")
 
     @field_validator("preset", mode="before")
     @classmethod
@@ -98,13 +118,13 @@ class PoseParameters(StrictModel):
     """LENS virtual camera parameters (paper sec. 3.3); distances in metres."""
 
     grid: Literal["2d", "3d"] = Field(description="2d plane (outdoor) or 3d grid (indoor).")
-    r_v: int = Field(128, ge=8, le=1024, description="Density volume resolution.")
+    r_v: StrictInt = Field(128, ge=8, le=1024, description="Density volume resolution.")
     t_sigma: FiniteFloat = Field(20.0, gt=0, description="Density threshold.")
     d_max_m: FiniteFloat = Field(gt=0, description="Largest distance to a training camera.")
     d_sigma_m: FiniteFloat = Field(gt=0, description="Smallest distance to a dense point.")
     e_max_m: FiniteFloat = Field(ge=0, description="Growth of the camera bounding box.")
-    r_0: int = Field(1, ge=1, le=4096, description="Initial grid resolution.")
-    sigma_r: int = Field(1, ge=1, le=4096, description="Grid resolution step.")
+    r_0: StrictInt = Field(1, ge=1, le=4096, description="Initial grid resolution.")
+    sigma_r: StrictInt = Field(1, ge=1, le=4096, description="Grid resolution step.")
     theta_deg: FiniteFloat = Field(gt=0, le=180, description="Orientation perturbation range per axis.")
 
     def core_values(self) -> dict[str, Any]:
@@ -127,9 +147,9 @@ class PosesSpec(StrictModel):
 
     preset: Literal["outdoor", "indoor"] | None = Field(None, description="Paper presets (DESIGN.md).")
     parameters: PoseParameters | None = Field(None, validate_default=True)
-    n: int | None = Field(None, ge=1, description="Number of virtual cameras.")
+    n: StrictInt | None = Field(None, ge=1, description="Number of virtual cameras.")
     ratio: FiniteFloat | None = Field(None, gt=0, le=1000, validate_default=True, description="n = ratio x real.")
-    seed: int = Field(0, ge=0)
+    seed: StrictInt = Field(0, ge=0)
 
     @field_validator("parameters")
     @classmethod
@@ -161,8 +181,8 @@ class PosesSpec(StrictModel):
 
 
 class Resolution(StrictModel):
-    width: int = Field(ge=1, le=HARD_MAX_RESOLUTION)
-    height: int = Field(ge=1, le=HARD_MAX_RESOLUTION)
+    width: StrictInt = Field(ge=1, le=HARD_MAX_RESOLUTION)
+    height: StrictInt = Field(ge=1, le=HARD_MAX_RESOLUTION)
 
 
 class AppearancePlan(StrictModel):
@@ -171,8 +191,8 @@ class AppearancePlan(StrictModel):
     mode: Literal["interpolate", "fixed", "mean"] = Field(
         "interpolate", description="interpolate: random interpolation of two training embeddings (LENS sec. 3.4)."
     )
-    embedding: int | None = Field(None, ge=0, validate_default=True, description="Training frame (fixed mode).")
-    seed: int = Field(0, ge=0)
+    embedding: StrictInt | None = Field(None, ge=0, validate_default=True, description="Training frame (fixed mode).")
+    seed: StrictInt = Field(0, ge=0)
 
     @field_validator("embedding")
     @classmethod
@@ -269,7 +289,7 @@ class RenderSpec(StrictModel):
 
     resolution: Resolution
     appearance: AppearancePlan = Field(default_factory=AppearancePlan)
-    chunk_size: int = Field(64, ge=1, le=4096, description="Poses per render task.")
+    chunk_size: StrictInt = Field(64, ge=1, le=4096, description="Poses per render task.")
 
     def to_core(self, train_ids, count: int) -> tuple:
         """The appearances of `count` views as lens_core AppearanceSpecs (`AppearancePlan.to_core`); the views'
@@ -284,10 +304,10 @@ class RegressorSpec(StrictModel):
     """CoordiNet training on real + synthetic views (the `train_regressor` stage, LENS sec. 3.5)."""
 
     backbone: Literal["efficientnet_b0", "efficientnet_b3", "mobilenet_v3_small"] = "efficientnet_b3"
-    epochs: int = Field(ge=1, le=10_000)
-    batch_size: int = Field(32, ge=1, le=1024)
+    epochs: StrictInt = Field(ge=1, le=10_000)
+    batch_size: StrictInt = Field(32, ge=1, le=1024)
     synthetic_fraction: FiniteFloat = Field(0.5, ge=0, le=1, description="Share of synthetic images per batch.")
-    seed: int = Field(0, ge=0)
+    seed: StrictInt = Field(0, ge=0)
 
     def to_core(self, synthetic_frames: int, cuda: bool):
         """The lens_core RegressConfig: the "paper" preset on CUDA, else "cpu", with this backbone, epochs,

@@ -65,3 +65,54 @@ def test_upload_names_with_control_characters(api):
                               headers={"Content-Type": "multipart/form-data; boundary=b0undary"})
     assert cleaned.status_code == 201, cleaned.text
     assert cleaned.json()["name"] == "my_scene_"  # "my\0scene\a.zip": both controls -> "_", then ".zip" dropped
+
+
+CHECKPOINT = {"uri": "s3://x/y"}
+IDENTITY = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+@pytest.mark.parametrize(
+    "body, loc, character",
+    [
+        ({"kind": "nerf_train", "scene_id": "\u0000"}, ["body", "scene_id"], "U+0000"),
+        ({"kind": "nerf_train", "scene_id": "abc\u0000def"}, ["body", "scene_id"], "U+0000"),
+        ({"kind": "train_regressor", "scene_id": "s\u001b", "epochs": 1}, ["body", "scene_id"], "U+001B"),
+        ({"kind": "poses", "checkpoint": {"job_id": "j\u0000"}, "preset": "indoor", "n": 5},
+         ["body", "checkpoint", "job_id"], "U+0000"),
+        ({"kind": "poses", "checkpoint": {"uri": "s3://x/\u0000"}, "preset": "indoor", "n": 5},
+         ["body", "checkpoint", "uri"], "U+0000"),
+        ({"kind": "render", "checkpoint": CHECKPOINT, "poses_job_id": "p\u007f", "resolution": {"width": 8,
+                                                                                             "height": 8}},
+         ["body", "poses_job_id"], "U+007F"),
+        ({"kind": "train_regressor", "scene_id": "s", "epochs": 1, "synthetic": [{"job_id": "ok"},
+                                                                                 {"job_id": "\u0000"}]},
+         ["body", "synthetic", 1, "job_id"], "U+0000"),
+        ({"kind": "pipeline", "scene_id": "\u0000", "poses": {"preset": "indoor", "n": 5},
+          "render": {"resolution": {"width": 8, "height": 8}}, "regressor": {"epochs": 1}},
+         ["body", "scene_id"], "U+0000"),
+    ],
+)
+def test_control_characters_in_a_job_body_are_422(api, body, loc, character):
+    # Before: a NUL id reached PostgreSQL's lookup of the scene or job and came back as a 500.
+    response = api.client.post("/v1/jobs", json=body)
+    assert response.status_code == 422, response.text
+    issue = response.json()["detail"][0]
+    assert (issue["loc"], issue["type"]) == (loc, "control_character")
+    assert f"control character {character}" in issue["msg"]
+
+
+@pytest.mark.parametrize(
+    "body, field",
+    [
+        ({"uri": "file:///scene\u0000.zip"}, "uri"),
+        ({"uri": "s3://lens/scene.zip", "name": "kitchen\u0000"}, "name"),
+        ({"uri": "s3://lens/scene.zip", "name": "tab\there"}, "name"),
+    ],
+)
+def test_control_characters_in_a_scene_body_are_422(api, body, field):
+    before = api.client.get("/v1/scenes").json()["total"]
+    response = api.client.post("/v1/scenes", json=body)
+    assert response.status_code == 422, response.text
+    error, issue = response.json()["error"], response.json()["detail"][0]
+    assert (error["field"], issue["loc"], issue["type"]) == (field, ["body", field], "control_character")
+    assert api.client.get("/v1/scenes").json()["total"] == before

@@ -245,6 +245,54 @@ def test_bad_bodies_are_422_naming_the_field(sqlite_api, body, loc, error_type):
     assert detail[0]["type"] == error_type
 
 
+POSE_PARAMETERS = {"grid": "3d", "d_max_m": 0.5, "d_sigma_m": 0.2, "e_max_m": 0.2, "theta_deg": 20}
+
+
+@pytest.mark.parametrize(
+    "body, loc, error_type",
+    [
+        ({"kind": "nerf_train", "steps": "10"}, ["body", "steps"], "int_type"),
+        ({"kind": "nerf_train", "steps": True}, ["body", "steps"], "int_type"),
+        ({"kind": "nerf_train", "steps": 10.0}, ["body", "steps"], "int_type"),
+        ({"kind": "nerf_train", "priority": "3"}, ["body", "priority"], "int_type"),
+        ({"kind": "train_regressor", "epochs": True}, ["body", "epochs"], "int_type"),
+        ({"kind": "train_regressor", "epochs": 2, "batch_size": "8"}, ["body", "batch_size"], "int_type"),
+        ({"kind": "train_regressor", "epochs": 2, "synthetic_fraction": "0.5"}, ["body", "synthetic_fraction"],
+         "float_type"),
+        ({"kind": "train_regressor", "epochs": 2, "synthetic_fraction": False}, ["body", "synthetic_fraction"],
+         "float_type"),
+        ({"kind": "pipeline", "poses": {"preset": "indoor", "ratio": True}, "render": {"resolution": RESOLUTION},
+          "regressor": {"epochs": 1}}, ["body", "poses", "ratio"], "float_type"),
+        ({"kind": "pipeline", "poses": {"parameters": {**POSE_PARAMETERS, "t_sigma": "20"}, "n": 5},
+          "render": {"resolution": RESOLUTION}, "regressor": {"epochs": 1}},
+         ["body", "poses", "parameters", "t_sigma"], "float_type"),
+        ({"kind": "pipeline", "poses": {"parameters": {**POSE_PARAMETERS, "r_v": "64"}, "n": 5},
+          "render": {"resolution": RESOLUTION}, "regressor": {"epochs": 1}},
+         ["body", "poses", "parameters", "r_v"], "int_type"),
+        ({"kind": "pipeline", "poses": {"preset": "indoor", "n": 5},
+          "render": {"resolution": {"width": "160", "height": 120}}, "regressor": {"epochs": 1}},
+         ["body", "render", "resolution", "width"], "int_type"),
+    ],
+)
+def test_numbers_are_strict(api, scene_id, body, loc, error_type):
+    # Before: "10" and true were taken as the integers 10 and 1, and "0.5" as a float.
+    response = submit(api, {"scene_id": scene_id, **body})
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert (detail[0]["loc"], detail[0]["type"]) == (loc, error_type)
+    assert response.json()["error"]["field"] == ".".join(str(part) for part in loc[1:])
+
+
+def test_integers_are_still_taken_where_a_float_is_due(api, scene_id):
+    body = {"kind": "pipeline", "scene_id": scene_id, "render": {"resolution": RESOLUTION},
+            "poses": {"parameters": {**POSE_PARAMETERS, "t_sigma": 20}, "n": 5},
+            "regressor": {"epochs": 1, "synthetic_fraction": 1}}
+    response = submit(api, body)
+    assert response.status_code == 202, response.text
+    request = response.json()["request"]
+    assert request["poses"]["parameters"]["t_sigma"] == 20.0 and request["regressor"]["synthetic_fraction"] == 1.0
+
+
 def test_nan_in_a_pose_is_422_naming_the_field(sqlite_api):
     # Python's JSON reader accepts the NaN literal; the schema must refuse it and the 422 must still render.
     pose = '{"position": [0, 0, 0], "quaternion": [NaN, 0, 0, 1]}'

@@ -20,7 +20,6 @@ from sqlalchemy.orm import Session
 from starlette.datastructures import UploadFile
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
-from services.api.edge import CONTROL_CHARACTERS, control_character
 from services.api.errors import (
     ApiError,
     FieldError,
@@ -44,6 +43,7 @@ from services.db import ApiKey, Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
 from services.domain import states
 from services.domain.stages import TaskName, stages_of
+from services.domain.text import CONTROL_CHARACTERS, control_character
 from services.domain.vocabulary import TERMINAL_STATES, ErrorReason, JobKind, ValidationStatus
 from services.settings import Settings
 from services.storage import ObjectNotFound, StorageError

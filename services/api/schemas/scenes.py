@@ -8,13 +8,17 @@ from pydantic import BaseModel, Field
 
 from services.api.schemas.common import Page, StrictModel
 from services.contracts import ValidationStatus
+from services.domain.specs import Uri
+from services.domain.text import PrintableStr
 
 
 class SceneFromUri(StrictModel):
     """Register a scene archive already in the farm's object store."""
 
-    uri: str = Field(min_length=1, max_length=2048, description="`s3://bucket/key` or `file:///...` inside the store.")
-    name: str | None = Field(None, min_length=1, max_length=200, description="Display name (default: the file name).")
+    uri: Uri = Field(description="`s3://bucket/key` or `file:///...` inside the store.")
+    name: PrintableStr | None = Field(
+        None, min_length=1, max_length=200, description="Display name (default: the file name)."
+    )
 
 
 class Bounds(BaseModel):
