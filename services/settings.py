@@ -73,7 +73,20 @@ class Settings(BaseSettings):
     """Largest array in a scene's `.npy` or `.npz` files, read from the array's header before it is loaded (422
     above; 413 when the archive's total is what is over)."""
     max_poses: int = Field(100_000, ge=1)
-    """Most poses in one render job."""
+    """Most views in one job: the poses of a render job, and the virtual cameras a poses or pipeline job asks
+    for (`n`, or `ratio` x the scene's training frames once the scene is validated)."""
+    max_nerf_steps: int = Field(300_000, ge=1)
+    """Most NeRF-W training steps in one job: its `steps`, else its preset's (paper 300,000, fast 20,000). The
+    default is the paper preset's count, nerf_pl's NeRF-W schedule (the longest run the farm is meant for, about a
+    day on one GPU); the schema's own bound, 10^7 steps, would hold a GPU for about a month."""
+    max_r_v: int = Field(256, ge=8)
+    """Largest density volume resolution r_v of a poses or pipeline job (LENS sec. 3.2: the volume's smallest
+    edge is cut into r_v cells, so a cube queries the field at r_v^3 points). The paper's presets use 128 (2.1
+    million queries); the default 256 allows twice that resolution (16.8 million), the schema's 1024 would be
+    1.07 billion (hours on a CPU)."""
+    max_regressor_epochs: int = Field(300, ge=1)
+    """Most CoordiNet training epochs in one job: three times the paper preset's 100 (the CPU preset trains 30);
+    the schema's own bound, 10,000, is a GPU busy for weeks."""
     max_resolution: int = Field(4096, ge=16)
     """Largest render width or height, pixels."""
     localize_max_images: int = Field(64, ge=1, le=1024)

@@ -53,6 +53,11 @@ NERF_PRESETS = ("paper", "fast")
 """NeRF-W presets, the names lens_core.nerf.config.preset knows."""
 DEPRECATED_NERF_PRESETS = {"vanilla": "paper", "small": "fast"}
 """Earlier farm names of the NeRF-W presets, still accepted (and stored under the current name)."""
+NERF_PRESET_STEPS = {"paper": 300_000, "fast": 20_000}
+"""Training steps of each NeRF-W preset (lens_core.nerf.config.preset's `train.iterations`), known here without
+importing lens_core so that the API can check a job's steps against its limit."""
+PRESET_R_V = 128
+"""Density volume resolution r_v of both LENS presets (lens_core.lens.presets, the paper's value)."""
 
 
 class StrictModel(BaseModel):
@@ -99,6 +104,11 @@ class NerfSpec(StrictModel):
     @classmethod
     def _current_name(cls, value: Any) -> Any:
         return DEPRECATED_NERF_PRESETS.get(value, value) if isinstance(value, str) else value
+
+    @property
+    def training_steps(self) -> int:
+        """The steps this spec trains: `steps`, else the preset's."""
+        return self.steps if self.steps is not None else NERF_PRESET_STEPS[self.preset]
 
     def to_core(self):
         """The lens_core NerfConfig: the preset, `steps` as the iteration count, one checkpoint (at the end)."""
@@ -160,6 +170,18 @@ class PosesSpec(StrictModel):
     @classmethod
     def _n_or_ratio(cls, value: float | None, info: ValidationInfo) -> float | None:
         return _exactly_one(value, info, "n")
+
+    @property
+    def volume_resolution(self) -> int:
+        """The density volume resolution r_v these cameras are placed from."""
+        return self.parameters.r_v if self.parameters is not None else PRESET_R_V
+
+    def view_count(self, train_count: int) -> int:
+        """The number of virtual cameras for a scene of `train_count` training frames: `n`, else
+        max(1, round(ratio x train_count)) (lens_core.lens.cameras.virtual_camera_count)."""
+        if self.n is not None:
+            return self.n
+        return max(1, int(round(self.ratio * train_count)))
 
     def to_core(self, train_count: int):
         """The lens_core LensConfig for a scene of `train_count` training frames (`n` becomes a ratio)."""

@@ -10,7 +10,7 @@ import pytest
 from scene_archives import seven_scenes_files, zip_bytes
 
 from services.contracts import JobState
-from services.db import Database, Job
+from services.db import Database, Job, Scene
 
 IDENTITY = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 UNIT_POSE = {"position": [0.0, 1.0, 2.0], "quaternion": [1.0, 0.0, 0.0, 0.0]}
@@ -346,6 +346,68 @@ def test_server_limits_on_poses_and_resolution(api, scene_id):
         {"kind": "render", "checkpoint": ref, "poses": [IDENTITY] * 100, "resolution": {"width": 1024, "height": 1024}},
     )
     assert exact.status_code == 202
+
+
+def test_compute_limits_per_job(api, scene_id):
+    """LENS_MAX_NERF_STEPS 300,000, LENS_MAX_R_V 256, LENS_MAX_REGRESSOR_EPOCHS 300 (the defaults; the tests set
+    none of them): one past each limit is a 422 naming the field and the limit, the limit itself is accepted."""
+    pipeline = {"kind": "pipeline", "scene_id": scene_id, "poses": {"preset": "indoor", "n": 5},
+                "render": {"resolution": RESOLUTION}, "regressor": {"epochs": 1}}
+    parameters = {**POSE_PARAMETERS, "r_v": 257}
+    checkpoint = {"job_id": nerf_job(api, scene_id)["id"]}
+    cases = [
+        ({"kind": "nerf_train", "scene_id": scene_id, "steps": 300_001}, ["body", "steps"],
+         "300001 NeRF steps exceed the limit of 300000"),
+        ({**pipeline, "nerf": {"preset": "fast", "steps": 10_000_000}}, ["body", "nerf", "steps"],
+         "10000000 NeRF steps exceed the limit of 300000"),
+        ({"kind": "poses", "checkpoint": checkpoint, "parameters": parameters, "n": 5}, ["body", "parameters", "r_v"],
+         "r_v = 257 exceeds the limit of 256"),
+        ({**pipeline, "poses": {"parameters": {**parameters, "r_v": 1024}, "n": 5}},
+         ["body", "poses", "parameters", "r_v"], "r_v = 1024 exceeds the limit of 256"),
+        ({"kind": "train_regressor", "scene_id": scene_id, "epochs": 301}, ["body", "epochs"],
+         "301 epochs exceed the limit of 300"),
+        ({**pipeline, "regressor": {"epochs": 10_000}}, ["body", "regressor", "epochs"],
+         "10000 epochs exceed the limit of 300"),
+    ]
+    for body, loc, message in cases:
+        response = submit(api, body)
+        assert response.status_code == 422, (body, response.text)
+        issue = response.json()["detail"][0]
+        assert (issue["loc"], issue["type"]) == (loc, "less_than_equal")
+        assert message in issue["msg"]
+    accepted = [
+        {"kind": "nerf_train", "scene_id": scene_id, "steps": 300_000},
+        {"kind": "nerf_train", "scene_id": scene_id, "preset": "paper"},  # the preset's 300,000 steps
+        {"kind": "poses", "checkpoint": checkpoint, "parameters": {**parameters, "r_v": 256}, "n": 5},
+        {"kind": "train_regressor", "scene_id": scene_id, "epochs": 300},
+        {**pipeline, "nerf": {"steps": 300_000}, "regressor": {"epochs": 300}},
+    ]
+    for body in accepted:
+        assert submit(api, body).status_code == 202, body
+
+
+def test_a_view_ratio_counts_against_the_view_limit_once_the_scene_is_counted(api, shared_data):
+    scene = api.client.post("/v1/scenes", files={"archive": ("k.zip", zip_bytes(seven_scenes_files(shared_data)))})
+    scene_id = scene.json()["id"]
+    pipeline = {"kind": "pipeline", "scene_id": scene_id, "render": {"resolution": RESOLUTION},
+                "regressor": {"epochs": 1}}
+    # Not validated yet: the training frames are unknown, a ratio is taken (the schema bounds it by 1000).
+    assert submit(api, {**pipeline, "poses": {"preset": "indoor", "ratio": 1000}}).status_code == 202
+    db = Database(api.server.database_url)
+    with db.session() as session:
+        row = session.get(Scene, scene_id)
+        row.validation_status, row.frames, row.split_sizes = "valid", 15, {"train": 12, "val": 0, "test": 3}
+    db.dispose()
+    # LENS_MAX_POSES is 100 in the tests: 12 training frames x 8.5 = 102 cameras are refused, x 8.25 = 99 taken.
+    refused = submit(api, {**pipeline, "poses": {"preset": "indoor", "ratio": 8.5}})
+    assert refused.status_code == 422, refused.text
+    issue = refused.json()["detail"][0]
+    assert (issue["loc"], issue["type"]) == (["body", "poses", "ratio"], "too_long")
+    assert "102 virtual cameras (12 training frames x 8.5) exceed the limit of 100" in issue["msg"]
+    assert submit(api, {**pipeline, "poses": {"preset": "indoor", "ratio": 8.25}}).status_code == 202
+    checkpoint = {"job_id": nerf_job(api, scene_id)["id"]}  # a poses job finds the scene through its checkpoint
+    refused = submit(api, {"kind": "poses", "checkpoint": checkpoint, "preset": "outdoor", "ratio": 8.5})
+    assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "ratio"]
 
 
 def test_references_are_checked(api, scene_id):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from lens_core import stage_graph
-from services.domain.specs import JOB_REQUEST, NerfSpec, PosesSpec, RegressorSpec
+from services.domain.specs import JOB_REQUEST, NERF_PRESET_STEPS, PRESET_R_V, NerfSpec, PosesSpec, RegressorSpec
 from services.domain.stages import (
     ENTRY_TASKS,
     KIND_STAGES,
@@ -40,6 +40,20 @@ def test_a_pose_count_becomes_the_cores_ratio():
     spec = PosesSpec(preset="outdoor", n=30)
     assert spec.to_core(train_count=10).cameras.views_per_image == 3.0  # 30 cameras / 10 training frames
     assert PosesSpec(preset="indoor", ratio=2.5).to_core(train_count=7).cameras.views_per_image == 2.5
+
+
+def test_the_limits_read_the_cores_preset_values_without_importing_it():
+    # The API checks steps and r_v against LENS_MAX_NERF_STEPS / LENS_MAX_R_V from these torch-free copies.
+    for name, steps in NERF_PRESET_STEPS.items():
+        assert NerfSpec(preset=name).to_core().train.iterations == steps
+        assert NerfSpec(preset=name).training_steps == steps
+    assert NerfSpec(preset="paper", steps=7).training_steps == 7
+    for name in ("outdoor", "indoor"):
+        assert PosesSpec(preset=name, n=1).to_core(train_count=1).volume.resolution == PRESET_R_V == 128
+    # 12 training frames x 8.25 = 99 cameras; x 0.01 = 0.12, at least one camera.
+    assert PosesSpec(preset="indoor", ratio=8.25).view_count(12) == 99
+    assert PosesSpec(preset="indoor", ratio=0.01).view_count(12) == 1
+    assert PosesSpec(preset="indoor", n=40).view_count(12) == 40
 
 
 def test_the_regressor_spec_picks_the_preset_by_device():

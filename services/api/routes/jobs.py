@@ -43,6 +43,7 @@ from services.contracts import JobPayload
 from services.db import Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
 from services.domain import states
+from services.domain.specs import nerf_spec, poses_spec, regressor_spec
 from services.domain.stages import ENTRY_TASKS, stages_of
 from services.domain.vocabulary import TERMINAL_STATES, JobKind, JobState, ValidationStatus
 from services.settings import Settings
@@ -133,6 +134,13 @@ class _References:
             raise FieldError(loc, f"scene {scene_id} failed validation: {scene.validation_error}", "scene_invalid")
         self.scene_id = scene_id
 
+    def train_frames(self) -> int | None:
+        """The training frames of the job's scene, once its validation has counted them."""
+        scene = self.session.get(Scene, self.scene_id) if self.scene_id is not None else None
+        if scene is None or not scene.split_sizes:
+            return None
+        return scene.split_sizes.get("train")
+
     def job(self, job_id: str, kinds: tuple[JobKind, ...], loc: tuple) -> None:
         job = self.session.get(Job, job_id)
         if job is None:
@@ -156,7 +164,13 @@ class _References:
             raise FieldError((*loc, "uri"), f"no object at {ref.uri!r}", "not_found")
 
 
+def _section(body: JobCreate, name: str) -> tuple[str, ...]:
+    """Where a stage's spec sits in the body: its own section of a pipeline, else the body itself."""
+    return ("body", name) if isinstance(body, PipelineJobCreate) else ("body",)
+
+
 def _check_limits(body: JobCreate, settings: Settings) -> None:
+    """The server's compute limits on what one job may ask for (LENS_MAX_*): 422 naming the field and the limit."""
     resolution, resolution_loc, pose_count, pose_loc = None, (), None, ()
     if isinstance(body, RenderJobCreate):
         resolution, resolution_loc = body.resolution, ("body", "resolution")
@@ -176,6 +190,38 @@ def _check_limits(body: JobCreate, settings: Settings) -> None:
                 )
     if pose_count is not None and pose_count > settings.max_poses:
         raise FieldError(pose_loc, f"{pose_count} poses exceed the limit of {settings.max_poses}", "too_long")
+    if isinstance(body, NerfTrainJobCreate | PipelineJobCreate):
+        nerf = nerf_spec(body)
+        if nerf.training_steps > settings.max_nerf_steps:
+            given = "" if nerf.steps is not None else f" (the {nerf.preset} preset's count; give fewer `steps`)"
+            raise FieldError((*_section(body, "nerf"), "steps"), f"{nerf.training_steps} NeRF steps{given} exceed "
+                             f"the limit of {settings.max_nerf_steps} (LENS_MAX_NERF_STEPS)", "less_than_equal")
+    if isinstance(body, PosesJobCreate | PipelineJobCreate):
+        poses = poses_spec(body)
+        if poses.volume_resolution > settings.max_r_v:
+            loc = ("parameters", "r_v") if poses.parameters is not None else ("preset",)
+            raise FieldError((*_section(body, "poses"), *loc), f"r_v = {poses.volume_resolution} exceeds the limit "
+                             f"of {settings.max_r_v} (LENS_MAX_R_V)", "less_than_equal")
+    if isinstance(body, TrainRegressorJobCreate | PipelineJobCreate):
+        epochs = regressor_spec(body).epochs
+        if epochs > settings.max_regressor_epochs:
+            raise FieldError((*_section(body, "regressor"), "epochs"), f"{epochs} epochs exceed the limit of "
+                             f"{settings.max_regressor_epochs} (LENS_MAX_REGRESSOR_EPOCHS)", "less_than_equal")
+
+
+def _check_view_count(body: JobCreate, refs: _References, settings: Settings) -> None:
+    """A `ratio` of virtual cameras per training frame, against LENS_MAX_POSES once the scene's training frames
+    are known (a validated scene); `n` was checked with the other limits."""
+    if not isinstance(body, PosesJobCreate | PipelineJobCreate) or poses_spec(body).ratio is None:
+        return
+    train_frames = refs.train_frames()
+    if train_frames is None:
+        return
+    views = poses_spec(body).view_count(train_frames)
+    if views > settings.max_poses:
+        raise FieldError((*_section(body, "poses"), "ratio"), f"{views} virtual cameras ({train_frames} training "
+                         f"frames x {poses_spec(body).ratio:g}) exceed the limit of {settings.max_poses} "
+                         "(LENS_MAX_POSES)", "too_long")
 
 
 def _check_references(body: JobCreate, session: Session, services: ServicesDep) -> _References:
@@ -311,6 +357,7 @@ def create_job(
         return _replay(services, session, existing, request_hash)
     _check_limits(body, services.settings)
     refs = _check_references(body, session, services)
+    _check_view_count(body, refs, services.settings)
     job = _new_job(body, refs, request, request_hash, idempotency_key, api_key.id)
     try:
         _insert_job(session, job)
