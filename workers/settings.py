@@ -39,7 +39,8 @@ class WorkerSettings(Settings):
     heartbeat_max_age_s: float = Field(60.0, gt=0)
     """`lens worker --healthcheck` fails when the heartbeat file is older than this, seconds."""
     cancel_check_interval_s: float = Field(1.0, ge=0)
-    """Least time between two cancellation checks of a long step (CoordiNet training), seconds."""
+    """Least time between two cancellation checks of a long step (NeRF-W and CoordiNet training, the density
+    volume and the camera placement of the poses stage), seconds."""
     render_chunk_rays: int | None = Field(None, ge=64)
     """Rays per forward pass when rendering (bounds GPU memory); None: 1024 on the CPU, 8192 on CUDA
     (`lens_core.nerf.renderer.default_chunk_rays`)."""

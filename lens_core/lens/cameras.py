@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from lens_core.cameras import SceneNormalization, camera_centres, check_poses, perturb_rotations
 from lens_core.lens.volume import DensityVolume, camera_box, grow_box, smallest_edge
+from lens_core.stopping import StopFn, stop_if_asked
 
 
 class VirtualCameraError(ValueError):
@@ -335,13 +336,14 @@ def place_virtual_cameras(
     rng: np.random.Generator,
     metric_scale: float | None = None,
     plane: CameraPlane | None = None,
+    should_stop: StopFn | None = None,
 ) -> PlacedCameras:
     """Refine the candidate grid until `count` candidates survive pruning, then keep `count` of them.
 
     LENS sec. 3.3: r_0, r_{i+1} = r_i + sigma_r, up to `config.max_ratio` and
     `config.max_candidates`; past either a VirtualCameraError names n, the parameters and
     the best count reached. `plane` is the 2D candidate plane (required when
-    `config.grid_dimensions` is 2).
+    `config.grid_dimensions` is 2). `should_stop()` is asked before each grid (lens_core.stopping.Stopped).
     """
     if int(count) != count or count < 1:
         raise VirtualCameraError(f"n: must be a positive integer, got {count!r}")
@@ -353,6 +355,7 @@ def place_virtual_cameras(
     dense_tree = None if dense_points is None else _as_tree(dense_points)
     ratio, iterations, best, best_ratio = float(config.initial_ratio), 0, 0, float(config.initial_ratio)
     while True:
+        stop_if_asked(should_stop, f"the virtual camera placement (grid {iterations + 1})")
         stop = None
         if ratio > config.max_ratio * (1 + 1e-12):
             stop = f"r_i would pass max_ratio={config.max_ratio:g}"
@@ -418,6 +421,7 @@ def generate_virtual_cameras(
     n: int | None = None,
     seed: int = 0,
     metric_scale: float | None = None,
+    should_stop: StopFn | None = None,
 ) -> VirtualCameras:
     """Place n virtual cameras for the (N, 4, 4) training poses and orient them (LENS sec. 3.3).
 
@@ -425,7 +429,7 @@ def generate_virtual_cameras(
     paper's ablation. `n` None means `virtual_camera_count(N, config.views_per_image)`.
     `metric_scale` is metres per scene unit (None: distances are scene units); it must
     match the volume's. The same seed gives the same cameras: the selection and the
-    orientations draw from separate streams spawned from it.
+    orientations draw from separate streams spawned from it. `should_stop` as in `place_virtual_cameras`.
     """
     try:
         train_poses = check_poses(train_poses, "train_poses")
@@ -441,7 +445,7 @@ def generate_virtual_cameras(
     use_density = density_volume is not None and config.density_pruning
     selection_rng, rotation_rng = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     placed = place_virtual_cameras(centres, count, config, density_volume.points if use_density else None,
-                                   selection_rng, metric_scale, plane)
+                                   selection_rng, metric_scale, plane, should_stop)
     poses, angles = orient_virtual_cameras(placed.positions, train_poses, placed.nearest_train,
                                            config.rotation_range_deg, rotation_rng)
     return VirtualCameras(

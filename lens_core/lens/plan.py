@@ -23,6 +23,7 @@ from lens_core.lens.plots import plot_density_slice, plot_top_down
 from lens_core.lens.pose_query import PoseQuery, appearance_plan
 from lens_core.lens.presets import LensConfig
 from lens_core.lens.volume import DensityVolume, SigmaFn, build_density_volume
+from lens_core.stopping import StopFn
 
 POSE_QUERY_FILE = "pose_query.json"
 CAMBRIDGE_FILE = "virtual_poses.txt"
@@ -117,6 +118,7 @@ def plan_virtual_views(
     progress: bool | None = None,
     volume: DensityVolume | None = None,
     nerf_normalization: SceneNormalization | None = None,
+    should_stop: StopFn | None = None,
 ) -> LensPlan:
     """Density volume, virtual cameras and appearances for the training frames of `scene`.
 
@@ -126,7 +128,8 @@ def plan_virtual_views(
     view takes the intrinsics of the training camera whose rotation it copied, and a random
     interpolation of two training appearances (or `appearance_id` for all).
     `nerf_normalization` (the NeRF's) makes a density-form threshold per NeRF unit
-    (`build_density_volume`).
+    (`build_density_volume`). `should_stop()` is asked between density chunks and candidate grids: True ends
+    the plan with lens_core.stopping.Stopped.
     """
     train = scene.indices("train")
     if len(train) == 0:
@@ -137,11 +140,12 @@ def plan_virtual_views(
         volume = None
     elif volume is None and sigma_fn is not None:
         volume = build_density_volume(sigma_fn, scene.camera_centres[train], config.volume, scene.metric_scale,
-                                      progress, nerf_normalization)
+                                      progress, nerf_normalization, should_stop)
     volume_seconds = time.perf_counter() - started
     started = time.perf_counter()
     count = virtual_camera_count(len(train), config.cameras.views_per_image)
-    cameras = generate_virtual_cameras(train_poses, volume, config.cameras, count, seed, scene.metric_scale)
+    cameras = generate_virtual_cameras(train_poses, volume, config.cameras, count, seed, scene.metric_scale,
+                                       should_stop)
     camera_seconds = time.perf_counter() - started
     appearance_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
     query = PoseQuery(

@@ -43,6 +43,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from lens_core.cameras import SceneNormalization
+from lens_core.stopping import StopFn, stop_if_asked
 
 SigmaFn = Callable[[np.ndarray], np.ndarray]
 """(N, 3) scene points -> (N,) volume density per scene unit."""
@@ -352,6 +353,7 @@ def build_density_volume(
     metric_scale: float | None = None,
     progress: bool | None = None,
     nerf_normalization: SceneNormalization | None = None,
+    should_stop: StopFn | None = None,
 ) -> DensityVolume:
     """Query `sigma_fn` on the grid over B+ in chunks and keep the dense cells (`scene_density_threshold`).
 
@@ -359,7 +361,8 @@ def build_density_volume(
     `metric_scale` (metres per scene unit) converts E_max (and a per-metre t_sigma); None takes
     them as scene units. `nerf_normalization`: the NeRF's scene <-> NeRF transform, so that a
     density threshold (no `opacity_threshold`) is read per NeRF unit, as the paper's t_sigma.
-    `progress`: a tqdm bar (None: only on a terminal).
+    `progress`: a tqdm bar (None: only on a terminal). `should_stop()` is asked before each chunk
+    (lens_core.stopping.Stopped).
     """
     margin = SceneNormalization(metric_scale=metric_scale).metres_to_scene(config.box_margin)
     box_b = camera_box(train_centres)
@@ -375,6 +378,7 @@ def build_density_volume(
     kept_indices, kept_densities = [], []
     starts = range(0, grid.size, config.chunk_size)
     for start in tqdm(starts, desc="density volume", unit="chunk", disable=None if progress is None else not progress):
+        stop_if_asked(should_stop, f"the density volume (chunk {start // config.chunk_size + 1} of {len(starts)})")
         ijk, points = grid.flat_centres(start, min(start + config.chunk_size, grid.size))  # (C, 3)
         density = query_density(sigma_fn, points)  # (C,)
         dense = density > threshold

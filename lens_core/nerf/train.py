@@ -38,6 +38,7 @@ from lens_core.nerf.loss import NerfWLoss, nerfw_loss, psnr
 from lens_core.nerf.model import NerfW
 from lens_core.nerf.rays import RayBatch
 from lens_core.nerf.renderer import NerfRenderer, default_device
+from lens_core.stopping import StopFn, Stopped
 
 
 @dataclass
@@ -93,6 +94,8 @@ class TrainResult:
     """Final held-out evaluation (None when the scene has no test or val frames)."""
     checkpoint: Path | None
     """Where the final checkpoint was written."""
+    stopped: bool = False
+    """True when `should_stop` ended the run early (no final evaluation; the checkpoint holds the steps done)."""
 
 
 def load_training_rays(scene: Scene, model: NerfW, bounds: SceneBounds, downscale: int) -> TrainingRays:
@@ -231,16 +234,23 @@ class Trainer:
             group["lr"] = lr
 
     # ---- the loop -----------------------------------------------------------------------
-    def fit(self, final_eval: bool = True, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
+    def fit(self, final_eval: bool = True, on_step: Callable[[int, float], None] | None = None,
+            should_stop: StopFn | None = None) -> TrainResult:
         """Train, checkpoint and evaluate as configured; returns a summary.
 
         final_eval=False skips the held-out evaluation at the end (result.eval is then None). on_step(step,
-        elapsed_s) after every step (progress reports).
+        elapsed_s) after every step (progress reports). should_stop() before every step and every evaluated
+        view: True ends the run there (result.stopped; no final evaluation, the checkpoint is still written, so
+        a resume continues from the steps done).
         """
         tc = self.config.train
-        start_rays, session_time = self.rays_trained, 0.0
+        start_rays, session_time, stopped = self.rays_trained, 0.0, False
         bar = tqdm(total=tc.iterations, initial=self.step, desc="nerf train", unit="it", disable=not self.progress)
         while self.step < tc.iterations and (tc.max_seconds is None or self.elapsed < tc.max_seconds):
+            if should_stop is not None and should_stop():
+                stopped = True
+                self.log(f"stopped at step {self.step} of {tc.iterations}")
+                break
             began = time.perf_counter()
             loss = self.train_step()
             spent = time.perf_counter() - began
@@ -251,17 +261,27 @@ class Trainer:
                 on_step(self.step, self.elapsed)
             bar.set_postfix(loss=f"{float(loss.total.detach()):.4f}", psnr=f"{psnr(float(loss.mse)):.2f}")
             if tc.eval_every and self.step % tc.eval_every == 0 and self.step < tc.iterations:
-                self._record(self.evaluate())
+                try:
+                    self._record(self.evaluate(should_stop))
+                except Stopped:
+                    stopped = True
+                    break
             if self.out is not None and tc.checkpoint_every and self.step % tc.checkpoint_every == 0:
                 self.save()
         bar.close()
-        result = self.evaluate() if final_eval else None
+        result = None
+        if final_eval and not stopped:
+            try:
+                result = self.evaluate(should_stop)
+            except Stopped:
+                stopped = True
         self._record(result)
         path = self.save() if self.out is not None else None
         rays = self.rays_trained - start_rays
         return TrainResult(
             steps=self.step, seconds=self.elapsed, rays_per_second=rays / session_time if session_time else 0.0,
             samples_per_ray=self.samples_evaluated / rays if rays else 0.0, eval=result, checkpoint=path,
+            stopped=stopped,
         )
 
     def _record(self, result: EvalResult | None) -> None:
@@ -292,14 +312,18 @@ class Trainer:
         distance = np.linalg.norm(self.scene.camera_centres[train] - self.scene.camera_centres[frame], axis=-1)
         return int(self.scene.appearance_ids[train[int(np.argmin(distance))]])
 
-    def evaluate(self) -> EvalResult | None:
-        """PSNR of static renders of the held-out frames against their images."""
+    def evaluate(self, should_stop: StopFn | None = None) -> EvalResult | None:
+        """PSNR of static renders of the held-out frames against their images; Stopped when should_stop() answers
+        True before a view."""
         frames = self.evaluation_frames()
         if len(frames) == 0:
             return None
         renderer = NerfRenderer(self.model, self.bounds, chunk=self.config.train.chunk_rays, device=self.device)
         errors, view_psnr = [], []
         for i in frames:
+            if should_stop is not None and should_stop():
+                self.model.train()
+                raise Stopped("stopped during the held-out evaluation")
             image, camera = _downscaled(self.scene.image(int(i)), self.scene.intrinsics[int(i)],
                                         self.config.train.downscale)
             view = renderer.render_view(self.scene.poses[i], camera, self.evaluation_appearance(int(i)))
@@ -345,10 +369,12 @@ class Trainer:
 def train_nerf(
     scene: Scene, config: NerfConfig, out: str | Path | None = None, device: torch.device | str | None = None,
     progress: bool | None = None, resume: bool = False, log: Callable[[str], None] | None = None,
+    should_stop: StopFn | None = None,
 ) -> TrainResult:
-    """Train (or, with resume and an existing checkpoint at `out`, continue) and return the summary."""
+    """Train (or, with resume and an existing checkpoint at `out`, continue) and return the summary;
+    `should_stop` as in `Trainer.fit` (result.stopped)."""
     if resume and out is not None and (Path(out) / "checkpoint.json").is_file():
         trainer = Trainer.resume(out, scene, config, out, device, progress, log)
     else:
         trainer = Trainer(scene, config, out, device, progress, log)
-    return trainer.fit()
+    return trainer.fit(should_stop=should_stop)

@@ -1,7 +1,8 @@
 """`lens.poses`: LENS density volume and virtual cameras (sec. 3.2-3.4) from a NeRF-W checkpoint.
 
 Stores the pose query under `jobs/{id}/poses.json`, the rest of the plan (Cambridge pose file, density volume,
-summary) under `jobs/{id}/lens/` and its two figures under `jobs/{id}/plots/`.
+summary) under `jobs/{id}/lens/` and its two figures under `jobs/{id}/plots/`. A cancel stops the plan between
+two chunks of density queries or two candidate grids of the cameras.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from services.domain.specs import PipelineJob, PosesJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
 from services.storage.keys import lens_output_key, plot_key, poses_key
-from workers.base import JobContext, JobTask, Outcome
+from workers.base import JobCancelled, JobContext, JobTask, Outcome
 from workers.job_requests import checkpoint_location, parse_request, poses_spec
 
 
@@ -34,6 +35,7 @@ def poses(ctx: JobContext) -> Outcome:
     from lens_core.lens import plan_virtual_views, save_plan
     from lens_core.nerf.checkpoint import load_checkpoint
     from lens_core.nerf.renderer import default_device, scene_sigma_fn
+    from lens_core.stopping import Stopped
 
     request = parse_request(ctx.job, PosesJob, PipelineJob)
     selection = poses_spec(request)
@@ -42,8 +44,12 @@ def poses(ctx: JobContext) -> Outcome:
     ctx.progress(0, 1)
     loaded = load_checkpoint(folder, device=default_device())
     config = selection.to_core(len(scene.indices("train")))
-    plan = plan_virtual_views(scene, scene_sigma_fn(loaded.model, loaded.bounds), config, seed=selection.seed,
-                              progress=False)
+    try:
+        plan = plan_virtual_views(scene, scene_sigma_fn(loaded.model, loaded.bounds), config, seed=selection.seed,
+                                  progress=False, should_stop=ctx.cancel_requested)
+    except Stopped as stopped:
+        ctx.info(str(stopped))
+        raise JobCancelled(ctx.job_id) from None
     ctx.check_cancelled()
     with ctx.workdir() as work:
         files = save_plan(plan, work)

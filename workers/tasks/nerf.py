@@ -1,4 +1,6 @@
-"""`lens.nerf_train`: train a NeRF-W on the job's scene and store the checkpoint under `jobs/{id}/checkpoint/`."""
+"""`lens.nerf_train`: train a NeRF-W on the job's scene and store the checkpoint under `jobs/{id}/checkpoint/`.
+
+A cancel stops training before its next step (the job store is asked at most every `cancel_check_interval_s`)."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ from services.domain.specs import NerfTrainJob, PipelineJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
 from services.storage.keys import checkpoint_prefix
-from workers.base import JobContext, JobTask, Outcome
+from workers.base import JobCancelled, JobContext, JobTask, Outcome
 from workers.files import upload_folder
 from workers.job_requests import nerf_spec, parse_request
 
@@ -24,7 +26,10 @@ def nerf_train(ctx: JobContext) -> Outcome:
     scene = ctx.load_scene(ctx.job.scene_id)
     ctx.progress(0, config.train.iterations)
     with ctx.workdir() as work:
-        result = train_nerf(scene, config, work / "checkpoint", progress=False, log=ctx.info)
+        result = train_nerf(scene, config, work / "checkpoint", progress=False, log=ctx.info,
+                            should_stop=ctx.cancel_requested)
+        if result.stopped:
+            raise JobCancelled(ctx.job_id)
         ctx.check_cancelled()
         upload_folder(ctx.store, result.checkpoint, checkpoint_prefix(ctx.job_id), last=(CHECKPOINT_METADATA,))
     psnr = "n/a" if result.eval is None else f"{result.eval.psnr_db:.2f} dB"

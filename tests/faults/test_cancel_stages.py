@@ -1,0 +1,91 @@
+"""Cancelling a running `nerf_train` job frees its gpu worker within seconds: training asks the job store whether
+the job was cancelled before its next step (at most every LENS_CANCEL_CHECK_INTERVAL_S, 1 s), stops, and the worker
+takes the render job that waited behind it. Real processes: Redis, PostgreSQL, moto, uvicorn, workers."""
+
+from __future__ import annotations
+
+import io
+import time
+import zipfile
+
+import pytest
+from faultfarm import FaultFarm
+
+pytestmark = pytest.mark.slow
+
+FREE_WITHIN_S = 10.0
+"""The issue's bound: from the cancel to the next task running on the worker."""
+
+
+def toy_scene_archive(folder) -> bytes:
+    """A zip of the outdoor toy world (4 training frames and 1 test frame of 16 x 12 pixels) written to `folder`."""
+    from lens_core.datasets.toyworld import make_scene, write_scene
+
+    write_scene(make_scene("outdoor", n_train=4, n_test=1, width=16, height=12), folder, progress=False)
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
+        for path in sorted(folder.rglob("*")):
+            if path.is_file():
+                archive.write(path, path.relative_to(folder).as_posix())
+    return buffer.getvalue()
+
+
+def wait_for(condition, timeout_s: float, what: str, farm: FaultFarm):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = condition()
+        if value:
+            return value
+        time.sleep(0.05)
+    raise AssertionError(f"{what} not within {timeout_s} s\n{farm.logs()}")
+
+
+@pytest.fixture(scope="module")
+def toy_scene_id(fault_farm_session, tmp_path_factory) -> str:
+    farm = fault_farm_session
+    archive = toy_scene_archive(tmp_path_factory.mktemp("toyworld"))
+    response = farm.client.post("/v1/scenes", files={"archive": ("toy.zip", archive, "application/zip")})
+    assert response.status_code == 201, response.text
+    scene_id = response.json()["id"]
+
+    def validated() -> dict | None:
+        scene = farm.client.get(f"/v1/scenes/{scene_id}").json()
+        return None if scene["validation"]["status"] == "pending" else scene
+
+    scene = wait_for(validated, 60, "scene validation", farm)
+    assert scene["validation"]["status"] == "valid", scene
+    return scene_id
+
+
+def test_cancelling_a_running_nerf_train_frees_the_worker(farm, toy_scene_id):
+    farm.gpu[1].stop()  # one gpu worker: the render can only run once the training stopped (restarted afterwards)
+    worker = farm.gpu[0]
+    # 300,000 steps of the fast preset (LENS_MAX_NERF_STEPS): hours on a CPU, unless the cancel stops it.
+    nerf_id = farm.submit({"kind": "nerf_train", "scene_id": toy_scene_id, "preset": "fast", "steps": 300_000})
+    wait_for(lambda: farm.job(nerf_id)["state"] == "running", 60, "nerf_train running", farm)
+    log_start = worker.log.stat().st_size
+    render_id = farm.submit(farm.render_body(views=4, chunk_size=4))
+    # The render's chunk is planned (cpu worker) and waits on the gpu queue behind the training.
+    wait_for(lambda: farm.chunks(render_id), 30, "render chunk planned", farm)
+    time.sleep(2.0)
+    assert [chunk.state for chunk in farm.chunks(render_id)] == ["queued"], farm.logs()
+    assert farm.job(nerf_id)["state"] == "running"
+
+    cancelled_at = time.monotonic()
+    response = farm.client.post(f"/v1/jobs/{nerf_id}/cancel")
+    assert response.status_code == 200, response.text
+    wait_for(lambda: farm.chunks(render_id)[0].state != "queued", FREE_WITHIN_S,
+             "the render chunk claimed after the cancel", farm)
+    freed_s = time.monotonic() - cancelled_at
+    print(f"worker free {freed_s:.2f} s after the cancel")
+    assert freed_s < FREE_WITHIN_S
+    assert farm.chunks(render_id)[0].worker is not None and worker.owns(farm.chunks(render_id)[0].worker)
+
+    assert farm.wait_job(render_id, 60)["state"] == "succeeded"
+    nerf = farm.job(nerf_id)
+    assert nerf["state"] == "cancelled" and nerf["stages"][0]["state"] == "cancelled"
+    log = worker.log.read_text(errors="replace")[log_start:]
+    # The training itself stopped (before its next step), the task ended as cancelled; nothing was stored.
+    assert f"job {nerf_id} nerf_train: stopped at step" in log, log[-3000:]
+    assert f"job {nerf_id} nerf_train: stopped: the job was cancelled" in log, log[-3000:]
+    assert farm.keys(f"jobs/{nerf_id}/checkpoint/") == []
