@@ -1,6 +1,7 @@
-"""Cancelling a running `nerf_train` job frees its gpu worker within seconds: training asks the job store whether
-the job was cancelled before its next step (at most every LENS_CANCEL_CHECK_INTERVAL_S, 1 s), stops, and the worker
-takes the render job that waited behind it. Real processes: Redis, PostgreSQL, moto, uvicorn, workers."""
+"""Cancelling a running `nerf_train` or `poses` job frees its worker within seconds: training asks the job store
+whether the job was cancelled before its next step, the poses stage before every chunk of density queries (at most
+every LENS_CANCEL_CHECK_INTERVAL_S, 1 s); the stage stops and the worker takes the render work that waited behind
+it. Real processes: Redis, PostgreSQL, moto, uvicorn, workers."""
 
 from __future__ import annotations
 
@@ -89,3 +90,36 @@ def test_cancelling_a_running_nerf_train_frees_the_worker(farm, toy_scene_id):
     assert f"job {nerf_id} nerf_train: stopped at step" in log, log[-3000:]
     assert f"job {nerf_id} nerf_train: stopped: the job was cancelled" in log, log[-3000:]
     assert farm.keys(f"jobs/{nerf_id}/checkpoint/") == []
+
+
+def test_cancelling_a_running_poses_job_frees_the_worker(farm, toy_scene_id):
+    worker = farm.cpu  # the one cpu worker: poses and plan_render share it
+    nerf_id = farm.submit({"kind": "nerf_train", "scene_id": toy_scene_id, "preset": "fast", "steps": 2})
+    assert farm.wait_job(nerf_id, 120)["state"] == "succeeded"
+    # r_v = 64 along the smallest edge of B+ (2 m: the toy cameras' flat box grown by E_max = 1 m; B+ is about
+    # 27 x 19 x 2 m): about 867 x 615 x 64 = 34 million cells, 131 chunks of 262,144 density queries, minutes on
+    # one CPU thread.
+    parameters = {"grid": "2d", "r_v": 64, "t_sigma": 20.0, "d_max_m": 8.0, "d_sigma_m": 1.0, "e_max_m": 1.0,
+                  "theta_deg": 15.0}
+    poses_id = farm.submit({"kind": "poses", "checkpoint": {"job_id": nerf_id}, "parameters": parameters, "n": 5})
+    wait_for(lambda: farm.job(poses_id)["state"] == "running", 60, "poses running", farm)
+    log_start = worker.log.stat().st_size
+    render_id = farm.submit(farm.render_body(views=4, chunk_size=4))
+    time.sleep(3.0)
+    # The render's plan_render waits on the cpu queue behind the poses stage: no chunk is planned yet.
+    assert farm.chunks(render_id) == [] and farm.job(poses_id)["state"] == "running", farm.logs()
+
+    cancelled_at = time.monotonic()
+    response = farm.client.post(f"/v1/jobs/{poses_id}/cancel")
+    assert response.status_code == 200, response.text
+    wait_for(lambda: farm.chunks(render_id), FREE_WITHIN_S, "the render planned after the cancel", farm)
+    freed_s = time.monotonic() - cancelled_at
+    print(f"worker free {freed_s:.2f} s after the cancel")
+    assert freed_s < FREE_WITHIN_S
+
+    assert farm.wait_job(render_id, 60)["state"] == "succeeded"
+    assert farm.job(poses_id)["state"] == "cancelled"
+    log = worker.log.read_text(errors="replace")[log_start:]
+    assert f"job {poses_id} poses: stopped during the density volume (chunk" in log, log[-3000:]
+    assert f"job {poses_id} poses: stopped: the job was cancelled" in log, log[-3000:]
+    assert farm.keys(f"jobs/{poses_id}/") == []
