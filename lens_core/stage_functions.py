@@ -28,6 +28,7 @@ if TYPE_CHECKING:
     from lens_core.nerf.view_renderer import NerfRenderer, RenderedView
     from lens_core.regress.config import RegressConfig
     from lens_core.regress.train import EpochRecord, TrainedRegressor
+    from lens_core.stopping import StopFn
 
 
 @dataclass(frozen=True)
@@ -42,12 +43,13 @@ class NerfStageResult:
 
 def train_nerf_stage(scene: Scene, config: NerfConfig, folder: Path, device: str | None = None,
                      progress: bool | None = False, log: Callable[[str], None] | None = None,
-                     on_progress: ProgressFn | None = None) -> NerfStageResult:
+                     on_progress: ProgressFn | None = None, should_stop: StopFn | None = None) -> NerfStageResult:
     """Stage `nerf_train`: NeRF-W on the scene's training frames for the step budget (or until the wall-time
     bound), evaluated on held-out ones, its checkpoint written to `folder`.
 
     on_progress(done, total): 0 of the iterations before training, each step of the projected total
-    (lens_core.events.nerf_budget_progress), then the steps done of themselves; None: no reports.
+    (lens_core.events.nerf_budget_progress), then the steps done of themselves; None: no reports. should_stop: asked
+    before every step (lens_core.stopping); a stopped run keeps its checkpoint and says so in result.stopped.
     """
     from lens_core.events import nerf_budget_progress
     from lens_core.nerf.train import Trainer
@@ -55,7 +57,8 @@ def train_nerf_stage(scene: Scene, config: NerfConfig, folder: Path, device: str
     if on_progress is not None:
         on_progress(0, config.train.iterations)
     trainer = Trainer(scene, config, out=folder, device=device, progress=progress, log=log)
-    result = trainer.fit(on_step=None if on_progress is None else nerf_budget_progress(config.train, on_progress))
+    result = trainer.fit(on_step=None if on_progress is None else nerf_budget_progress(config.train, on_progress),
+                         should_stop=should_stop)
     if on_progress is not None:
         on_progress(result.steps, result.steps)
     return NerfStageResult(trainer=trainer, result=result)
@@ -72,14 +75,16 @@ class PosesStageResult:
 
 
 def poses_stage(scene: Scene, model, bounds, config: LensConfig, folder: Path, seed: int,
-                progress: bool | None = False) -> PosesStageResult:
+                progress: bool | None = False, should_stop: StopFn | None = None) -> PosesStageResult:
     """Stage `poses`: the density volume from the NeRF-W's own static density, then the virtual cameras (LENS
     sec. 3.2-3.4), saved under `folder`. model, bounds: a NerfW and its SceneBounds (a trainer's or a loaded
-    checkpoint's)."""
+    checkpoint's). should_stop: asked before every density chunk and camera grid; raises lens_core.stopping.Stopped.
+    """
     from lens_core.lens.plan import plan_virtual_views, save_plan
     from lens_core.nerf.view_renderer import scene_sigma_fn
 
-    plan = plan_virtual_views(scene, scene_sigma_fn(model.eval(), bounds), config, seed=seed, progress=progress)
+    plan = plan_virtual_views(scene, scene_sigma_fn(model.eval(), bounds), config, seed=seed, progress=progress,
+                              should_stop=should_stop)
     return PosesStageResult(plan=plan, files=save_plan(plan, folder))
 
 

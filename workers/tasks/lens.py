@@ -1,7 +1,8 @@
 """`lens.poses`: LENS density volume and virtual cameras (sec. 3.2-3.4) from a NeRF-W checkpoint.
 
 Stores the pose query under `jobs/{id}/poses.json`, the rest of the plan (Cambridge pose file, density volume,
-summary) under `jobs/{id}/lens/` and its two figures under `jobs/{id}/plots/`.
+summary) under `jobs/{id}/lens/` and its two figures under `jobs/{id}/plots/`. A cancel stops the plan between
+two chunks of density queries or two candidate grids of the cameras.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from services.domain.specs import PipelineJob, PosesJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
 from services.storage.keys import lens_output_key, plot_key, poses_key
-from workers.base import JobContext, JobTask, Outcome
+from workers.base import JobCancelled, JobContext, JobTask, Outcome
 from workers.job_requests import checkpoint_location, parse_request, poses_spec
 
 
@@ -35,6 +36,7 @@ def poses(ctx: JobContext) -> Outcome:
     pipeline's (lens_core.stage_functions)."""
     from lens_core.nerf.checkpoint import load_checkpoint
     from lens_core.nerf.view_renderer import default_device
+    from lens_core.stopping import Stopped
 
     request = parse_request(ctx.job, PosesJob, PipelineJob)
     selection = poses_spec(request)
@@ -44,7 +46,12 @@ def poses(ctx: JobContext) -> Outcome:
     loaded = load_checkpoint(folder, device=default_device())
     config = selection.to_core(len(scene.indices("train")))
     with ctx.workdir() as work:
-        staged = poses_stage(scene, loaded.model, loaded.bounds, config, work, seed=selection.seed, progress=False)
+        try:
+            staged = poses_stage(scene, loaded.model, loaded.bounds, config, work, seed=selection.seed,
+                                 progress=False, should_stop=ctx.cancel_requested)
+        except Stopped as stopped:
+            ctx.info(str(stopped))
+            raise JobCancelled(ctx.job_id) from None
         plan, files = staged.plan, staged.files
         ctx.check_cancelled()
         pose_query_last = sorted(_plan_keys(ctx.job_id, files).items(), key=lambda item: item[0] == files.pose_query)
