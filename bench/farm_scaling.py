@@ -39,9 +39,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO_ROOT / "tests" / "workers"))
+sys.path.insert(0, str(REPO_ROOT / "tests"))
 
-from farm import RedisServer, WorkerProcess  # noqa: E402
+from farm_harness import RedisProcess, WorkerProcess  # noqa: E402
 
 RESULTS = REPO_ROOT / "bench" / "results" / "farm_scaling.json"
 GOAL_SCALING = 1.8
@@ -91,7 +91,7 @@ class Bench:
         from services.storage import LocalStore
 
         self.workdir, self.args = workdir, args
-        self.redis = RedisServer(workdir)
+        self.redis = RedisProcess(workdir)
         self.database_url = f"sqlite:///{workdir / 'lens.db'}"
         self.db = Database(self.database_url)
         self.db.migrate()
@@ -189,6 +189,8 @@ class Bench:
         processes = [WorkerProcess(logs, env, f"gpu{i + 1}", ["worker", "--queues", "gpu"]) for i in range(workers)]
         processes.append(WorkerProcess(logs, env, "cpu1", ["worker", "--queues", "cpu"]))
         try:
+            for process in processes:
+                process.start()
             for process in processes:
                 process.wait_ready()
             args = self.args

@@ -17,6 +17,7 @@ container would see its network and volumes:
 Start order follows `depends_on`: a dependency on an infrastructure service is met by the test's own process; on an
 application service, `service_healthy` runs that service's compose health check (mapped the same way) until it
 passes, and `service_completed_successfully` waits for exit status 0. Everything started is stopped by `stop()`.
+Each service is a tests/farm_harness.py `Process` (`ServiceProcess`), like the other test farms' processes.
 """
 
 from __future__ import annotations
@@ -32,9 +33,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import urlparse
 
-REPO_ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from farm_harness import BIN, REPO_ROOT, Process, free_port  # noqa: E402
+
 COMPOSE_FILE = REPO_ROOT / "docker-compose.yml"
-BIN = Path(sys.executable).parent
 CONTAINER_PATHS = ("/var/lib/lens", "/tmp")
 """Container folders that each launched service gets as a folder of its own (volumes, the heartbeat's /tmp)."""
 ENDPOINT_SERVICES = {
@@ -98,14 +101,6 @@ def application_services(config: dict) -> list[str]:
     return sorted(name for name, service in config["services"].items() if service.get("build"))
 
 
-def free_port() -> int:
-    import socket
-
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 @dataclass(frozen=True)
 class LocalEndpoints:
     """The test's own processes standing in for the compose infrastructure services."""
@@ -122,31 +117,23 @@ class LocalEndpoints:
                 "LENS_S3_ENDPOINT_URL": self.s3_endpoint_url}[name]
 
 
-@dataclass
-class ServiceProcess:
-    """One compose service running as a local process."""
+class ServiceProcess(Process):
+    """One compose service as a local process (a tests/farm_harness.py `Process`, started by `start()`)."""
 
-    name: str
-    argv: list[str]
-    env: dict[str, str]
-    healthcheck: list[str] | None
-    """The compose health check, mapped to local paths and ports (None: the service has none)."""
-    log: Path
-    port: int | None = None
-    """The local port standing for the service's published container port."""
-    process: subprocess.Popen | None = None
-    healthy: bool = False
+    def __init__(self, name: str, argv: list[str], env: dict[str, str], healthcheck: list[str] | None, log: Path,
+                 port: int | None = None) -> None:
+        super().__init__(name, argv, log, env)
+        self.healthcheck = healthcheck
+        """The compose health check, mapped to local paths and ports (None: the service has none)."""
+        self.port = port
+        """The local port standing for the service's published container port."""
+        self.healthy = False
 
     @property
     def base_url(self) -> str:
         if self.port is None:
             raise AttributeError(f"{self.name} publishes no port")
         return f"http://127.0.0.1:{self.port}"
-
-    def start(self) -> None:
-        with self.log.open("wb") as out:
-            self.process = subprocess.Popen(self.argv, cwd=REPO_ROOT, env=self.env, stdout=out,
-                                            stderr=subprocess.STDOUT)
 
     def exit_code(self) -> int | None:
         return None if self.process is None else self.process.poll()
@@ -166,19 +153,12 @@ class ServiceProcess:
 
     def terminate(self) -> None:
         """Send SIGTERM, as `docker compose stop` does (Celery: warm shutdown), without waiting."""
-        if self.process is not None and self.process.poll() is None:
+        if self.alive():
             self.process.terminate()
 
     def stop(self, timeout_s: float = 15) -> None:
         """SIGTERM, then SIGKILL if the process has not exited after `timeout_s`."""
-        if self.process is None:
-            return
-        self.terminate()
-        try:
-            self.process.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            self.process.kill()
-            self.process.wait(timeout=5)
+        super().stop(timeout_s)
 
 
 @dataclass

@@ -42,11 +42,12 @@ def _wait(condition, timeout_s: float, process: subprocess.Popen, log: Path, wha
     raise RuntimeError(f"{what} did not come up in {timeout_s} s:\n{log.read_text()[-4000:]}")
 
 
-def _stop(process: subprocess.Popen) -> None:
+def _stop(process: subprocess.Popen, timeout_s: float = 10) -> None:
+    """SIGTERM, then SIGKILL if the process has not exited after `timeout_s`."""
     if process.poll() is None:
         process.terminate()
         try:
-            process.wait(timeout=10)
+            process.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
             process.kill()
             process.wait(timeout=5)

@@ -19,12 +19,10 @@ import pytest
 
 TESTS = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(TESTS / "api"))
-sys.path.insert(0, str(TESTS / "workers"))
 sys.path.insert(0, str(TESTS))
 
-from farm import WorkerProcess  # noqa: E402
-from farm_harness import Harness  # noqa: E402
-from farm_servers import BIN, REPO_ROOT, ApiServer  # noqa: E402
+from farm_harness import BIN, REPO_ROOT, Harness, WorkerProcess  # noqa: E402
+from farm_servers import ApiServer  # noqa: E402
 
 from lens_client import LensClient, RetryPolicy  # noqa: E402
 
@@ -51,6 +49,7 @@ class MiniFarm(Harness):
             self.env = {**self.api.env, "LENS_RETRY_DELAY_S": "0.2", "LENS_DEPENDENCY_POLL_S": "0.3",
                         "LENS_HEARTBEAT_INTERVAL_S": "1"}
             self.worker = WorkerProcess(workdir, self.env, "all1", ["worker", "--queues", "gpu,cpu,train"])
+            self.worker.start()
             self.cleanups.append(self.worker.stop)
             self.key = self.api.create_key("client-tests")
             self.worker.wait_ready()

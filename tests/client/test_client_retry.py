@@ -9,7 +9,7 @@ import time
 
 import httpx
 import pytest
-from farm import RedisServer
+from farm_harness import RedisProcess
 from farm_servers import ApiServer
 
 from lens_client import LensClient, RetryPolicy, ServiceUnavailable
@@ -36,7 +36,7 @@ def own_broker(tmp_path):
     """(Redis, the API using it, an API key, a scene id) for one test."""
     from lens_core.datasets.toyworld import make_scene, write_scene
 
-    redis = RedisServer(tmp_path)
+    redis = RedisProcess(tmp_path)
     api = None
     try:
         api = ApiServer(tmp_path, f"sqlite:///{tmp_path / 'lens.db'}",
@@ -53,7 +53,7 @@ def own_broker(tmp_path):
         redis.stop()
 
 
-def restart_redis(redis: RedisServer, after_s: float) -> threading.Thread:
+def restart_redis(redis: RedisProcess, after_s: float) -> threading.Thread:
     def start() -> None:
         time.sleep(after_s)
         redis.process = subprocess.Popen(["redis-server", "--bind", "127.0.0.1", "--port", str(redis.port), "--save",

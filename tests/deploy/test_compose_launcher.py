@@ -11,11 +11,13 @@ import httpx
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "workers"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "api"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from compose_launcher import ComposeLauncher, LocalEndpoints  # noqa: E402
 from deploy_files import REPO_ROOT  # noqa: E402
-from farm import MotoServer, RedisServer  # noqa: E402
+from farm_harness import RedisProcess  # noqa: E402
+from farm_servers import MotoServer  # noqa: E402
 
 
 def load_create_bucket():
@@ -53,7 +55,7 @@ services:
 
 
 def test_the_compose_api_and_bucket_job_come_up_natively(tmp_path):
-    redis = RedisServer(tmp_path)
+    redis = RedisProcess(tmp_path)
     moto = MotoServer(tmp_path)
     launcher = ComposeLauncher(tmp_path, LocalEndpoints(redis.url, f"sqlite:///{tmp_path / 'lens.db'}",
                                                         moto.endpoint_url))

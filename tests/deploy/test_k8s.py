@@ -258,14 +258,14 @@ def test_the_trigger_lists_hold_every_queued_gpu_task(tmp_path):
     priority = 9 - job priority (services.contracts.celery_priority) gives steps 9..0, one message per list, so
     the ten trigger lists hold 10 messages in all, and Redis holds no gpu message anywhere else."""
     import redis as redis_client
-    from farm import RedisServer
+    from farm_harness import RedisProcess
 
     from services.contracts import RenderChunkPayload, TaskName
     from services.dispatch import Dispatcher
 
     (scaled,) = by_kind("ScaledObject").values()
     list_names = [trigger["metadata"]["listName"] for trigger in scaled["spec"]["triggers"]]
-    server = RedisServer(tmp_path)
+    server = RedisProcess(tmp_path)
     dispatcher = Dispatcher(server.url)
     try:
         for priority in range(MAX_PRIORITY + 1):

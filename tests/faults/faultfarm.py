@@ -4,15 +4,14 @@ again, empty), moto's S3 server behind a TCP proxy (killed for an outage, moto k
 worker running the reconciler; PostgreSQL holds the job store.
 
 Short leases and reconcile intervals (`WORKER_ENV`) make a lost worker or message visible in about two seconds.
-The process helpers of tests/api/farm_servers.py start moto, uvicorn and the scratch database.
+The processes are tests/farm_harness.py's; those of tests/api/farm_servers.py start moto, uvicorn and the scratch
+database.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import signal
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -26,18 +25,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "api"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "workers"))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from farm_harness import JobsOverHttp  # noqa: E402
-from farm_servers import (  # noqa: E402
-    AWS_TEST_ENV,
-    BIN,
-    REPO_ROOT,
-    ApiServer,
-    MotoServer,
-    ScratchPostgres,
-    _stop,
-    _wait,
-    free_port,
-)
+import farm_harness  # noqa: E402
+from farm_harness import BIN, JobsOverHttp, Process, RedisProcess, free_port  # noqa: E402
+from farm_servers import AWS_TEST_ENV, ApiServer, MotoServer, ScratchPostgres  # noqa: E402
 
 BUCKET = "lens-faults"
 PREFIX = "farm"
@@ -64,68 +54,6 @@ hook; it does nothing until a test arms `LENS_FAULT_INJECTION`."""
 VIEW_WIDTH, VIEW_HEIGHT = 96, 72
 """Render size of the fault tests' views: about 0.1 s per view with the tiny NeRF-W, so a test can stop a
 worker in the middle of a chunk."""
-
-
-class Process:
-    """A subprocess that can be killed (SIGKILL) and started again with the same command; its log is appended."""
-
-    def __init__(self, name: str, argv: list[str], log: Path, env: dict[str, str], cwd: Path = REPO_ROOT) -> None:
-        self.name, self.argv, self.log, self.env, self.cwd = name, argv, log, env, cwd
-        self.process: subprocess.Popen | None = None
-
-    def start(self) -> None:
-        with self.log.open("ab") as out:
-            self.process = subprocess.Popen(self.argv, cwd=self.cwd, env=self.env, stdout=out, stderr=subprocess.STDOUT)
-
-    @property
-    def pid(self) -> int:
-        return self.process.pid
-
-    def alive(self) -> bool:
-        return self.process is not None and self.process.poll() is None
-
-    def kill(self) -> None:
-        """SIGKILL: no clean-up, no acknowledgement, no goodbye."""
-        if self.alive():
-            self.process.send_signal(signal.SIGKILL)
-            self.process.wait(timeout=10)
-
-    def stop(self) -> None:
-        if self.process is not None:
-            _stop(self.process)
-
-    def wait_until(self, condition, timeout_s: float) -> None:
-        _wait(condition, timeout_s, self.process, self.log, self.name)
-
-
-class RedisProcess(Process):
-    """redis-server on a fixed loopback port, keeping nothing on disk: a restart forgets every message."""
-
-    def __init__(self, workdir: Path) -> None:
-        self.port = free_port()
-        self.url = f"redis://127.0.0.1:{self.port}/0"
-        argv = ["redis-server", "--bind", "127.0.0.1", "--port", str(self.port), "--save", "", "--appendonly", "no",
-                "--dir", str(workdir)]
-        super().__init__("redis", argv, workdir / "redis.log", dict(os.environ), workdir)
-        self.start()
-
-    def start(self) -> None:
-        super().start()
-        self.wait_until(self.ping, 20)
-
-    def client(self):
-        import redis
-
-        return redis.Redis(host="127.0.0.1", port=self.port, socket_connect_timeout=0.5)
-
-    def ping(self) -> bool:
-        import redis
-
-        try:
-            with self.client() as client:
-                return client.ping()
-        except redis.RedisError:
-            return False
 
 
 class S3Proxy(Process):
@@ -164,29 +92,11 @@ class ApiProcess(Process):
         self.wait_until(self.server._up, 60)
 
 
-class WorkerProcess(Process):
-    """`lens worker` (solo pool: the task runs in this very process); ready once its heartbeat file exists."""
+class WorkerProcess(farm_harness.WorkerProcess):
+    """`lens worker --queues queues` (solo pool: the task runs in this very process), not started yet."""
 
     def __init__(self, workdir: Path, env: dict[str, str], name: str, queues: str) -> None:
-        self.heartbeat = workdir / f"{name}.alive"
-        argv = [str(BIN / "lens"), "worker", "--queues", queues, "--name", f"{name}@%h", "--heartbeat-file",
-                str(self.heartbeat)]
-        env = {**env, "LENS_CACHE_DIR": str(workdir / f"{name}-cache")}
-        super().__init__(name, argv, workdir / f"{name}.log", env)
-
-    def start(self, extra_env: dict[str, str] | None = None) -> None:
-        self.heartbeat.unlink(missing_ok=True)
-        if extra_env is not None:
-            self.env = {**self.env, **extra_env}
-        super().start()
-
-    def wait_ready(self, timeout_s: float = 90) -> None:
-        self.wait_until(self.heartbeat.is_file, timeout_s)
-
-    def owns(self, ledger_worker: str | None) -> bool:
-        """Whether the ledger's `worker` (`name@host/pid`) is this process."""
-        return ledger_worker is not None and ledger_worker.startswith(f"{self.name}@") and \
-            ledger_worker.endswith(f"/{self.pid}")
+        super().__init__(workdir, env, name, ["worker", "--queues", queues])
 
 
 @dataclass(frozen=True)
@@ -213,15 +123,11 @@ class FaultFarm(JobsOverHttp):
         super().__init__()
         self.workdir = workdir
         try:
-            self.postgres = ScratchPostgres()
-            self.cleanups.append(self.postgres.drop)
-            self.redis = RedisProcess(workdir)
-            self.cleanups.append(self.redis.stop)
-            self.moto = MotoServer(workdir)
-            self.cleanups.append(self.moto.stop)
+            self.postgres = self.own(ScratchPostgres(), "drop")
+            self.redis = self.own(RedisProcess(workdir))
+            self.moto = self.own(MotoServer(workdir))
             self.moto.create_bucket(BUCKET)
-            self.s3 = S3Proxy(workdir, self.moto.port)
-            self.cleanups.append(self.s3.stop)
+            self.s3 = self.own(S3Proxy(workdir, self.moto.port))
             server = ApiServer(workdir, self.postgres.url, {
                 "LENS_STORAGE_URL": f"s3://{BUCKET}/{PREFIX}",
                 "LENS_S3_ENDPOINT_URL": self.s3.endpoint_url,
@@ -229,8 +135,7 @@ class FaultFarm(JobsOverHttp):
                 "LENS_BROKER_KEY_PREFIX": "",
                 "LENS_BROKER_TIMEOUT_S": "1",
             })
-            self.api = ApiProcess(server)
-            self.cleanups.append(self.api.stop)
+            self.api = self.own(ApiProcess(server))
             self.env = {**server.env, **WORKER_ENV}
             self.gpu = [WorkerProcess(workdir, self.env, f"gpu{i + 1}", "gpu") for i in range(gpu_workers)]
             self.cpu = WorkerProcess(workdir, self.env, "cpu1", "cpu")

@@ -28,9 +28,10 @@ import pytest
 TESTS = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(TESTS / "api"))
 sys.path.insert(0, str(TESTS / "workers"))
+sys.path.insert(0, str(TESTS))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from farm import WorkerProcess  # noqa: E402
+from farm_harness import WorkerProcess  # noqa: E402
 from farm_servers import ApiServer, free_port  # noqa: E402
 from prometheus_server import PrometheusServer  # noqa: E402
 from tiny_nerf import tiny_nerf_config  # noqa: E402
@@ -135,6 +136,7 @@ def _run(workdir: Path, cleanups: list) -> MonitoredRun:
     env = {**api.env, "LENS_RETRY_DELAY_S": "0.2", "LENS_HEARTBEAT_INTERVAL_S": "1", "LENS_RECONCILE_INTERVAL_S": "0",
            "LENS_METRICS_PORT": str(metrics_port), "LENS_METRICS_ADDR": "127.0.0.1"}
     worker = WorkerProcess(workdir, env, WORKER_NAME, ["worker", "--queues", "gpu,cpu,train"])
+    worker.start()
     cleanups.append(worker.stop)
     mark("queue depth seen")
     worker.wait_ready()
