@@ -169,11 +169,11 @@ def test_cancelled_render_stops_within_one_view_and_keeps_its_views(farm, pipeli
     database = farm.database()
     try:
         deadline = time.monotonic() + 30
-        while True:  # wait for the running chunks to see the flag
+        while True:  # wait for the running chunks to see the flag, and for the queued ones to be taken and dropped
             with database.session() as session:
                 chunks = session.scalars(select(RenderChunk).where(RenderChunk.job_id == job_id)).all()
                 states = {chunk.index: (chunk.state, chunk.first_pose, chunk.pose_count) for chunk in chunks}
-            if all(state != "running" for state, _, _ in states.values()):
+            if all(state not in ("running", "queued") for state, _, _ in states.values()):
                 break
             assert time.monotonic() < deadline, states
             time.sleep(0.1)
