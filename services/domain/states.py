@@ -103,6 +103,18 @@ def _complete(done, total):
 # ---- jobs and stages ---------------------------------------------------------------------------------------------
 
 
+def _move_stage(session: Session, job_id: str, stage: str, transition: Transition, **values: Any) -> bool:
+    """The guarded UPDATE of the job's stage named `stage` along `transition`; False when it was in no source
+    state of the transition (nothing written)."""
+    result = session.execute(
+        update(JobStage)
+        .where(JobStage.job_id == job_id, JobStage.name == stage,
+               JobStage.state.in_(_sources(STAGE_TRANSITIONS, transition)))
+        .values(**values)
+    )
+    return result.rowcount > 0
+
+
 def mark_running(session: Session, job_id: str, stage: str | None, now: datetime) -> bool:
     """start: job (and `stage`) running, one more start of its current stage (`Job.attempts`: above 1 means a
     retry or a redelivery); False when the job already finished or was cancelled."""
@@ -120,12 +132,8 @@ def mark_running(session: Session, job_id: str, stage: str | None, now: datetime
     if result.rowcount == 0:
         return False
     if stage is not None:
-        session.execute(
-            update(JobStage)
-            .where(JobStage.job_id == job_id, JobStage.name == stage,
-                   JobStage.state.in_(_sources(STAGE_TRANSITIONS, Transition.start)))
-            .values(state=running, started_at=func.coalesce(JobStage.started_at, _time(now)))
-        )
+        _move_stage(session, job_id, stage, Transition.start, state=running,
+                    started_at=func.coalesce(JobStage.started_at, _time(now)))
     return True
 
 
@@ -133,17 +141,8 @@ def finish_stage(session: Session, job_id: str, stage: str | None, next_stage: s
     """succeed `stage` (its progress complete) and move the running job to `next_stage` (whose progress and attempt
     count start from zero); False when another task finished the stage first or the job is no longer running."""
     if stage is not None:
-        result = session.execute(
-            update(JobStage)
-            .where(JobStage.job_id == job_id, JobStage.name == stage,
-                   JobStage.state.in_(_sources(STAGE_TRANSITIONS, Transition.succeed)))
-            .values(
-                state=succeeded,
-                finished_at=now,
-                progress_done=_complete(JobStage.progress_done, JobStage.progress_total),
-            )
-        )
-        if result.rowcount == 0:
+        if not _move_stage(session, job_id, stage, Transition.succeed, state=succeeded, finished_at=now,
+                           progress_done=_complete(JobStage.progress_done, JobStage.progress_total)):
             return False
     if next_stage is None:
         return True
@@ -193,12 +192,7 @@ def fail_job(session: Session, job_id: str, stage: str | None, reason: ErrorReas
     if result.rowcount == 0:
         return False
     if stage is not None:
-        session.execute(
-            update(JobStage)
-            .where(JobStage.job_id == job_id, JobStage.name == stage,
-                   JobStage.state.in_(_sources(STAGE_TRANSITIONS, Transition.fail)))
-            .values(state=failed, finished_at=now, error_message=message)
-        )
+        _move_stage(session, job_id, stage, Transition.fail, state=failed, finished_at=now, error_message=message)
     _end_stages_and_chunks(session, job_id, now)
     return True
 
