@@ -87,7 +87,7 @@ class Regressor:
 
 
 def camera_to_world(position: np.ndarray, quaternion: np.ndarray) -> np.ndarray:
-    """(3,) centre and (4,) w-first quaternion -> (4, 4) camera-to-world matrix."""
+    """(..., 3) centres and (..., 4) w-first quaternions -> (..., 4, 4) camera-to-world matrices."""
     return make_pose(quaternion_to_matrix(np.asarray(quaternion, dtype=np.float64)), position)
 
 

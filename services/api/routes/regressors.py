@@ -15,7 +15,7 @@ from typing import Annotated
 import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.concurrency import run_in_threadpool
-from sqlalchemy import select
+from sqlalchemy import bindparam, select
 from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -31,7 +31,7 @@ from services.api.errors import (
 )
 from services.api.images import ImageLimits, ImageRejected, decode_image, model_input
 from services.api.limits import media_type, read_body
-from services.api.localizer import MODEL_FILE, ModelUnusable, Regressor, RegressorCache, camera_to_world
+from services.api.localizer import MODEL_FILE, ModelUnusable, Poses, Regressor, RegressorCache, camera_to_world
 from services.api.responses import ModelResponse
 from services.api.schemas.common import BINARY_SCHEMA, IdPath, form_request_body
 from services.api.schemas.regressors import LocalizedImage, LocalizeResult, RegressorModel
@@ -77,6 +77,10 @@ class _Prepared:
     seconds: float
 
 
+_JOB_KIND_AND_STATE = select(Job.kind, Job.state).where(Job.id == bindparam("job_id"))
+"""Built once: the hot path binds the id instead of building and cache-keying a new statement per request."""
+
+
 def image_limits(settings: Settings) -> ImageLimits:
     return ImageLimits(max_bytes=settings.localize_max_image_bytes, max_pixels=settings.localize_max_image_pixels)
 
@@ -86,7 +90,7 @@ def _load_regressor(services: ServicesDep, regressors: RegressorCache, job_id: s
     The job is read as two columns on a pooled connection, not as an ORM `Job` (whose stages load eagerly): on
     the hot path that ORM load cost about as much CPU as a third of the model's forward pass."""
     with services.db.engine.connect() as connection:
-        row = connection.execute(select(Job.kind, Job.state).where(Job.id == job_id)).first()
+        row = connection.execute(_JOB_KIND_AND_STATE, {"job_id": job_id}).first()
     kind, state = (row.kind, row.state) if row is not None else (None, None)
     if kind is None:
         raise ApiError(404, "not_found", f"no job with id {job_id!r}")
@@ -176,9 +180,7 @@ def _localize(regressor: Regressor, uploads: list[_Upload], limits: ImageLimits)
         except ModelUnusable as exc:
             raise ApiError(409, "regressor_unusable", str(exc)) from None
         share = (time.perf_counter() - began) / len(part)
-        for i, item in enumerate(part):
-            answers.append(_answer(item, poses.position[i], poses.quaternion[i], poses.covariance[i], share,
-                                   uploads[start + i].loc))
+        answers += _answers(part, poses, share, uploads[start : start + len(part)])
     return answers
 
 
@@ -190,23 +192,26 @@ def _find_and_localize(services: ServicesDep, regressors: RegressorCache, job_id
     return regressor, key, _localize(regressor, uploads, image_limits(services.settings))
 
 
-def _answer(item: _Prepared, position: np.ndarray, quaternion: np.ndarray, covariance: np.ndarray, share: float,
-            loc: tuple[str | int, ...]) -> LocalizedImage:
-    if not (np.isfinite(position).all() and np.isfinite(quaternion).all() and np.isfinite(covariance).all()):
-        raise FieldError(loc, f"{item.name}: the regressor's output for this image is not finite", "no_pose")
-    w, x, y, z = (float(v) for v in quaternion)
-    return LocalizedImage(
-        name=item.name,
-        width=item.width,
-        height=item.height,
-        position=tuple(float(v) for v in position),
-        quaternion_wxyz=(w, x, y, z),
-        quaternion_xyzw=(x, y, z, w),
-        camera_to_world=camera_to_world(position, quaternion).tolist(),
-        covariance=covariance.tolist(),
-        seconds=round(item.seconds + share, 6),
-        warnings=item.warnings,
-    )
+def _answers(part: list[_Prepared], poses: Poses, share: float, uploads: list[_Upload]) -> list[LocalizedImage]:
+    """The answers of one model run: the n poses converted to matrices in one batched call, each array turned into
+    Python floats once (`tolist`), and the models built without re-validating the floats this function made."""
+    finite = (np.isfinite(poses.position).all(axis=1) & np.isfinite(poses.quaternion).all(axis=1)
+              & np.isfinite(poses.covariance).all(axis=(1, 2)))  # (n,)
+    for item, upload, ok in zip(part, uploads, finite.tolist(), strict=True):
+        if not ok:
+            raise FieldError(upload.loc, f"{item.name}: the regressor's output for this image is not finite",
+                             "no_pose")
+    matrices = camera_to_world(poses.position, poses.quaternion).tolist()  # (n, 4, 4)
+    answers = []
+    for item, position, quaternion, matrix, covariance in zip(
+            part, poses.position.tolist(), poses.quaternion.tolist(), matrices, poses.covariance.tolist(),
+            strict=True):
+        w, x, y, z = quaternion
+        answers.append(LocalizedImage.model_construct(
+            name=item.name, width=item.width, height=item.height, position=tuple(position),
+            quaternion_wxyz=(w, x, y, z), quaternion_xyzw=(x, y, z, w), camera_to_world=matrix,
+            covariance=covariance, seconds=round(item.seconds + share, 6), warnings=item.warnings))
+    return answers
 
 
 @router.post(
