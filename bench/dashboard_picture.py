@@ -13,6 +13,7 @@ metrics, the machine).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -22,8 +23,12 @@ from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT / "tests" / "client"))
+sys.path.insert(0, str(REPO_ROOT / "tests"))
 
-from minifarm import MiniFarm  # noqa: E402
+from farm_harness import Farm  # noqa: E402
+from minifarm import MINI_FARM  # noqa: E402
+
+from lens_client.documents import RegressorMetrics  # noqa: E402
 
 RESULTS = REPO_ROOT / "bench" / "results"
 CHROMIUM = "/usr/bin/chromium"
@@ -80,11 +85,10 @@ def main() -> None:
         write_scene(make_scene("indoor", n_train=40, n_test=20, width=80, height=60), folder, progress=False)
         (workdir / "farm").mkdir()
         # The production limits, not the tests' small ones (60 frames are more archive members than those allow).
-        farm = MiniFarm(workdir / "farm", api_env={"LENS_MAX_ARCHIVE_MEMBERS": "200000", "LENS_MAX_POSES": "100000",
-                                                     "LENS_MAX_UPLOAD_BYTES": str(4 * 1024**3),
-                                                     "LENS_MAX_ARCHIVE_UNCOMPRESSED_BYTES": str(32 * 1024**3),
-                                                     "LENS_MAX_IMAGE_PIXELS": "50000000", "LENS_MAX_RESOLUTION": "4096",
-                                                     "LENS_MAX_REQUEST_BYTES": str(8 * 1024**2)})
+        farm = Farm(workdir / "farm", dataclasses.replace(MINI_FARM, api_env={
+            "LENS_MAX_ARCHIVE_MEMBERS": "200000", "LENS_MAX_POSES": "100000", "LENS_MAX_UPLOAD_BYTES": str(4 * 1024**3),
+            "LENS_MAX_ARCHIVE_UNCOMPRESSED_BYTES": str(32 * 1024**3), "LENS_MAX_IMAGE_PIXELS": "50000000",
+            "LENS_MAX_RESOLUTION": "4096", "LENS_MAX_REQUEST_BYTES": str(8 * 1024**2)}))
         try:
             with farm.client() as client:
                 scene = client.wait_for_scene(client.upload_scene(folder).id, timeout=300)
@@ -98,21 +102,21 @@ def main() -> None:
                 if job.state != "succeeded":
                     raise SystemExit(f"job {job.id} ended {job.state}: {job.error}\n{farm.logs()}")
                 client.download(f"jobs/{job.id}/metrics.json", workdir / "metrics.json")
-                metrics = json.loads((workdir / "metrics.json").read_text())
+                metrics = RegressorMetrics.from_json((workdir / "metrics.json").read_bytes())
             photograph(farm.url, farm.key, job.id, RESULTS / "dashboard.png")
         finally:
             farm.stop()
     summary = {
         "machine": f"{platform.platform()}; {platform.processor() or platform.machine()}",
         "command": "python bench/dashboard_picture.py " + " ".join(sys.argv[1:]),
-        "rows": [{"job_wall_s": round(wall_s, 1), "median_translation_m": metrics.get("median_translation_m"),
-                  "median_rotation_deg": metrics.get("median_rotation_deg"), "frames": metrics.get("frames")}],
+        "rows": [{"job_wall_s": round(wall_s, 1), "median_translation_m": metrics.median_translation_m,
+                  "median_rotation_deg": metrics.median_rotation_deg, "frames": metrics.frames}],
         "body": body,
         "job_wall_s": round(wall_s, 1),
     }
     (RESULTS / "dashboard_picture.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"| job wall s | median m | median deg | frames |\n|---|---|---|---|\n| {wall_s:.0f} | "
-          f"{metrics.get('median_translation_m')} | {metrics.get('median_rotation_deg')} | {metrics.get('frames')} |")
+          f"{metrics.median_translation_m} | {metrics.median_rotation_deg} | {metrics.frames} |")
 
 
 if __name__ == "__main__":

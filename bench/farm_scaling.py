@@ -43,6 +43,8 @@ sys.path.insert(0, str(REPO_ROOT / "tests"))
 
 from farm_harness import RedisProcess, WorkerProcess  # noqa: E402
 
+from lens_client.documents import ChunkReport  # noqa: E402
+
 RESULTS = REPO_ROOT / "bench" / "results" / "farm_scaling.json"
 GOAL_SCALING = 1.8
 GOAL_OVERHEAD = 0.02
@@ -157,29 +159,33 @@ class Bench:
         with self.db.session() as session:
             ledger = {row.index: row.finished_at.timestamp() for row in
                       session.scalars(select(RenderChunk).where(RenderChunk.job_id == job_id))}
-        reports = [json.loads(self.store.get_bytes(chunk_report_key(job_id, index))) for index in sorted(ledger)]
+        reports = [ChunkReport.from_json(self.store.get_bytes(chunk_report_key(job_id, index)))
+                   for index in sorted(ledger)]
+        unsent = [report.index for report in reports if report.sent_at is None]
+        if unsent:
+            raise RuntimeError(f"render job {job_id}: chunk reports {unsent} have no sent_at (no sent header)")
         previous_end: dict[str, float] = {}
         gaps, overhead, per_worker = [], 0.0, {}
-        for report in sorted(reports, key=lambda r: r["task_started_at"]):
-            worker = report["worker"].split("@")[0]
+        for report in sorted(reports, key=lambda r: r.task_started_at):
+            worker = report.worker_name
             per_worker[worker] = per_worker.get(worker, 0) + 1
-            ready = max(report["sent_at"], previous_end.get(worker, 0.0))
-            gap = max(report["task_started_at"] - ready, 0.0)
-            claim = report["began_at"] - report["task_started_at"]
-            completion = ledger[report["index"]] - report["views_done_at"]
+            ready = max(report.sent_at, previous_end.get(worker, 0.0))
+            gap = max(report.task_started_at - ready, 0.0)
+            claim = report.began_at - report.task_started_at
+            completion = ledger[report.index] - report.views_done_at
             gaps.append(gap)
-            overhead += gap + claim + report["bookkeeping_s"] + completion
-            previous_end[worker] = ledger[report["index"]]
-        phase = max(r["views_done_at"] for r in reports) - min(r["sent_at"] for r in reports)
-        render_s = sum(r["render_s"] for r in reports)
+            overhead += gap + claim + report.bookkeeping_s + completion
+            previous_end[worker] = ledger[report.index]
+        phase = max(r.views_done_at for r in reports) - min(r.sent_at for r in reports)
+        render_s = sum(r.render_s for r in reports)
         gaps.sort()
         return Row(
             gpu_workers=workers, views=views, chunk_size=chunk_size, resolution=resolution,
             render_phase_s=round(phase, 3), views_per_s=round(views / phase, 3), chunks_per_worker=per_worker,
-            render_s=round(render_s, 3), store_s=round(sum(r["store_s"] for r in reports), 3),
+            render_s=round(render_s, 3), store_s=round(sum(r.store_s for r in reports), 3),
             overhead_s=round(overhead, 4), overhead_fraction=round(overhead / render_s, 5),
             queue_gap_ms_median=round(1000 * gaps[len(gaps) // 2], 2),
-            bookkeeping_ms_per_view=round(1000 * sum(r["bookkeeping_s"] for r in reports) / views, 3),
+            bookkeeping_ms_per_view=round(1000 * sum(r.bookkeeping_s for r in reports) / views, 3),
         )
 
     def run(self, workers: int, nerf_job: str, poses, warmup_poses, repeat: int) -> Row:

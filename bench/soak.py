@@ -1,12 +1,12 @@
 """Soak: 50 concurrent clients submit small render jobs and poll them for about 5 minutes while workers are
 SIGKILLed at random and started again; then every job's dataset is checked view by view.
 
-The farm is the fault tests' (tests/faults/faultfarm.py), all real processes: Redis on its own port, a scratch
-PostgreSQL database, moto's S3 server (behind a TCP proxy), uvicorn, G gpu workers and one cpu worker running
-the reconciler, with a 2 s chunk lease. Each client loops: POST a render job of V views (the tiny NeRF-W, 32x24,
-chunks of C), then GET it every P seconds until it ends. A chaos loop kills a random worker (gpu ones three times
-as often as the cpu one) every U(K/2, 3K/2) seconds and starts it again one second later. When the time is up,
-submitting stops, the chaos stops, and the jobs still running get up to D minutes to finish.
+The farm is the fault tests' (tests/farm_harness.py with tests/faults/faultfarm.py's options), all real processes:
+Redis on its own port, a scratch PostgreSQL database, moto's S3 server (behind a TCP proxy), uvicorn, G gpu workers
+and one cpu worker running the reconciler, with a 2 s chunk lease. Each client loops: POST a render job of V views
+(the tiny NeRF-W, 32x24, chunks of C), then GET it every P seconds until it ends. A chaos loop kills a random worker
+(gpu ones three times as often as the cpu one) every U(K/2, 3K/2) seconds and starts it again one second later. When
+the time is up, submitting stops, the chaos stops, and the jobs still running get up to D minutes to finish.
 
 Then, for every job: its state, and for each succeeded one the views in S3 against the ones expected (lost:
 missing; duplicated: an object under views/ that should not be there, or a view listed twice in the dataset
@@ -40,8 +40,10 @@ import httpx
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT / "tests" / "faults"))
+sys.path.insert(0, str(REPO_ROOT / "tests"))
 
-from faultfarm import FaultFarm  # noqa: E402
+from farm_harness import Farm  # noqa: E402
+from faultfarm import fault_farm_options  # noqa: E402
 
 RESULTS = REPO_ROOT / "bench" / "results" / "soak.json"
 TERMINAL = ("succeeded", "failed", "cancelled")
@@ -85,10 +87,8 @@ def percentile(sorted_values: list[float], q: float) -> float:
     return sorted_values[int(rank) - 1]
 
 
-def render_body(farm: FaultFarm, args: argparse.Namespace) -> dict:
-    return {"kind": "render", "checkpoint": {"job_id": farm.nerf_job},
-            "poses": [farm.poses[i % len(farm.poses)] for i in range(args.views)],
-            "resolution": {"width": 32, "height": 24}, "chunk_size": args.chunk_size}
+def render_body(farm: Farm, args: argparse.Namespace) -> dict:
+    return farm.render_body(args.views, args.chunk_size, 32, 24)
 
 
 async def client(http: httpx.AsyncClient, body: dict, deadline: float, args: argparse.Namespace, tally: Tally) -> None:
@@ -122,7 +122,7 @@ async def client(http: httpx.AsyncClient, body: dict, deadline: float, args: arg
                     break
 
 
-async def chaos(farm: FaultFarm, deadline: float, args: argparse.Namespace, kills: Counter) -> None:
+async def chaos(farm: Farm, deadline: float, args: argparse.Namespace, kills: Counter) -> None:
     """Kill a random worker every U(K/2, 3K/2) s and start it again a second later."""
     rng = random.Random(args.seed)
     workers = [*farm.gpu, *farm.gpu, *farm.gpu, farm.cpu]  # a gpu worker 3 times as likely per gpu worker
@@ -139,12 +139,12 @@ async def chaos(farm: FaultFarm, deadline: float, args: argparse.Namespace, kill
             worker.start()
 
 
-async def drive(farm: FaultFarm, args: argparse.Namespace) -> tuple[Tally, Counter, float]:
+async def drive(farm: Farm, args: argparse.Namespace) -> tuple[Tally, Counter, float]:
     tally, kills = Tally(), Counter()
     deadline = time.monotonic() + args.minutes * 60
-    headers = {"Authorization": farm.client.headers["Authorization"]}
+    headers = {"Authorization": farm.http.headers["Authorization"]}
     limits = httpx.Limits(max_connections=args.clients)
-    async with httpx.AsyncClient(base_url=str(farm.client.base_url), headers=headers, timeout=60,
+    async with httpx.AsyncClient(base_url=str(farm.http.base_url), headers=headers, timeout=60,
                                  limits=limits) as http:
         body = render_body(farm, args)
         started = time.monotonic()
@@ -153,7 +153,7 @@ async def drive(farm: FaultFarm, args: argparse.Namespace) -> tuple[Tally, Count
     return tally, kills, time.monotonic() - started
 
 
-def drain(farm: FaultFarm, tally: Tally, minutes: float) -> float:
+def drain(farm: Farm, tally: Tally, minutes: float) -> float:
     """Restart any dead worker, then wait for the submitted jobs to end (at most `minutes`); seconds waited."""
     started = time.monotonic()
     farm.ensure_healthy()
@@ -168,7 +168,7 @@ def drain(farm: FaultFarm, tally: Tally, minutes: float) -> float:
     return time.monotonic() - started
 
 
-def audit(farm: FaultFarm, tally: Tally, views: int, chunk_size: int) -> dict:
+def audit(farm: Farm, tally: Tally, views: int, chunk_size: int) -> dict:
     """Check every submitted job's dataset against its request (see the module docstring)."""
     from services.storage.keys import view_key
 
@@ -242,7 +242,7 @@ def main() -> None:
     args = parser.parse_args()
     info = machine()
     workdir = Path(tempfile.mkdtemp(prefix="soak-"))
-    farm = FaultFarm(workdir, gpu_workers=args.gpu_workers)
+    farm = Farm(workdir, fault_farm_options(args.gpu_workers))
     try:
         print(f"farm up: {args.gpu_workers} gpu workers, 1 cpu worker; {args.clients} clients for "
               f"{args.minutes:g} min", flush=True)

@@ -17,7 +17,13 @@ container would see its network and volumes:
 Start order follows `depends_on`: a dependency on an infrastructure service is met by the test's own process; on an
 application service, `service_healthy` runs that service's compose health check (mapped the same way) until it
 passes, and `service_completed_successfully` waits for exit status 0. Everything started is stopped by `stop()`.
-Each service is a tests/farm_harness.py `Process` (`ServiceProcess`), like the other test farms' processes.
+
+Why this is a module of its own and not more options of tests/farm_harness.py's `Farm`: it does not decide what a
+farm runs, docker-compose.yml does. It reads the compose model (with the real Compose binary), maps each service's
+command, environment, health check and dependencies, and is tested on its own (tests/deploy). What it launches it
+builds through the harness: each service is a farm_harness `Process` (`ServiceProcess`), and a farm that runs the
+compose file is the one `Farm` with `FarmOptions.compose` set, which supplies the infrastructure (Redis, the
+database, moto) and hands the api and workers to this launcher.
 """
 
 from __future__ import annotations

@@ -9,6 +9,7 @@ import click
 
 from lens_client import NotFound
 from lens_client.cli.common import api_options, echo_json, farm_client, table
+from lens_client.documents import RegressorMetrics
 
 PLOT_FILE = "error_vs_ratio.png"
 TABLE_FILE = "error_vs_ratio.json"
@@ -35,15 +36,18 @@ def compare(job_ids: tuple[str, ...], out: Path, title: str, url: str, api_key: 
     with farm_client(url, api_key) as client:
         for job_id in job_ids:
             try:
-                metrics = json.loads(client.read_artifact(f"jobs/{job_id}/metrics.json"))
+                data = client.read_artifact(f"jobs/{job_id}/metrics.json")
             except NotFound:
                 raise click.ClickException(f"job {job_id} has no metrics.json: compare finished train_regressor "
                                            "or pipeline jobs") from None
-            if not metrics.get("translation_m"):
+            try:
+                metrics = RegressorMetrics.from_json(data)
+            except ValueError as error:  # pydantic.ValidationError names the field
+                raise click.ClickException(f"job {job_id}: its metrics.json does not read: {error}") from None
+            if not metrics.has_test_errors:
                 raise click.ClickException(f"job {job_id}: its metrics hold no test errors")
-            ratio = metrics["synthetic_frames"] / max(metrics["real_frames"], 1)
-            errors = ReportedErrors(np.asarray(metrics["translation_m"]), np.asarray(metrics["rotation_deg"]))
-            points.append(RatioErrors(ratio, errors, job_id))
+            errors = ReportedErrors(np.asarray(metrics.translation_m), np.asarray(metrics.rotation_deg))
+            points.append(RatioErrors(metrics.synthetic_ratio, errors, job_id))
     out.mkdir(parents=True, exist_ok=True)
     plot_error_vs_ratio(points, path=out / PLOT_FILE, title=title)
     rows = ratio_rows(points)

@@ -1,11 +1,12 @@
-"""One small real farm shared by the client, CLI and dashboard tests: uvicorn serving the API (SQLite, a local
-object store, the machine's Redis db 13 under a key prefix of its own) and one `lens worker` consuming every
-queue. It is started once per pytest session, on first use, whichever of tests/client, tests/cli or
-tests/dashboard asks first (kept in `config.stash`), and stopped at the end of the session.
+"""One small real farm shared by the client, CLI and dashboard tests (tests/farm_harness.py's `Farm` with the
+options `MINI_FARM`): uvicorn serving the API (SQLite, a local object store, the machine's Redis db 13 under a key
+prefix of its own) and one `lens worker` consuming every queue. It is started once per pytest session, on first use,
+whichever of tests/client, tests/cli or tests/dashboard asks first (kept in `config.stash`), and stopped at the end
+of the session.
 
-`finished_pipeline` runs one micro `pipeline` job through it (upload, NeRF-W, LENS cameras, renders, CoordiNet):
-the job the CLI and dashboard tests look at. `idle_farm` is the API alone, with no worker: its jobs stay queued
-(for waiting out a timeout and cancelling without a render burning the cores meanwhile).
+`finished_pipeline` runs one micro `pipeline` job through it (upload, NeRF-W, LENS cameras, renders, CoordiNet): the
+job the CLI and dashboard tests look at. `idle_farm` (`IDLE_FARM`) is the API alone, with no worker: its jobs stay
+queued (for waiting out a timeout and cancelling without a render burning the cores meanwhile).
 """
 
 from __future__ import annotations
@@ -21,10 +22,9 @@ TESTS = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(TESTS / "api"))
 sys.path.insert(0, str(TESTS))
 
-from farm_harness import BIN, REPO_ROOT, Harness, WorkerProcess  # noqa: E402
-from farm_servers import ApiServer  # noqa: E402
+from farm_harness import BIN, REPO_ROOT, Farm, FarmOptions, WorkerSpec, micro_pipeline_body  # noqa: E402
 
-from lens_client import LensClient, RetryPolicy  # noqa: E402
+from lens_core.datasets.toyworld import toy_world_config  # noqa: E402
 
 TRAIN_FRAMES, TEST_FRAMES = 8, 4
 SCENE_SIZE = (32, 24)
@@ -33,118 +33,48 @@ VIEW_SIZE = (24, 18)
 PIPELINE_TIMEOUT_S = 480  # the trainer also exports regressor.onnx (torch.export: 10-100 s on 2 shared cores)
 LENS = str(BIN / "lens")
 
-__all__ = ["BIN", "LENS", "REPO_ROOT", "FinishedJob", "IdleFarm", "MiniFarm", "finished_pipeline", "idle_farm",
+__all__ = ["BIN", "IDLE_FARM", "LENS", "MINI_FARM", "REPO_ROOT", "FinishedJob", "finished_pipeline", "idle_farm",
            "mini_farm", "micro_scene"]
 
 
-class MiniFarm(Harness):
-    """The API and one worker on all queues; `client()` makes an authorised `LensClient`."""
-
-    def __init__(self, workdir: Path, api_env: dict[str, str] | None = None) -> None:
-        super().__init__()
-        self.workdir = workdir
-        try:
-            self.api = ApiServer(workdir, f"sqlite:///{workdir / 'lens.db'}", api_env)
-            self.cleanups += [self.api.clear_broker, self.api.stop]
-            self.env = {**self.api.env, "LENS_RETRY_DELAY_S": "0.2", "LENS_DEPENDENCY_POLL_S": "0.3",
-                        "LENS_HEARTBEAT_INTERVAL_S": "1"}
-            self.worker = WorkerProcess(workdir, self.env, "all1", ["worker", "--queues", "gpu,cpu,train"])
-            self.worker.start()
-            self.cleanups.append(self.worker.stop)
-            self.key = self.api.create_key("client-tests")
-            self.worker.wait_ready()
-        except BaseException:
-            self.stop()
-            raise
-
-    @property
-    def url(self) -> str:
-        return self.api.base_url
-
-    @property
-    def storage(self) -> Path:
-        return self.workdir / "storage"
-
-    def client(self, **kwargs) -> LensClient:
-        return LensClient(self.url, self.key, retry=kwargs.pop("retry", RetryPolicy(attempts=3, backoff_s=0.1)),
-                          **kwargs)
-
-    def cli_env(self) -> dict[str, str]:
-        """Environment for `lens farm` subprocesses: the URL and key through LENS_API_URL / LENS_API_KEY."""
-        import os
-
-        return {**os.environ, "LENS_API_URL": self.url, "LENS_API_KEY": self.key, "COLUMNS": "200"}
-
-    def logs(self) -> str:
-        return self.worker.log.read_text(errors="replace")[-4000:]
+MINI_FARM = FarmOptions(workers=(WorkerSpec("all1", ("worker", "--queues", "gpu,cpu,train")),),
+                        worker_env={"LENS_DEPENDENCY_POLL_S": "0.3"})
+"""tests/farm_harness.py's farm with the API (SQLite, a local store, Redis db 13 under its own key prefix) and one
+worker on every queue; `farm.client()` makes an authorised `LensClient`."""
+IDLE_FARM = FarmOptions(scene=toy_world_config("indoor", n_train=2, n_test=1, width=8, height=6))
+"""The API with nobody consuming its queues, and a scene (`farm.scene_id`) whose validation never runs (pending);
+`farm.queued_job()` is a nerf_train job that stays queued."""
 
 
-class IdleFarm:
-    """The API with nobody consuming its queues, a key, and a scene whose validation never runs (pending)."""
-
-    def __init__(self, workdir: Path, scene_folder: Path) -> None:
-        self.api = ApiServer(workdir, f"sqlite:///{workdir / 'lens.db'}")
-        try:
-            self.key = self.api.create_key("idle-tests")
-            with self.client() as client:
-                self.scene_id = client.upload_scene(scene_folder).id
-        except BaseException:
-            self.stop()
-            raise
-
-    @property
-    def url(self) -> str:
-        return self.api.base_url
-
-    def client(self) -> LensClient:
-        return LensClient(self.url, self.key, retry=RetryPolicy(attempts=3, backoff_s=0.1))
-
-    def queued_job(self) -> str:
-        """A nerf_train job that stays queued."""
-        with self.client() as client:
-            return client.create_job({"kind": "nerf_train", "scene_id": self.scene_id, "preset": "small"}).id
-
-    def cli_env(self) -> dict[str, str]:
-        import os
-
-        return {**os.environ, "LENS_API_URL": self.url, "LENS_API_KEY": self.key}
-
-    def stop(self) -> None:
-        self.api.stop()
-        self.api.clear_broker()
-
-
-_FARM = pytest.StashKey["MiniFarm"]()
-_IDLE = pytest.StashKey["IdleFarm"]()
+_FARM = pytest.StashKey["Farm"]()
+_IDLE = pytest.StashKey["Farm"]()
 _SCENE = pytest.StashKey["str"]()
 _PIPELINE = pytest.StashKey["FinishedJob"]()
 
 
-def mini_farm(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> MiniFarm:
-    """The session's MiniFarm, started on first use."""
+def _session_farm(request: pytest.FixtureRequest, key: pytest.StashKey, tmp_path_factory: pytest.TempPathFactory,
+                  name: str, options: FarmOptions) -> Farm:
+    """The farm kept under `key` in the session's stash, started in a temporary folder `name` on first use and
+    stopped at the end of the session."""
     stash = request.config.stash
-    if _FARM not in stash:
-        farm = MiniFarm(tmp_path_factory.mktemp("minifarm"))
+    if key not in stash:
+        farm = Farm(tmp_path_factory.mktemp(name), options)
         request.config.add_cleanup(farm.stop)
-        stash[_FARM] = farm
-    return stash[_FARM]
+        stash[key] = farm
+    return stash[key]
 
 
-def idle_farm(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> IdleFarm:
-    """The session's IdleFarm, started on first use."""
-    stash = request.config.stash
-    if _IDLE not in stash:
-        from lens_core.datasets.toyworld import make_scene, write_scene
-
-        folder = tmp_path_factory.mktemp("idle-scene") / "idle-world"
-        write_scene(make_scene("indoor", n_train=2, n_test=1, width=8, height=6), folder, progress=False)
-        farm = IdleFarm(tmp_path_factory.mktemp("idlefarm"), folder)
-        request.config.add_cleanup(farm.stop)
-        stash[_IDLE] = farm
-    return stash[_IDLE]
+def mini_farm(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Farm:
+    """The session's `MINI_FARM`, started on first use."""
+    return _session_farm(request, _FARM, tmp_path_factory, "minifarm", MINI_FARM)
 
 
-def micro_scene(request: pytest.FixtureRequest, farm: MiniFarm, tmp_path_factory: pytest.TempPathFactory) -> str:
+def idle_farm(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Farm:
+    """The session's `IDLE_FARM`, started on first use."""
+    return _session_farm(request, _IDLE, tmp_path_factory, "idlefarm", IDLE_FARM)
+
+
+def micro_scene(request: pytest.FixtureRequest, farm: Farm, tmp_path_factory: pytest.TempPathFactory) -> str:
     """A validated outdoor toy world of 8 train + 4 test frames at 32x24, uploaded once as a folder."""
     stash = request.config.stash
     if _SCENE not in stash:
@@ -163,19 +93,7 @@ def micro_scene(request: pytest.FixtureRequest, farm: MiniFarm, tmp_path_factory
 def pipeline_body(scene_id: str) -> dict:
     """A micro pipeline: 1 NeRF-W step (small preset), 8 virtual cameras on an r_v = 8 density grid, 24x18
     renders in chunks of 2, one epoch of a MobileNet CoordiNet."""
-    return {
-        "kind": "pipeline",
-        "scene_id": scene_id,
-        "nerf": {"preset": "small", "steps": 1},
-        "poses": {
-            "parameters": {"grid": "2d", "r_v": 8, "t_sigma": 20.0, "d_max_m": 8.0, "d_sigma_m": 1.0,
-                           "e_max_m": 1.0, "theta_deg": 15.0},
-            "n": VIRTUAL_VIEWS,
-            "seed": 0,
-        },
-        "render": {"resolution": {"width": VIEW_SIZE[0], "height": VIEW_SIZE[1]}, "chunk_size": 2},
-        "regressor": {"backbone": "mobilenet_v3_small", "epochs": 1, "batch_size": 8},
-    }
+    return micro_pipeline_body(scene_id, nerf_steps=1, views=VIRTUAL_VIEWS, size=VIEW_SIZE, chunk_size=2)
 
 
 @dataclass(frozen=True)
@@ -187,7 +105,7 @@ class FinishedJob:
     """Every event `wait_for_job` received while the job ran (GET /v1/jobs/{id}/events)."""
 
 
-def finished_pipeline(request: pytest.FixtureRequest, farm: MiniFarm, scene_id: str) -> FinishedJob:
+def finished_pipeline(request: pytest.FixtureRequest, farm: Farm, scene_id: str) -> FinishedJob:
     """The micro pipeline job, run once per session through the real worker, succeeded."""
     stash = request.config.stash
     if _PIPELINE not in stash:
@@ -204,12 +122,12 @@ def finished_pipeline(request: pytest.FixtureRequest, farm: MiniFarm, scene_id: 
 
 # ---- the fixtures tests/client, tests/cli and tests/dashboard import into their conftest.py ----------------------
 @pytest.fixture(scope="session")
-def farm(request, tmp_path_factory) -> MiniFarm:
+def farm(request, tmp_path_factory) -> Farm:
     return mini_farm(request, tmp_path_factory)
 
 
 @pytest.fixture(scope="session")
-def idle(request, tmp_path_factory) -> IdleFarm:
+def idle(request, tmp_path_factory) -> Farm:
     return idle_farm(request, tmp_path_factory)
 
 

@@ -82,7 +82,7 @@ def test_a_pipeline_is_followed_to_success_over_events_only(farm, pipeline_job):
 def test_a_dropped_stream_resumes_with_last_event_id_on_another_api_process(farm, pipeline_job, tmp_path):
     whole = read_stream(farm.url, farm.key, pipeline_job.id)
     # A second uvicorn on the same job store: any API process resumes any client.
-    other = ApiServer(tmp_path, farm.api.database_url, env={"LENS_STORAGE_URL": farm.storage.as_uri()})
+    other = ApiServer(tmp_path, farm.database_url, env={"LENS_STORAGE_URL": farm.storage.as_uri()})
     try:
         for cut in (1, 5, len(whole) - 1):
             first = read_stream(farm.url, farm.key, pipeline_job.id, limit=cut)

@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 def job_id(idle, regressor_model) -> str:
     with idle.client() as client:
         job = client.create_job({"kind": "train_regressor", "scene_id": idle.scene_id, "epochs": 1})
-    store_regressor(LocalStore(idle.api.workdir / "storage"), job.id, regressor_model)
+    store_regressor(LocalStore(idle.storage), job.id, regressor_model)
     return job.id
 
 

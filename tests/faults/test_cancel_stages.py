@@ -5,12 +5,10 @@ it. Real processes: Redis, PostgreSQL, moto, uvicorn, workers."""
 
 from __future__ import annotations
 
-import io
 import time
-import zipfile
 
 import pytest
-from faultfarm import FaultFarm
+from farm_harness import Farm, scene_archive
 
 pytestmark = pytest.mark.slow
 
@@ -23,15 +21,10 @@ def toy_scene_archive(folder) -> bytes:
     from lens_core.datasets.toyworld import make_scene, write_scene
 
     write_scene(make_scene("outdoor", n_train=4, n_test=1, width=16, height=12), folder, progress=False)
-    buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", zipfile.ZIP_DEFLATED) as archive:
-        for path in sorted(folder.rglob("*")):
-            if path.is_file():
-                archive.write(path, path.relative_to(folder).as_posix())
-    return buffer.getvalue()
+    return scene_archive(folder)
 
 
-def wait_for(condition, timeout_s: float, what: str, farm: FaultFarm):
+def wait_for(condition, timeout_s: float, what: str, farm: Farm):
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = condition()
@@ -45,12 +38,12 @@ def wait_for(condition, timeout_s: float, what: str, farm: FaultFarm):
 def toy_scene_id(fault_farm_session, tmp_path_factory) -> str:
     farm = fault_farm_session
     archive = toy_scene_archive(tmp_path_factory.mktemp("toyworld"))
-    response = farm.client.post("/v1/scenes", files={"archive": ("toy.zip", archive, "application/zip")})
+    response = farm.http.post("/v1/scenes", files={"archive": ("toy.zip", archive, "application/zip")})
     assert response.status_code == 201, response.text
     scene_id = response.json()["id"]
 
     def validated() -> dict | None:
-        scene = farm.client.get(f"/v1/scenes/{scene_id}").json()
+        scene = farm.http.get(f"/v1/scenes/{scene_id}").json()
         return None if scene["validation"]["status"] == "pending" else scene
 
     scene = wait_for(validated, 60, "scene validation", farm)
@@ -73,7 +66,7 @@ def test_cancelling_a_running_nerf_train_frees_the_worker(farm, toy_scene_id):
     assert farm.job(nerf_id)["state"] == "running"
 
     cancelled_at = time.monotonic()
-    response = farm.client.post(f"/v1/jobs/{nerf_id}/cancel")
+    response = farm.http.post(f"/v1/jobs/{nerf_id}/cancel")
     assert response.status_code == 200, response.text
     wait_for(lambda: farm.chunks(render_id)[0].state != "queued", FREE_WITHIN_S,
              "the render chunk claimed after the cancel", farm)
@@ -110,7 +103,7 @@ def test_cancelling_a_running_poses_job_frees_the_worker(farm, toy_scene_id):
     assert farm.chunks(render_id) == [] and farm.job(poses_id)["state"] == "running", farm.logs()
 
     cancelled_at = time.monotonic()
-    response = farm.client.post(f"/v1/jobs/{poses_id}/cancel")
+    response = farm.http.post(f"/v1/jobs/{poses_id}/cancel")
     assert response.status_code == 200, response.text
     wait_for(lambda: farm.chunks(render_id), FREE_WITHIN_S, "the render planned after the cancel", farm)
     freed_s = time.monotonic() - cancelled_at

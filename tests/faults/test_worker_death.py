@@ -9,7 +9,8 @@ import re
 import time
 
 import pytest
-from faultfarm import CHUNK_LEASE_S, CHUNK_MAX_ATTEMPTS, FaultFarm, check_dataset
+from farm_harness import Farm
+from faultfarm import CHUNK_LEASE_S, CHUNK_MAX_ATTEMPTS, check_dataset
 
 from services.storage.keys import chunk_report_key, view_key
 from workers.tasks.render import chunk_task_id
@@ -25,13 +26,13 @@ WIDTH, HEIGHT = 192, 144
 KILLS = 5
 
 
-def stored_in(farm: FaultFarm, job_id: str, chunk) -> int:
+def stored_in(farm: Farm, job_id: str, chunk) -> int:
     """Views of `chunk` in the store."""
     keys = set(farm.keys(f"jobs/{job_id}/views/"))
     return sum(view_key(job_id, i) in keys for i in range(chunk.first_pose, chunk.first_pose + chunk.pose_count))
 
 
-def kill_mid_chunk(farm: FaultFarm, job_id: str, seen: dict) -> tuple[int, int, str, bool] | None:
+def kill_mid_chunk(farm: Farm, job_id: str, seen: dict) -> tuple[int, int, str, bool] | None:
     """SIGKILL the worker of a running chunk that stored at least one view in its current attempt, then start the
     worker again; (chunk, attempt, killed worker, whether that attempt had stored views) of the chunk the worker
     held when it died (read from the ledger after the kill: the worker may have moved on to its next chunk in

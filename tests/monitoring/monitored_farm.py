@@ -1,6 +1,6 @@
 """A real farm with a real Prometheus scraping it, run through one scenario per session.
 
-The farm is the test harness's own processes (tests/api/farm_servers.py, tests/workers/farm.py): uvicorn serving
+The farm is the test harness's own processes (tests/api/farm_servers.py, tests/farm_harness.py): uvicorn serving
 the API (SQLite, a local store, the machine's Redis db 13 under a key prefix of its own) and one `lens worker` on
 every queue, exporting its metrics on a free loopback port. Prometheus (Debian's binary, tests/monitoring/
 prometheus_server.py) scrapes the API's /metrics with an API key and the worker's port every second.

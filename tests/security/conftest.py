@@ -1,5 +1,6 @@
 """The security tests' API: uvicorn over SQLite and a local store (Redis db 13 under its own key prefix), and
-one cpu worker that validates uploaded scenes, as real processes started once per session."""
+one cpu worker that validates uploaded scenes, as real processes started once per session (tests/farm_harness.py's
+`Farm`)."""
 
 from __future__ import annotations
 
@@ -11,11 +12,10 @@ from pathlib import Path
 import httpx
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "api"))
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "faults"))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from farm_harness import CPU_WORKER, Farm, FarmOptions, WorkerProcess  # noqa: E402
 from farm_servers import ApiServer  # noqa: E402
-from faultfarm import WorkerProcess  # noqa: E402
 
 
 @dataclass
@@ -29,21 +29,12 @@ class SecureApi:
     anonymous: httpx.Client
 
 
+SECURITY_FARM = FarmOptions(workers=(CPU_WORKER,), worker_env={"LENS_TORCH_THREADS": "1"})
+"""tests/farm_harness.py's farm with the API and one cpu worker (scene validation)."""
+
+
 @pytest.fixture(scope="session")
 def secure_api(tmp_path_factory) -> Iterator[SecureApi]:
-    folder = tmp_path_factory.mktemp("security")
-    server = ApiServer(folder, f"sqlite:///{folder / 'lens.db'}")
-    worker = WorkerProcess(folder, {**server.env, "LENS_TORCH_THREADS": "1"}, "cpu1", "cpu")
-    try:
-        worker.start()
-        worker.wait_ready()
-        key = server.create_key("security")
-        client = httpx.Client(base_url=server.base_url, headers={"Authorization": f"Bearer {key}"}, timeout=30)
-        anonymous = httpx.Client(base_url=server.base_url, timeout=30)
-        yield SecureApi(server, worker, key, client, anonymous)
-        client.close()
-        anonymous.close()
-    finally:
-        worker.stop()
-        server.stop()
-        server.clear_broker()
+    with Farm(tmp_path_factory.mktemp("security"), SECURITY_FARM) as farm, \
+            httpx.Client(base_url=farm.url, timeout=30) as anonymous:
+        yield SecureApi(farm.api.server, farm.cpu, farm.key, farm.http, anonymous)

@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from farm import ComposeFarm, scene_archive  # noqa: E402
+from farm_harness import ComposeServices, Farm, FarmOptions, micro_pipeline_body, scene_archive  # noqa: E402
 
 from lens_core.cameras import opengl_to_opencv  # noqa: E402
 from lens_core.datasets.cambridge import read_pose_lines  # noqa: E402
@@ -30,31 +30,25 @@ pytestmark = pytest.mark.slow
 TRAIN_FRAMES, TEST_FRAMES = 8, 4
 VIRTUAL_VIEWS, CHUNK_SIZE = 16, 4
 PIPELINE_TIMEOUT_S = 300  # the trainer now also exports regressor.onnx: 10-100 s on 2 shared cores
+GPU_WORKERS = ("gpu-worker-0", "gpu-worker-1")
+COMPOSE_FARM = FarmOptions(redis="private", database="postgres", storage="s3", compose=ComposeServices(
+    services=("create-bucket", "api", *GPU_WORKERS, "cpu-worker", "trainer"),
+    workers=(*GPU_WORKERS, "cpu-worker", "trainer"), profiles=("multi-gpu",)))
+"""tests/farm_harness.py's farm with its api and workers from docker-compose.yml (the one-shot create-bucket job,
+gpu-worker-1 in profile multi-gpu), on a test-owned Redis, a scratch PostgreSQL database (the compose file's
+postgres) and moto (its seaweedfs; the compose storage URL must be s3://lens-farm/farm)."""
 
 
 def pipeline_body(scene_id: str) -> dict:
     """A micro pipeline: 4 NeRF steps, 16 virtual cameras on a coarse density grid, 32x24 views in chunks of 4,
     one epoch of a MobileNet CoordiNet."""
-    return {
-        "kind": "pipeline",
-        "scene_id": scene_id,
-        "nerf": {"preset": "small", "steps": 4},
-        "poses": {
-            "parameters": {"grid": "2d", "r_v": 8, "t_sigma": 20.0, "d_max_m": 8.0, "d_sigma_m": 1.0,
-                           "e_max_m": 1.0, "theta_deg": 15.0},
-            "n": VIRTUAL_VIEWS,
-            "seed": 0,
-        },
-        "render": {"resolution": {"width": 32, "height": 24}, "chunk_size": CHUNK_SIZE},
-        "regressor": {"backbone": "mobilenet_v3_small", "epochs": 1, "batch_size": 8},
-    }
+    return micro_pipeline_body(scene_id, nerf_steps=4, views=VIRTUAL_VIEWS, size=(32, 24), chunk_size=CHUNK_SIZE)
 
 
 @pytest.fixture(scope="module")
 def farm(tmp_path_factory):
-    farm = ComposeFarm(tmp_path_factory.mktemp("farm"))
-    yield farm
-    farm.stop()
+    with Farm(tmp_path_factory.mktemp("farm"), COMPOSE_FARM) as farm:
+        yield farm
 
 
 @pytest.fixture(scope="module")
@@ -81,7 +75,7 @@ def pipeline_job(farm, scene_id):
 
 
 def test_scene_validation_fills_the_record(farm, scene_id):
-    scene = farm.client.get(f"/v1/scenes/{scene_id}").json()
+    scene = farm.http.get(f"/v1/scenes/{scene_id}").json()
     assert scene["frames"] == TRAIN_FRAMES + TEST_FRAMES
     assert scene["split_sizes"] == {"train": TRAIN_FRAMES, "test": TEST_FRAMES}
     assert scene["metric_scale"] == 1.0
@@ -97,7 +91,7 @@ def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_jo
     assert render_stage["progress"]["done"] == render_stage["progress"]["total"] == VIRTUAL_VIEWS
 
     # Every rendered view is in S3 exactly once, under its deterministic key, and nothing else is under views/.
-    view_keys = farm.s3_keys(f"jobs/{job_id}/views/")
+    view_keys = farm.keys(f"jobs/{job_id}/views/")
     assert sorted(view_keys) == [view_key(job_id, i) for i in range(VIRTUAL_VIEWS)]
 
     # The manifest lists them with the poses the poses stage chose.
@@ -126,7 +120,7 @@ def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_jo
     assert metrics["frames"] == TEST_FRAMES and metrics["split"] == "test"
     assert metrics["real_frames"] == TRAIN_FRAMES and metrics["synthetic_frames"] == VIRTUAL_VIEWS
     assert np.isfinite(metrics["median_translation_m"]) and 0 <= metrics["median_rotation_deg"] <= 180
-    artifacts = {item["name"]: item["kind"] for item in farm.client.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]}
+    artifacts = {item["name"]: item["kind"] for item in farm.http.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]}
     assert artifacts["regressor/regress.safetensors"] == "regressor" and artifacts["plots/error_cdf.png"] == "plot"
     # Beside the checkpoint, its ONNX export, describing the job's scene and the test metrics.
     assert artifacts["regressor/regressor.onnx"] == "regressor"
@@ -162,9 +156,9 @@ def test_cancelled_render_stops_within_one_view_and_keeps_its_views(farm, pipeli
     while farm.job(job_id)["progress"]["done"] < 3:
         assert time.monotonic() < deadline, f"{farm.job(job_id)}\n{farm.logs()}"
         time.sleep(0.05)
-    cancelled = farm.client.post(f"/v1/jobs/{job_id}/cancel")
+    cancelled = farm.http.post(f"/v1/jobs/{job_id}/cancel")
     assert cancelled.status_code == 200 and cancelled.json()["state"] == "cancelled"
-    at_cancel = set(farm.s3_keys(f"jobs/{job_id}/views/"))  # every view stored once the flag was up
+    at_cancel = set(farm.keys(f"jobs/{job_id}/views/"))  # every view stored once the flag was up
 
     database = farm.database()
     try:
@@ -180,7 +174,7 @@ def test_cancelled_render_stops_within_one_view_and_keeps_its_views(farm, pipeli
     finally:
         database.dispose()
     time.sleep(0.5)
-    final = set(farm.s3_keys(f"jobs/{job_id}/views/"))
+    final = set(farm.keys(f"jobs/{job_id}/views/"))
     job = farm.job(job_id)
     assert job["state"] == "cancelled" and all(stage["state"] == "cancelled" for stage in job["stages"])
     assert {state for state, _, _ in states.values()} == {"cancelled"}
@@ -193,5 +187,5 @@ def test_cancelled_render_stops_within_one_view_and_keeps_its_views(farm, pipeli
         assert final & in_chunk == {view_key(job_id, i) for i in range(first, first + len(final & in_chunk))}
     # The progress counted exactly the views stored.
     assert job["progress"]["done"] == len(final)
-    listed = {item["key"] for item in farm.client.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]}
+    listed = {item["key"] for item in farm.http.get(f"/v1/jobs/{job_id}/artifacts").json()["items"]}
     assert final <= listed

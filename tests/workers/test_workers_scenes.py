@@ -11,9 +11,9 @@ import pytest
 from services.contracts import JobKind, TaskName
 from services.db import Scene
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from farm import scene_archive  # noqa: E402
+from farm_harness import scene_archive  # noqa: E402
 
 
 def add_scene(workers, archive: bytes) -> tuple[str, str]:
