@@ -40,6 +40,7 @@ import sys
 import tempfile
 import time
 from collections import Counter
+from collections.abc import Awaitable
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -103,33 +104,31 @@ def render_body(farm: Farm, args: argparse.Namespace) -> dict:
     return farm.render_body(args.views, args.chunk_size, 32, 24)
 
 
-async def cancel_later(http: httpx.AsyncClient, job_id: str, delay_s: float, tally: Tally) -> None:
-    """POST the job's cancel after `delay_s`."""
-    await asyncio.sleep(delay_s)
-    tally.cancelled.add(job_id)
+async def timed(tally: Tally, kind: str, request: Awaitable[httpx.Response]) -> httpx.Response | None:
+    """Await `request`, recording its latency and status (or transport error: None) under `kind`."""
     started = time.perf_counter()
     try:
-        response = await http.post(f"/v1/jobs/{job_id}/cancel")
+        response = await request
     except httpx.TransportError:
-        tally.record("cancel", started, "transport_error")
-        return
-    # 409: the job ended before the cancel arrived; counted as an answer, not an error.
-    tally.record("cancel", started, 200 if response.status_code == 409 else response.status_code)
+        tally.record(kind, started, "transport_error")
+        return None
+    tally.record(kind, started, response.status_code)
+    return response
+
+
+async def cancel_later(http: httpx.AsyncClient, job_id: str, delay_s: float, tally: Tally) -> None:
+    """POST the job's cancel after `delay_s` (a job that ended meanwhile answers 409)."""
+    await asyncio.sleep(delay_s)
+    tally.cancelled.add(job_id)
+    await timed(tally, "cancel", http.post(f"/v1/jobs/{job_id}/cancel"))
 
 
 async def client(http: httpx.AsyncClient, body: dict, deadline: float, args: argparse.Namespace, tally: Tally,
                  rng: random.Random, cancels: list[asyncio.Task]) -> None:
     """Submit, poll until the job ends (cancelling it meanwhile, sometimes), again, until `deadline`."""
     while time.monotonic() < deadline:
-        started = time.perf_counter()
-        try:
-            response = await http.post("/v1/jobs", json=body)
-        except httpx.TransportError:
-            tally.record("submit", started, "transport_error")
-            await asyncio.sleep(args.poll_s)
-            continue
-        tally.record("submit", started, response.status_code)
-        if response.status_code != 202:
+        response = await timed(tally, "submit", http.post("/v1/jobs", json=body))
+        if response is None or response.status_code != 202:
             await asyncio.sleep(args.poll_s)
             continue
         job_id = response.json()["id"]
@@ -140,14 +139,8 @@ async def client(http: httpx.AsyncClient, body: dict, deadline: float, args: arg
                 cancel_later(http, job_id, rng.uniform(0, args.cancel_within_s), tally)))
         while time.monotonic() < deadline:
             await asyncio.sleep(args.poll_s)
-            started = time.perf_counter()
-            try:
-                response = await http.get(f"/v1/jobs/{job_id}")
-            except httpx.TransportError:
-                tally.record("poll", started, "transport_error")
-                continue
-            tally.record("poll", started, response.status_code)
-            if response.status_code == 200:
+            response = await timed(tally, "poll", http.get(f"/v1/jobs/{job_id}"))
+            if response is not None and response.status_code == 200:
                 tally.final[job_id] = response.json()["state"]
                 if tally.final[job_id] in TERMINAL:
                     break
@@ -261,7 +254,9 @@ def rows_of(tally: Tally) -> list[Row]:
         latencies = sorted(value for k in kinds for value in tally.latencies[k])
         statuses = sum((tally.statuses[k] for k in kinds), Counter())
         server_errors = sum(n for status, n in statuses.items() if isinstance(status, int) and status >= 500)
-        ok = sum(n for status, n in statuses.items() if status in (200, 202))
+        # A cancel of a job that had already ended answers 409: an answer, not an error.
+        ok = sum(n for k in kinds for status, n in tally.statuses[k].items()
+                 if status in (200, 202) or (k == "cancel" and status == 409))
         rows.append(Row(request=names.get(kind, "all"), count=len(latencies), http_5xx=server_errors,
                         other_errors=sum(statuses.values()) - ok - server_errors,
                         p50_ms=round(percentile(latencies, 50), 2), p90_ms=round(percentile(latencies, 90), 2),
