@@ -19,14 +19,14 @@ def broker_transport_options(key_prefix: str = "", connect_timeout_s: float = 2.
     return options
 
 
-def send_task(celery: Celery, task: TaskName, payload: BaseModel, task_id: str, priority: int = 5,
+def send_task(celery: Celery, task: TaskName, payload: BaseModel | dict, task_id: str, priority: int = 5,
               headers: dict | None = None):
     """Send `task` by name to the queue it maps to, `payload` (ids only) as its keyword arguments, at the job's
     `priority` (0-9, higher first); the AsyncResult. The API's `Dispatcher` and the workers' `JobContext` send
     through this one function."""
     return celery.send_task(
         task.value,
-        kwargs=payload.model_dump(mode="json"),
+        kwargs=payload.model_dump(mode="json") if isinstance(payload, BaseModel) else dict(payload),
         task_id=task_id,
         queue=TASK_QUEUES[task].value,
         priority=celery_priority(priority),
@@ -53,8 +53,9 @@ class Dispatcher:
             accept_content=["json"],
         )
 
-    def send(self, task: TaskName, payload: BaseModel, task_id: str, priority: int = 5) -> str:
-        """Send `task` with `payload` as its keyword arguments; the task id. DispatchError when the broker fails."""
+    def send(self, task: TaskName, payload: BaseModel | dict, task_id: str, priority: int = 5) -> str:
+        """Send `task` with `payload` (a contracts model, or its JSON dict from the dispatch outbox) as its keyword
+        arguments; the task id. DispatchError when the broker fails."""
         try:
             result = send_task(self.celery, task, payload, task_id, priority)
         except Exception as exc:  # kombu raises many transport-specific types

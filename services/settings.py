@@ -49,6 +49,11 @@ class Settings(BaseSettings):
     """Prefix of every Redis key the farm's queues use, to share one Redis between farms (workers must match)."""
     broker_timeout_s: float = Field(2.0, gt=0)
     """How long a send to the broker may wait for a connection before the API answers 503."""
+    dispatch_retry_s: float = Field(5.0, gt=0, le=3600)
+    """First wait before the reconciler sends again a task the broker could not take (the dispatch outbox),
+    seconds; doubled after each failed send, up to `dispatch_retry_max_s`."""
+    dispatch_retry_max_s: float = Field(300.0, gt=0, le=86400)
+    """Longest wait between two sends of one outbox record, seconds."""
     migrate_on_start: bool = True
     """Upgrade the job store's schema when the API starts (the embedded default). Deployments that run
     `lens admin migrate` as a one-shot step first set false: the API then refuses to start on an older schema."""
@@ -86,6 +91,12 @@ class Settings(BaseSettings):
     edge is cut into r_v cells, so a cube queries the field at r_v^3 points). The paper's presets use 128 (2.1
     million queries); the default 256 allows twice that resolution (16.8 million), the schema's 1024 would be
     1.07 billion (hours on a CPU)."""
+    max_volume_cells: int = Field(64 * 1024**2, ge=512)
+    """Most cells in the density volume grid a poses or pipeline job implies (422 naming r_v above): the grid
+    cuts the smallest edge of B+ into r_v cells and the other edges at the same spacing, so an elongated scene
+    holds r_v^3 x (its edge ratios) cells. Checked at job creation from r_v alone (r_v^3, a cube) and, once the
+    scene is validated, from its camera bounds and E_max. The default 2^26 (67 million, 256 MiB of float32
+    densities) fits a cube at r_v = 256 (16.8 million) with a box four times longer than it is wide."""
     max_regressor_epochs: int = Field(300, ge=1)
     """Most CoordiNet training epochs in one job: three times the paper preset's 100 (the CPU preset trains 30);
     the schema's own bound, 10,000, is a GPU busy for weeks."""
@@ -122,7 +133,14 @@ class Settings(BaseSettings):
             raise ValueError(
                 f"LENS_STORAGE_URL: expected file:///folder or s3://bucket/prefix, got {self.storage_url!r}"
             )
+        if self.dispatch_retry_max_s < self.dispatch_retry_s:
+            raise ValueError(f"LENS_DISPATCH_RETRY_MAX_S ({self.dispatch_retry_max_s:g}) is below "
+                             f"LENS_DISPATCH_RETRY_S ({self.dispatch_retry_s:g})")
         return self
+
+    def dispatch_retry_delay_s(self, failures: int) -> float:
+        """The wait before the next send of an outbox record that failed `failures` times (1, 2, ...)."""
+        return min(self.dispatch_retry_max_s, self.dispatch_retry_s * 2 ** max(0, min(failures - 1, 30)))
 
     @property
     def resolved_database_url(self) -> str:

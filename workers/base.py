@@ -35,7 +35,7 @@ from services.contracts import JobPayload
 from services.db import Scene, utcnow
 from services.dispatch import send_task
 from services.domain.stages import STAGE_TASKS, TaskName, next_stage, stage_task_id
-from services.domain.vocabulary import TERMINAL_STATES, ErrorReason, JobState, Stage
+from services.domain.vocabulary import TERMINAL_STATES, ErrorReason, JobKind, JobState, Stage, ValidationStatus
 from services.storage import ObjectNotFound, ObjectStore, StorageError
 from services.storage.keys import job_manifest_key, job_prefix
 from services.storage.manifest import write_manifest
@@ -320,7 +320,14 @@ class JobTask(Task):
             return jobstate.mark_running(session, job.id, self.stage, utcnow())
 
     def check_dependencies(self, ctx: JobContext) -> None:
-        """Raise WaitForDependencies while a job this one depends on runs, JobFailure when one failed."""
+        """Raise WaitForDependencies while a job this one depends on runs or its scene's validation is pending,
+        JobFailure when one failed or the scene is invalid: no stage runs on a scene that is not valid."""
+        if ctx.job.scene_id is not None and ctx.job.kind != JobKind.validate_scene:
+            scene = ctx.scene_record(ctx.job.scene_id)
+            if scene.validation_status == ValidationStatus.invalid:
+                raise JobFailure("scene_invalid", f"scene {scene.id} failed validation: {scene.validation_error}")
+            if scene.validation_status != ValidationStatus.valid:
+                raise WaitForDependencies(f"the validation of scene {scene.id}")
         if not ctx.job.depends_on:
             return
         with ctx.session() as session:

@@ -5,6 +5,10 @@ and unacknowledged message when it restarts, and a killed worker's message waits
 the visibility timeout (hours). Each pass (`Reconciler.run_once`) reads the active work from the job store and
 the task ids present in the broker (waiting in a queue, or delivered and not yet acknowledged), then:
 
+0. every dispatch outbox record still unsent whose next attempt has come (the API could not reach the broker,
+   or died between its commit and its send) is sent, backing off after each failure (`LENS_DISPATCH_RETRY_S`,
+   doubled up to `LENS_DISPATCH_RETRY_MAX_S`); a record whose job has ended is closed unsent
+   (`services.domain.outbox`);
 1. a running render chunk whose lease expired (no heartbeat for `LENS_CHUNK_LEASE_S`) lost its worker: it goes
    back to queued with that reason and is sent again, or, once it was started `LENS_CHUNK_MAX_ATTEMPTS` times,
    fails its job naming the chunk (a chunk that kills every worker it meets); in a job that already ended it
@@ -14,7 +18,11 @@ the task ids present in the broker (waiting in a queue, or delivered and not yet
 3. a queued job (dispatched, never started) whose entry task is missing is sent again;
 4. a running job whose current stage is queued (a pipeline's next stage) and whose stage task is missing gets it;
 5. a running render stage whose plan is missing (no ledger yet) or whose finaliser is missing (every chunk
-   succeeded) gets that task again.
+   succeeded) gets that task again;
+6. every `LENS_GC_INTERVAL_S`, garbage: objects under `scenes/{id}/` whose scene has no row (a failed upload, an
+   API killed between the store and the job store) and `.tmp-*` partial writes of killed writers, both last
+   modified more than `LENS_GC_GRACE_S` ago, are removed from the object store; cached scenes of this machine
+   whose rows are gone are dropped (`workers.files`).
 
 Each re-send is claimed first by a conditional UPDATE (the row still stale), so several reconcilers (one in
 every worker consuming `cpu`) send a lost message once; a duplicate that slips through is harmless, because
@@ -51,10 +59,14 @@ from sqlalchemy.orm import Session
 
 from services.contracts import BROKER_TRANSPORT_OPTIONS, JobPayload, RenderChunkPayload, ValidateScenePayload
 from services.db import Database, Job, JobStage, RenderChunk, utcnow
-from services.dispatch import Dispatcher
-from services.domain import states
+from services.dispatch import Dispatcher, DispatchError
+from services.domain import outbox, states
 from services.domain.stages import ENTRY_TASKS, STAGE_TASKS, Queue, TaskName, stage_task_id
 from services.domain.vocabulary import ErrorReason, JobKind, JobState
+from services.storage import open_store
+from services.storage.keys import SCENES, scene_prefix
+from workers.files import LocalFiles
+from workers.runtime import existing_scenes
 from workers.settings import WorkerSettings, load_worker_settings
 from workers.tasks.render import RENDER_STAGE, chunk_cap_message, chunk_task_id, finalize_task_id
 
@@ -127,10 +139,21 @@ class ReconcileReport:
     """Queued jobs whose entry task was missing."""
     resent_stages: list[str] = field(default_factory=list)
     """Stage openers, render plans and finalisers that were missing."""
+    outbox_sent: list[str] = field(default_factory=list)
+    """Task ids of dispatch outbox records sent."""
+    outbox_failed: list[str] = field(default_factory=list)
+    """Task ids of dispatch outbox records whose send failed again (tried after the backoff)."""
+    orphaned_scenes: list[str] = field(default_factory=list)
+    """Scene ids whose stored objects had no scene row: removed."""
+    stale_temp_files: list[str] = field(default_factory=list)
+    """Partial writes removed from the object store."""
+    dropped_cached_scenes: list[str] = field(default_factory=list)
+    """Deleted scenes whose extracted files this machine's cache dropped."""
 
     @property
     def sent(self) -> int:
-        return len(self.lost_chunks) + len(self.resent_chunks) + len(self.resent_jobs) + len(self.resent_stages)
+        return (len(self.lost_chunks) + len(self.resent_chunks) + len(self.resent_jobs) + len(self.resent_stages)
+                + len(self.outbox_sent))
 
 
 @dataclass(frozen=True)
@@ -151,6 +174,8 @@ class Reconciler:
 
     def __init__(self, settings: WorkerSettings) -> None:
         self.settings = settings
+        self.last_gc: datetime | None = None
+        """When this reconciler last collected garbage (`collect_garbage`)."""
         self.db = Database(settings.resolved_database_url)
         self.dispatcher = Dispatcher(settings.broker_url, settings.broker_timeout_s, settings.broker_key_prefix)
         self.redis = redis.Redis.from_url(settings.broker_url, socket_timeout=settings.broker_timeout_s * 5,
@@ -166,6 +191,7 @@ class Reconciler:
         (or as present in the broker), never as lost."""
         now = now or utcnow()
         report = ReconcileReport()
+        self._send_outbox(now, report)
         lease_cutoff = now - timedelta(seconds=self.settings.chunk_lease_s)
         grace_cutoff = now - timedelta(seconds=self.settings.reconcile_grace_s)
         with self.db.session() as session:
@@ -176,6 +202,7 @@ class Reconciler:
                 .where(Job.state == JobState.queued.value, Job.dispatched_at.is_not(None),
                        Job.dispatched_at < grace_cutoff)
             ).all()
+            waiting_in_outbox = outbox.unsent_jobs(session, [row.id for row in queued_jobs])
             stale_running_jobs = session.execute(
                 select(Job.id, Job.kind, Job.stage, Job.priority)
                 .where(Job.state == JobState.running.value, Job.updated_at < grace_cutoff)
@@ -189,11 +216,68 @@ class Reconciler:
             if chunk.job_state == JobState.running.value and chunk_task_id(chunk.job_id, chunk.index) not in present:
                 self._resend_queued_chunk(chunk, now, grace_cutoff, report)
         for job in queued_jobs:
-            if job.id not in present:
+            if job.id not in present and job.id not in waiting_in_outbox:
                 self._resend_entry(job, now, grace_cutoff, report)
         for job in stale_running_jobs:
             self._resend_stage(job, stage_states.get(job.id, {}), present, now, grace_cutoff, report)
+        interval = self.settings.gc_interval_s
+        if interval > 0 and (self.last_gc is None or (now - self.last_gc).total_seconds() >= interval):
+            self.collect_garbage(now, report)
         return report
+
+    # ---- garbage ---------------------------------------------------------------------------------------------------
+    def collect_garbage(self, now: datetime, report: ReconcileReport | None = None) -> ReconcileReport:
+        """Step 6: orphaned uploads and stale partial writes in the object store, deleted scenes in this machine's
+        scene cache."""
+        report = report or ReconcileReport()
+        cutoff = now - timedelta(seconds=self.settings.gc_grace_s)
+        store = open_store(self.settings.resolved_storage_url, self.settings.s3_endpoint_url, self.settings.s3_region)
+        newest: dict[str, datetime | None] = {}
+        for info in store.list(f"{SCENES}/"):
+            parts = info.key.split("/")
+            if len(parts) < 3:
+                continue
+            seen = newest.get(parts[1])
+            newest[parts[1]] = info.modified if seen is None or (info.modified and info.modified > seen) else seen
+        candidates = [scene_id for scene_id, modified in newest.items() if modified is not None and modified < cutoff]
+        live = existing_scenes(self.db, candidates) if candidates else set()
+        for scene_id in candidates:
+            if scene_id not in live:
+                store.delete_prefix(scene_prefix(scene_id))
+                log.warning("reconciler: removed the stored objects of scene %s, which has no row", scene_id)
+                report.orphaned_scenes.append(scene_id)
+        report.stale_temp_files.extend(store.remove_stale_temp_files(cutoff))
+        files = LocalFiles(store, self.settings.resolved_cache_dir, self.settings.archive_limits)
+        report.dropped_cached_scenes.extend(files.drop_deleted_scenes(lambda ids: existing_scenes(self.db, ids)))
+        self.last_gc = now
+        return report
+
+    def _send_outbox(self, now: datetime, report: ReconcileReport) -> None:
+        """Step 0: send the due dispatch outbox records, each claimed first (one reconciler of several sends it)."""
+        delay = self.settings.dispatch_retry_delay_s
+        with self.db.session() as session:
+            records = outbox.due(session, now)
+        for record in records:
+            with self.db.session() as session:
+                if not outbox.claim(session, record, now, delay):
+                    continue
+                if not outbox.needs_send(record):
+                    outbox.close_without_send(session, record, now)
+                    continue
+            try:
+                self.dispatcher.send(record.task, record.payload, record.task_id, record.priority)
+            except DispatchError as exc:
+                with self.db.session() as session:
+                    outbox.mark_failed(session, record.job_id, str(exc), now, delay, record.id)
+                log.warning("reconciler: outbox %s (job %s): send %d failed: %s", record.task_id, record.job_id,
+                            record.attempts + 1, exc)
+                report.outbox_failed.append(record.task_id)
+                continue
+            with self.db.session() as session:
+                outbox.mark_sent(session, record.job_id, utcnow(), record.id)
+            log.warning("reconciler: outbox %s (job %s) sent after %d failed sends", record.task_id, record.job_id,
+                        record.attempts)
+            report.outbox_sent.append(record.task_id)
 
     # ---- reading ---------------------------------------------------------------------------------------------------
     def _chunks(self, session: Session, state: JobState, cutoff: datetime) -> list[_Chunk]:
@@ -339,7 +423,8 @@ class ReconcilerLoop:
                 except Exception as exc:  # the broker or the database is down: next tick
                     log.warning("reconciler: pass failed: %s: %s", type(exc).__name__, exc)
                     continue
-                if report.sent or report.failed_chunks or report.orphaned_chunks:
+                if (report.sent or report.failed_chunks or report.orphaned_chunks or report.outbox_failed
+                        or report.orphaned_scenes or report.stale_temp_files or report.dropped_cached_scenes):
                     log.info("reconciler: %s", json.dumps(asdict(report)))
         finally:
             reconciler.close()

@@ -11,8 +11,10 @@ import os
 import socket
 from dataclasses import dataclass
 
+from sqlalchemy import select
+
 from lens_core.heap import keep_buffers_in_heap
-from services.db import Database
+from services.db import Database, Scene
 from services.storage import ObjectStore, open_store
 from workers.files import LocalFiles
 from workers.hooks import load_chunk_hook
@@ -33,6 +35,12 @@ class _ProcessHandles:
     queries: RenderCache
 
 
+def existing_scenes(db: Database, scene_ids: list[str]) -> set[str]:
+    """Those of `scene_ids` the job store still holds."""
+    with db.session() as session:
+        return set(session.scalars(select(Scene.id).where(Scene.id.in_(scene_ids))))
+
+
 class WorkerServices:
     """Per-process handles of a worker, opened lazily."""
 
@@ -50,8 +58,10 @@ class WorkerServices:
         configure_process(self.settings)
         settings = self.settings
         store = open_store(settings.resolved_storage_url, settings.s3_endpoint_url, settings.s3_region)
-        files = LocalFiles(store, settings.resolved_cache_dir, settings.archive_limits)
         db = Database(settings.resolved_database_url)
+        files = LocalFiles(store, settings.resolved_cache_dir, settings.archive_limits,
+                           max_scene_bytes=settings.scene_cache_max_bytes, min_idle_s=settings.scene_cache_min_idle_s,
+                           existing_scenes=lambda ids: existing_scenes(db, ids))
         self._handles = _ProcessHandles(
             pid=os.getpid(),
             db=db,

@@ -30,6 +30,12 @@ class WorkerSettings(Settings):
     """NeRF checkpoints each worker process keeps loaded (least recently used dropped first)."""
     cache_dir: Path | None = None
     """Folder for downloaded scenes, checkpoints and datasets; None means `<data_dir>/worker-cache`."""
+    scene_cache_max_bytes: int = Field(64 * 1024**3, ge=1024)
+    """Most bytes of extracted scenes a worker machine keeps in its cache (`workers.files`): past it the least
+    recently used scenes are dropped. At least LENS_MAX_ARCHIVE_UNCOMPRESSED_BYTES (checked at start: a scene the API
+    accepts must fit); the default is twice that default."""
+    scene_cache_min_idle_s: float = Field(600.0, ge=0)
+    """A cached scene used within this many seconds is not dropped to make room (a task may still read it)."""
     torch_threads: int = Field(1, ge=1, le=256)
     """torch threads per worker process (concurrent torch processes each use one; DESIGN.md)."""
     heartbeat_interval_s: float = Field(5.0, gt=0)
@@ -52,6 +58,13 @@ class WorkerSettings(Settings):
     """How often the reconciler in each worker consuming `cpu` re-sends lost work, seconds; 0 turns it off."""
     reconcile_grace_s: float = Field(30.0, ge=0)
     """Work that has had no message in the broker for this long since it was last sent is sent again, seconds."""
+    gc_interval_s: float = Field(600.0, ge=0)
+    """How often the reconciler collects garbage in the object store (orphaned uploads, `.tmp-*` files), seconds;
+    0 turns it off."""
+    gc_grace_s: float = Field(3600.0, ge=60)
+    """Age past which an uploaded archive with no scene row (an upload that failed or whose API died between the
+    store and the job store) and a `.tmp-*` partial write (a killed writer's) are removed, seconds; well above the
+    longest upload."""
     metrics_port: int = Field(0, ge=0, le=65535)
     """Port of this worker's Prometheus metrics (`workers.metrics`; `lens worker --metrics-port`); 0 turns them
     off. Workers on one host each need their own."""
@@ -63,6 +76,14 @@ class WorkerSettings(Settings):
     fault_injection: str = ""
     """Rules for the fault-injection hook that tests/faults installs through `chunk_hook`
     (`ACTION:JOB_ID:CHUNK_INDEX,...`); read by that hook only, and refused here unless LENS_ENV=development."""
+
+    @model_validator(mode="after")
+    def _scene_cache_holds_a_scene(self) -> WorkerSettings:
+        if self.scene_cache_max_bytes < self.max_archive_uncompressed_bytes:
+            raise ValueError(f"LENS_SCENE_CACHE_MAX_BYTES ({self.scene_cache_max_bytes}) is below "
+                             f"LENS_MAX_ARCHIVE_UNCOMPRESSED_BYTES ({self.max_archive_uncompressed_bytes}): a scene "
+                             "the API accepts would not fit in the worker's scene cache")
+        return self
 
     @model_validator(mode="after")
     def _test_seams_only_in_development(self) -> WorkerSettings:

@@ -3,13 +3,14 @@
 
 from __future__ import annotations
 
-from services.db.models import ApiKey, Base, Job, JobStage, RenderChunk, Scene, new_id, utcnow
+from services.db.models import ApiKey, Base, DispatchRecord, Job, JobStage, RenderChunk, Scene, new_id, utcnow
 from services.db.session import Database, SchemaNotCurrentError, SchemaTooNewError, downgrade, head_revision, migrate
 
 __all__ = [
     "ApiKey",
     "Base",
     "Database",
+    "DispatchRecord",
     "Job",
     "JobStage",
     "RenderChunk",

@@ -1,4 +1,5 @@
-"""Job store tables (SQLAlchemy 2): API keys, scenes, jobs, job stages and the render chunk ledger."""
+"""Job store tables (SQLAlchemy 2): API keys, scenes, jobs, job stages, the dispatch outbox and the render chunk
+ledger."""
 
 from __future__ import annotations
 
@@ -205,3 +206,32 @@ class RenderChunk(Base):
     chunk whose heartbeat is older than the lease lost its worker (the reconciler hands it on)."""
 
     __table_args__ = (UniqueConstraint("job_id", "index", name="uq_render_chunks_index"),)
+
+
+class DispatchRecord(Base):
+    """The transactional outbox: a task to send to the broker, written in the transaction that creates its job.
+
+    The API sends it after the commit and marks it sent; when the broker could not take it, the reconciler sends it
+    later (`next_attempt_at`, backing off), so a committed job always reaches the broker once the broker is up."""
+
+    __tablename__ = "dispatch_outbox"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"))
+    task: Mapped[str] = mapped_column(String(64))
+    """The Celery task name (`services.domain.stages.TaskName`)."""
+    task_id: Mapped[str] = mapped_column(String(255))
+    payload: Mapped[dict[str, Any]] = mapped_column()
+    """The task's keyword arguments (ids only, `services.contracts`)."""
+    priority: Mapped[int] = mapped_column(Integer, default=5)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    """Sends that failed so far."""
+    last_error: Mapped[str | None] = mapped_column(Text, default=None)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    next_attempt_at: Mapped[datetime] = mapped_column(default=utcnow)
+    """The reconciler sends an unsent record from this time on."""
+    sent_at: Mapped[datetime | None] = mapped_column(default=None)
+    """When the broker took the task; None while it is still to be sent."""
+
+    __table_args__ = (Index("ix_dispatch_outbox_unsent", "sent_at", "next_attempt_at"),
+                      Index("ix_dispatch_outbox_job", "job_id"))

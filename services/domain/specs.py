@@ -58,6 +58,8 @@ NERF_PRESET_STEPS = {"paper": 300_000, "fast": 20_000}
 importing lens_core so that the API can check a job's steps against its limit."""
 PRESET_R_V = 128
 """Density volume resolution r_v of both LENS presets (lens_core.lens.presets, the paper's value)."""
+PRESET_E_MAX_M = {"outdoor": 1.0, "indoor": 0.2}
+"""Growth E_max of the camera box of each LENS preset, metres (lens_core.lens.presets' `box_margin`)."""
 
 
 class StrictModel(BaseModel):
@@ -175,6 +177,29 @@ class PosesSpec(StrictModel):
     def volume_resolution(self) -> int:
         """The density volume resolution r_v these cameras are placed from."""
         return self.parameters.r_v if self.parameters is not None else PRESET_R_V
+
+    @property
+    def box_margin_m(self) -> float:
+        """E_max, metres: the growth of the training cameras' box into B+."""
+        return self.parameters.e_max_m if self.parameters is not None else PRESET_E_MAX_M[self.preset]
+
+    def volume_cells(self, bounds: dict | None = None, metric_scale: float | None = None) -> int:
+        """Cells of the density volume grid these parameters imply (lens_core.lens.volume.planned_grid): the
+        smallest edge of B+ cut into r_v cells, the other edges at the same spacing. Without the scene's camera
+        bounds (`{"min": [x, y, z], "max": [...]}`, scene units) the least it can be: a cube, r_v^3."""
+        r_v = self.volume_resolution
+        if not bounds:
+            return r_v**3
+        margin = self.box_margin_m if metric_scale is None else self.box_margin_m / metric_scale
+        edges = [float(hi) - float(lo) + 2 * margin for lo, hi in zip(bounds["min"], bounds["max"], strict=True)]
+        smallest = min(edges)
+        if not all(math.isfinite(edge) for edge in edges) or smallest <= 0:
+            return r_v**3  # a flat box: the poses stage refuses it with its own message
+        spacing = smallest / r_v
+        cells = 1
+        for edge in edges:
+            cells *= max(1, math.ceil(edge / spacing - 1e-9))
+        return cells
 
     def view_count(self, train_count: int) -> int:
         """The number of virtual cameras for a scene of `train_count` training frames: `n`, else

@@ -213,19 +213,6 @@ def cancel_job(session: Session, job_id: str, now: datetime, reason: ErrorReason
     return True
 
 
-def record_dispatch_failure(session: Session, job_id: str, message: str, final: bool, now: datetime) -> None:
-    """The API could not send a queued job's entry task: the job is left undispatched with the reason, and with
-    `final` (no Idempotency-Key, so nobody can send it again) it fails."""
-    values: dict[str, Any] = {"dispatched_at": None, "error_reason": ErrorReason.dispatch_failed,
-                              "error_message": message}
-    if final:
-        values |= {"state": failed, "finished_at": now}
-    session.execute(
-        update(Job).where(Job.id == job_id, Job.state.in_(_sources(JOB_TRANSITIONS, Transition.fail)))
-        .values(**values)
-    )
-
-
 # ---- the render ledger -------------------------------------------------------------------------------------------
 
 

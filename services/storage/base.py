@@ -125,6 +125,11 @@ class ObjectStore(Protocol):
         """Raise StorageError when the store cannot be used (readiness probe)."""
         ...
 
+    def remove_stale_temp_files(self, older_than: datetime) -> list[str]:
+        """Remove the partial writes of killed writers last modified before `older_than`; their paths relative to
+        the store (a local folder's `.tmp-*` files; none on S3, whose uploads appear whole or not at all)."""
+        ...
+
 
 class HashingReader:
     """Wraps a binary file: counts and hashes the bytes read through it."""

@@ -134,6 +134,18 @@ class LocalStore:
         except InvalidKey:
             return None
 
+    def remove_stale_temp_files(self, older_than: datetime) -> list[str]:
+        cutoff = older_than.timestamp()
+        removed = []
+        for path in self.root.rglob(f"{_TEMP_PREFIX}*"):
+            try:
+                if path.is_file() and path.stat().st_mtime < cutoff:
+                    path.unlink()
+                    removed.append(path.relative_to(self.root).as_posix())
+            except OSError:
+                continue  # renamed into place or removed meanwhile
+        return removed
+
     def check(self) -> None:
         if not self.root.is_dir() or not os.access(self.root, os.W_OK):
             raise StorageError(f"{self.root}: the storage folder is missing or not writable")

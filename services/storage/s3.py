@@ -17,6 +17,7 @@ import random
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
+from datetime import datetime
 from typing import BinaryIO, TypeVar
 from urllib.parse import urlparse
 
@@ -225,6 +226,11 @@ class S3Store:
             return validate_key(full[len(self.prefix) :])
         except ValueError:
             return None
+
+    def remove_stale_temp_files(self, older_than: datetime) -> list[str]:
+        """None: an S3 PUT or multipart upload appears whole or not at all (an abandoned multipart upload is not
+        an object)."""
+        return []
 
     def check(self) -> None:
         with _errors(""):  # a readiness probe answers now: no retry

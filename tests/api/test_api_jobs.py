@@ -8,9 +8,10 @@ import uuid
 
 import pytest
 from scene_archives import seven_scenes_files, zip_bytes
+from sqlalchemy import select
 
 from services.contracts import JobState
-from services.db import Database, Job, Scene
+from services.db import Database, DispatchRecord, Job, Scene
 
 IDENTITY = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 UNIT_POSE = {"position": [0.0, 1.0, 2.0], "quaternion": [1.0, 0.0, 0.0, 0.0]}
@@ -469,8 +470,8 @@ def test_invalid_scene_or_dead_checkpoint_is_refused(api, scene_id, shared_data)
         session.get(Job, checkpoint["id"]).state = JobState.failed.value
     db.dispose()
     response = submit(api, {"kind": "nerf_train", "scene_id": bad_scene})
-    assert response.status_code == 422
-    assert response.json()["detail"][0]["type"] == "scene_invalid"
+    assert response.status_code == 409
+    assert (response.json()["error"]["code"], response.json()["error"]["field"]) == ("scene_invalid", "scene_id")
     assert "frame-000000.pose.txt:2" in response.json()["error"]["message"]
     response = submit(api, {"kind": "poses", "checkpoint": {"job_id": checkpoint["id"]}, "preset": "indoor", "n": 1})
     assert response.status_code == 422
@@ -571,7 +572,7 @@ def test_malformed_json_is_422(sqlite_api):
     assert response.json()["detail"][0]["type"] == "json_invalid"
 
 
-def test_broker_down_is_503_and_recorded(no_broker_api, shared_data):
+def test_broker_down_keeps_the_job_in_the_outbox(no_broker_api, shared_data):
     api = no_broker_api
     scene = api.client.post("/v1/scenes", files={"archive": ("k.zip", zip_bytes(seven_scenes_files(shared_data)))})
     # The scene's validation cannot be queued: the upload is refused as a whole.
@@ -585,17 +586,25 @@ def test_broker_down_is_503_and_recorded(no_broker_api, shared_data):
         "resolution": RESOLUTION,
     }
     (api.server.workdir / "storage" / "ckpt").write_bytes(b"weights")
+    # A job is accepted all the same: it and its dispatch record committed together, and the reconciler sends
+    # the record once the broker is back (tests/faults/test_outbox.py). It is queued, not yet dispatched.
     response = submit(api, body)
-    assert response.status_code == 503
-    assert response.headers["retry-after"] == "5"
-    jobs = api.client.get("/v1/jobs", params={"kind": "render"}).json()["items"]
-    assert jobs[0]["state"] == "failed"
-    assert jobs[0]["error"]["reason"] == "dispatch_failed"
-    # With an Idempotency-Key the job stays queued; replaying the request retries the send.
+    assert response.status_code == 202, response.text
+    job = response.json()
+    assert (job["state"], job["timings"]["dispatched_at"], job["error"]) == ("queued", None, None)
+    # With an Idempotency-Key, a replay is the same job (its send is tried again, and fails again).
     keyed = submit(api, body, **{"Idempotency-Key": "retry-me"})
-    assert keyed.status_code == 503
     replay = submit(api, body, **{"Idempotency-Key": "retry-me"})
-    assert replay.status_code == 503
+    assert (keyed.status_code, replay.status_code) == (202, 202)
+    assert replay.json()["id"] == keyed.json()["id"] and replay.headers["idempotent-replayed"] == "true"
     listed = api.client.get("/v1/jobs", params={"kind": "render", "state": "queued"}).json()
-    assert listed["total"] == 1
-    assert listed["items"][0]["error"]["reason"] == "dispatch_failed"
+    assert listed["total"] == 2
+    db = Database(api.server.database_url)
+    with db.session() as session:
+        records = {row.job_id: row for row in session.scalars(select(DispatchRecord))}
+    db.dispose()
+    # One record per job, unsent; the keyed job's send failed twice (the POST and its replay), the other once.
+    assert set(records) == {job["id"], keyed.json()["id"]}
+    assert all((record.sent_at, record.task) == (None, "lens.plan_render") for record in records.values())
+    assert (records[job["id"]].attempts, records[keyed.json()["id"]].attempts) == (1, 2)
+    assert "could not send" in records[job["id"]].last_error

@@ -5,12 +5,14 @@ from __future__ import annotations
 import re
 
 from celery import shared_task
+from celery.exceptions import Retry
+from sqlalchemy import update
 
 from services.contracts import ValidateScenePayload
 from services.db import Scene, utcnow
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage, ValidationStatus
-from workers.base import JobContext, JobFailure, JobTask, Outcome
+from workers.base import JobCancelled, JobContext, JobFailure, JobTask, Outcome, WaitForDependencies, error_reason
 
 
 def _record(ctx: JobContext, scene_id: str, **values) -> None:
@@ -35,11 +37,39 @@ def check_camera_sizes(scene, max_pixels: int) -> None:
 
 
 def archive_relative(message: str, cache_root: str) -> str:
-    """A reader's message with the worker's cache paths cut down to paths inside the uploaded archive."""
-    return re.sub(re.escape(cache_root) + r"/scenes/[^/\s]+/tree/", "", message)
+    """A reader's message with the worker's cache paths cut down to paths inside the uploaded archive: the
+    extracted tree (`<cache>/scenes/<id>/tree/`, or the staging folder `<cache>/tmp/<fetch>/scene/tree/` while it is
+    extracted) is cut off, so a member is named as in the archive; any other path of the worker's cache or a
+    temporary folder left in the message becomes `<worker>` (a worker's paths are nobody's business)."""
+    root = re.escape(cache_root.rstrip("/"))
+    message = re.sub(root + r"/(?:scenes/[^/\s'\"]+|tmp/[^/\s'\"]+/scene)/tree(?:/|(?=[\s'\":]|$))", "", message)
+    message = re.sub(root + r"[^\s'\":]*", "<worker>", message)
+    return re.sub(r"(?<![\w.])/tmp/[^\s'\":]*", "<worker>", message)
 
 
-@shared_task(base=JobTask, name=TaskName.validate_scene.value, stage=Stage.validate_scene,
+def _mark_invalid(ctx: JobContext, scene_id: str, problem: str) -> None:
+    """The scene is invalid with `problem`, unless its validation already ended (valid or invalid)."""
+    with ctx.session() as session:
+        session.execute(
+            update(Scene)
+            .where(Scene.id == scene_id, Scene.validation_status == ValidationStatus.pending.value)
+            .values(validation_status=ValidationStatus.invalid.value, validation_error=problem, validated_at=utcnow())
+        )
+
+
+class ValidateSceneTask(JobTask):
+    """`lens.validate_scene`: however the job ends in failure (a reader's error, a bug, the store or the database
+    unreachable past the retries), the scene ends `invalid` with the reason, never `pending` for ever."""
+
+    def failed(self, ctx: JobContext, failure: JobFailure) -> None:
+        super().failed(ctx, failure)
+        scene_id = getattr(ctx.payload, "scene_id", None)
+        if scene_id is not None:
+            problem = archive_relative(failure.message, str(ctx.services.files.root))
+            _mark_invalid(ctx, scene_id, problem)
+
+
+@shared_task(base=ValidateSceneTask, name=TaskName.validate_scene.value, stage=Stage.validate_scene,
              payload_model=ValidateScenePayload)
 def validate_scene(ctx: JobContext) -> Outcome:
     """Fill the scene record: frames, split sizes, bounds of the training camera centres, metric scale."""
@@ -55,6 +85,16 @@ def validate_scene(ctx: JobContext) -> Outcome:
         summary = scene.summary()
     except (SceneError, ArchiveError) as exc:
         problem = archive_relative(str(exc), cache)
+        _record(ctx, scene_id, validation_status=ValidationStatus.invalid.value, validation_error=problem)
+        raise JobFailure("scene_invalid", problem) from None
+    except (JobFailure, JobCancelled, WaitForDependencies, Retry):
+        raise
+    except Exception as exc:
+        if error_reason(exc) is None:
+            raise  # the store or the database unreachable: retried, then `failed` marks the scene invalid
+        # Any other error reading the scene (a reader's bug on odd input, a broken file): the scene is invalid
+        # with the reason, the worker's paths cut out.
+        problem = archive_relative(f"could not be read: {type(exc).__name__}: {exc}", cache)
         _record(ctx, scene_id, validation_status=ValidationStatus.invalid.value, validation_error=problem)
         raise JobFailure("scene_invalid", problem) from None
     train = scene.indices("train")

@@ -14,12 +14,12 @@ from datetime import datetime
 from typing import Annotated
 
 from fastapi import APIRouter, Body, Header, Query
-from sqlalchemy import Row, func, insert, inspect, select
+from sqlalchemy import Row, func, insert, inspect, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
-from services.api.errors import ApiError, FieldError, error_responses, not_found
+from services.api.errors import ApiError, FieldError, error_responses, field_path, not_found
 from services.api.responses import ModelResponse
 from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_OFFSET, MAX_PAGE_SIZE, IdPath
 from services.api.schemas.jobs import (
@@ -40,9 +40,9 @@ from services.api.schemas.jobs import (
     TrainRegressorJobCreate,
 )
 from services.contracts import JobPayload
-from services.db import Job, JobStage, Scene, new_id, utcnow
+from services.db import DispatchRecord, Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
-from services.domain import states
+from services.domain import outbox, states
 from services.domain.specs import nerf_spec, poses_spec, regressor_spec
 from services.domain.stages import ENTRY_TASKS, stages_of
 from services.domain.vocabulary import TERMINAL_STATES, JobKind, JobState, ValidationStatus
@@ -131,8 +131,14 @@ class _References:
         if scene is None:
             raise FieldError(loc, f"no scene with id {scene_id!r}", "not_found")
         if scene.validation_status == ValidationStatus.invalid.value:
-            raise FieldError(loc, f"scene {scene_id} failed validation: {scene.validation_error}", "scene_invalid")
+            raise ApiError(409, "scene_invalid", f"{field_path(loc)}: scene {scene_id} failed validation: "
+                           f"{scene.validation_error}", field_path(loc))
         self.scene_id = scene_id
+
+    def validated_scene(self) -> Scene | None:
+        """The job's scene once its validation recorded its summary (bounds, split sizes)."""
+        scene = self.session.get(Scene, self.scene_id) if self.scene_id is not None else None
+        return scene if scene is not None and scene.validation_status == ValidationStatus.valid.value else None
 
     def train_frames(self) -> int | None:
         """The training frames of the job's scene, once its validation has counted them."""
@@ -202,6 +208,7 @@ def _check_limits(body: JobCreate, settings: Settings) -> None:
             loc = ("parameters", "r_v") if poses.parameters is not None else ("preset",)
             raise FieldError((*_section(body, "poses"), *loc), f"r_v = {poses.volume_resolution} exceeds the limit "
                              f"of {settings.max_r_v} (LENS_MAX_R_V)", "less_than_equal")
+        _check_volume_cells(body, poses, None, None, settings)
     if isinstance(body, TrainRegressorJobCreate | PipelineJobCreate):
         epochs = regressor_spec(body).epochs
         if epochs > settings.max_regressor_epochs:
@@ -209,10 +216,28 @@ def _check_limits(body: JobCreate, settings: Settings) -> None:
                              f"{settings.max_regressor_epochs} (LENS_MAX_REGRESSOR_EPOCHS)", "less_than_equal")
 
 
+def _check_volume_cells(body: JobCreate, poses, bounds: dict | None, metric_scale: float | None,
+                        settings: Settings) -> None:
+    """The density volume grid the job implies (r_v^3 for a cube; r_v^3 x the edge ratios of the scene's B+ once
+    its camera bounds are known) against LENS_MAX_VOLUME_CELLS: 422 naming r_v (or the preset)."""
+    cells = poses.volume_cells(bounds, metric_scale)
+    if cells > settings.max_volume_cells:
+        loc = ("parameters", "r_v") if poses.parameters is not None else ("preset",)
+        shape = "the scene's camera box grown by E_max" if bounds else "a cube"
+        raise FieldError((*_section(body, "poses"), *loc), f"r_v = {poses.volume_resolution} gives a density "
+                         f"volume of {cells} cells over {shape}, above the limit of {settings.max_volume_cells} "
+                         "(LENS_MAX_VOLUME_CELLS); give a smaller r_v", "less_than_equal")
+
+
 def _check_view_count(body: JobCreate, refs: _References, settings: Settings) -> None:
     """A `ratio` of virtual cameras per training frame, against LENS_MAX_POSES once the scene's training frames
     are known (a validated scene); `n` was checked with the other limits."""
-    if not isinstance(body, PosesJobCreate | PipelineJobCreate) or poses_spec(body).ratio is None:
+    if not isinstance(body, PosesJobCreate | PipelineJobCreate):
+        return
+    scene = refs.validated_scene()
+    if scene is not None and scene.bounds:
+        _check_volume_cells(body, poses_spec(body), scene.bounds, scene.metric_scale, settings)
+    if poses_spec(body).ratio is None:
         return
     train_frames = refs.train_frames()
     if train_frames is None:
@@ -248,16 +273,32 @@ def _accepted(job: Job, replayed: bool = False) -> ModelResponse:
     return ModelResponse(job_public(job), status_code=202, headers=headers)
 
 
-def _dispatch(services: ServicesDep, session: Session, job: Job) -> None:
-    """Send the job's entry task; on a broker failure record it and answer 503. `job` may be transient (a new job
-    written by `_insert_job`), so the failure is written with an UPDATE statement."""
+def _entry_record(job: Job, settings: Settings) -> dict:
+    """The job's entry task as a dispatch outbox record (`services.domain.outbox`), written with the job."""
+    payload = JobPayload(job_id=job.id).model_dump(mode="json")
+    return outbox.record_values(job.id, ENTRY_TASKS[JobKind(job.kind)], payload, job.id, job.priority,
+                                job.created_at, settings.dispatch_retry_s)
+
+
+def _dispatch(services: ServicesDep, session: Session, job: Job) -> bool:
+    """Send the committed job's entry task and close its outbox record; False when the broker could not take it.
+
+    The job and its outbox record are committed already, so a failed send loses nothing: the record notes the
+    failure and the reconciler sends it once the broker is back (with backoff). The answer stays 202: the job is
+    accepted and will run; a 503 would invite a client without an Idempotency-Key to submit a second copy."""
+    now = utcnow()
     try:
         services.dispatcher.send(ENTRY_TASKS[JobKind(job.kind)], JobPayload(job_id=job.id), job.id, job.priority)
     except DispatchError as exc:
-        # Without a key nobody can retry this job: it fails; with one, a replay of the request sends it again.
-        states.record_dispatch_failure(session, job.id, str(exc), final=job.idempotency_key is None, now=utcnow())
+        outbox.mark_failed(session, job.id, str(exc), now, services.settings.dispatch_retry_delay_s)
         session.commit()
-        raise ApiError(503, "broker_unavailable", str(exc), headers={"Retry-After": "5"}) from None
+        job.dispatched_at = None
+        return False
+    outbox.mark_sent(session, job.id, now, dispatched=job.dispatched_at is not None)
+    session.commit()
+    if job.dispatched_at is None:
+        job.dispatched_at = now
+    return True
 
 
 def _new_job(
@@ -316,12 +357,14 @@ def _column_values(record: Job | JobStage) -> dict:
     }
 
 
-def _insert_job(session: Session, job: Job) -> None:
+def _insert_job(session: Session, job: Job, settings: Settings) -> None:
     """INSERT a new job and its stages as two statements. The ORM's unit of work (cascades, dependency sort,
     identity map) costs more CPU than the statements themselves, and this is the API's busiest write; the
-    transaction, constraints and commit are the same."""
+    transaction, constraints and commit are the same. The job's dispatch outbox record goes in the same
+    transaction."""
     session.execute(insert(Job.__table__), [_column_values(job)])
     session.execute(insert(JobStage.__table__), [{**_column_values(stage), "job_id": job.id} for stage in job.stages])
+    session.execute(insert(DispatchRecord.__table__), [_entry_record(job, settings)])
 
 
 def _find_idempotent(session: Session, api_key_id: str, key: str) -> Job | None:
@@ -335,14 +378,13 @@ def _replay(services: ServicesDep, session: Session, job: Job, request_hash: str
             f"this key was used for job {job.id} with a different body",
             "idempotency_key_reused",
         )
-    if job.dispatched_at is None and job.state == JobState.queued.value:
-        job.dispatched_at, job.error_reason, job.error_message = utcnow(), None, None
-        session.commit()
-        _dispatch(services, session, job)
+    if job.state == JobState.queued.value and outbox.unsent(session, job.id):
+        _dispatch(services, session, job)  # sooner than the reconciler; a failure leaves it to the reconciler
+        session.refresh(job)
     return _accepted(job, replayed=True)
 
 
-@router.post("/jobs", status_code=202, response_model=JobPublic, responses=error_responses(400, 401, 413, 422, 503))
+@router.post("/jobs", status_code=202, response_model=JobPublic, responses=error_responses(400, 401, 409, 413, 422))
 def create_job(
     body: Annotated[JobCreate, Body()],
     services: ServicesDep,
@@ -350,7 +392,12 @@ def create_job(
     api_key: ApiKeyDep,
     idempotency_key: Annotated[str | None, Header(min_length=1, max_length=255)] = None,
 ) -> ModelResponse:
-    """Submit a job; 202 with `Location: /v1/jobs/{id}`. Reusing an `Idempotency-Key` returns the same job."""
+    """Submit a job; 202 with `Location: /v1/jobs/{id}`. Reusing an `Idempotency-Key` returns the same job.
+
+    The job and its dispatch record commit together and the task is sent after the commit; while the broker is
+    down the answer is still 202 (the job is `queued` with `timings.dispatched_at` null) and the reconciler sends
+    it once the broker is back. 409 `scene_invalid` when the job's scene failed validation; a job on a scene whose
+    validation is still running waits for it (and fails with `scene_invalid` if it fails)."""
     request = body.model_dump(mode="json")
     request_hash = canonical_hash(request)
     if idempotency_key is not None and (existing := _find_idempotent(session, api_key.id, idempotency_key)):
@@ -360,7 +407,7 @@ def create_job(
     _check_view_count(body, refs, services.settings)
     job = _new_job(body, refs, request, request_hash, idempotency_key, api_key.id)
     try:
-        _insert_job(session, job)
+        _insert_job(session, job, services.settings)
         session.commit()
     except IntegrityError:
         # Two requests raced with the same Idempotency-Key; the other one's job stands.
@@ -417,6 +464,14 @@ def cancel_job(job_id: IdPath, services: ServicesDep, session: SessionDep, api_k
         raise not_found("job", job_id)
     if not states.cancel_job(session, job_id, utcnow()):
         raise ApiError(409, "job_finished", f"job {job_id} is already {job.state}")
+    if job.kind == JobKind.validate_scene.value and job.scene_id is not None:
+        # A scene whose validation will never run is not left pending for ever (jobs on it would wait).
+        session.execute(
+            update(Scene)
+            .where(Scene.id == job.scene_id, Scene.validation_status == ValidationStatus.pending.value)
+            .values(validation_status=ValidationStatus.invalid.value, validated_at=utcnow(),
+                    validation_error=f"its validation job {job_id} was cancelled; upload the scene again")
+        )
     session.commit()
     session.expire_all()  # the job and its stages as the UPDATEs left them
     try:
