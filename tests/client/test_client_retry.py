@@ -1,5 +1,6 @@
-"""Retries on 503, with real parts: the API (uvicorn) on a Redis of its own, which the test stops (every job
-submission answers 503 broker_unavailable) and starts again on the same port while the client backs off."""
+"""Retries on 503, with real parts: the API (uvicorn) on a Redis of its own, which the test stops (every scene
+upload answers 503 broker_unavailable; a job is accepted, its dispatch left to the outbox) and starts again on the
+same port while the client backs off."""
 
 from __future__ import annotations
 
@@ -65,36 +66,46 @@ def restart_redis(redis: RedisProcess, after_s: float) -> threading.Thread:
     return thread
 
 
-def test_503_is_retried_with_backoff_until_the_broker_is_back(own_broker):
+def test_503_is_retried_with_backoff_until_the_broker_is_back(own_broker, tmp_path):
+    from lens_core.datasets.toyworld import make_scene, write_scene
+
     redis, api, key, scene_id = own_broker
-    body = {"kind": "nerf_train", "scene_id": scene_id, "preset": "small"}
+    folder = tmp_path / "second-world"
+    write_scene(make_scene("indoor", n_train=2, n_test=1, width=8, height=6), folder, progress=False)
     redis.stop()
 
-    # Two tries, both 503: the typed error carries the API's body and its Retry-After.
+    # A scene upload needs the broker (its validation is queued at once): two tries, both 503; the typed error
+    # carries the API's body and its Retry-After.
     counting = CountingTransport()
     with LensClient(api.base_url, key, retry=RetryPolicy(attempts=2, backoff_s=0.05, max_delay_s=0.05, jitter=0),
                     transport=counting) as client, pytest.raises(ServiceUnavailable) as error:
-        client.create_job(body, idempotency_key="retry-test")
+        client.upload_scene(folder)
     assert counting.statuses == [503, 503]
     assert error.value.code == "broker_unavailable" and error.value.headers["retry-after"] == "5"
 
+    # A job does not: it and its dispatch record commit together and the reconciler sends it later, so the answer
+    # is 202 at once, the job queued and not yet dispatched.
+    with LensClient(api.base_url, key, retry=RetryPolicy(attempts=1)) as client:
+        job = client.create_job({"kind": "nerf_train", "scene_id": scene_id, "preset": "small"})
+    assert job.state == "queued" and job.timings.dispatched_at is None
+
     # Now the broker comes back after 1.5 s. The client waits Retry-After (5 s) capped at max_delay_s = 1 s
-    # between tries: 503 at 0 s, 503 at 1 s, 202 at 2 s; the same Idempotency-Key makes every try one job.
+    # between tries: 503 at 0 s, 503 at 1 s, 201 at 2 s.
     restarter = restart_redis(redis, after_s=1.5)
     counting = CountingTransport()
     policy = RetryPolicy(attempts=10, backoff_s=0.2, max_delay_s=1.0, jitter=0)
     started = time.monotonic()
     try:
         with LensClient(api.base_url, key, retry=policy, transport=counting) as client:
-            job = client.create_job(body, idempotency_key="retry-test")
-            listed = client.list_jobs(kind="nerf_train")
+            scene = client.upload_scene(folder)
+            listed = client.list_scenes()
     finally:
         restarter.join()
     # (A slow redis-server start may cost one more 503 on a loaded machine.)
-    assert counting.statuses[-2:] == [202, 200] and counting.statuses[:2] == [503, 503]
+    assert counting.statuses[-2:] == [201, 200] and counting.statuses[:2] == [503, 503]
     assert set(counting.statuses[:-2]) == {503} and time.monotonic() - started >= 1.5
-    assert job.state == "queued" and job.timings.dispatched_at is not None
-    assert listed.total == 1 and listed.items[0].id == job.id
+    assert scene.validation.status == "pending"
+    assert listed.total == 2 and scene.id in {item.id for item in listed.items}
 
 
 def test_retry_policy_delays():

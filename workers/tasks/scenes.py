@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import re
 
 from celery import shared_task
@@ -11,8 +12,10 @@ from sqlalchemy import update
 from services.contracts import ValidateScenePayload
 from services.db import Scene, utcnow
 from services.domain.stages import TaskName
-from services.domain.vocabulary import Stage, ValidationStatus
+from services.domain.vocabulary import ErrorReason, Stage, ValidationStatus
 from workers.base import JobCancelled, JobContext, JobFailure, JobTask, Outcome, WaitForDependencies, error_reason
+
+log = logging.getLogger("lens.workers")
 
 
 def _record(ctx: JobContext, scene_id: str, **values) -> None:
@@ -90,13 +93,16 @@ def validate_scene(ctx: JobContext) -> Outcome:
     except (JobFailure, JobCancelled, WaitForDependencies, Retry):
         raise
     except Exception as exc:
-        if error_reason(exc) is None:
+        reason = error_reason(exc)
+        if reason is None:
             raise  # the store or the database unreachable: retried, then `failed` marks the scene invalid
-        # Any other error reading the scene (a reader's bug on odd input, a broken file): the scene is invalid
-        # with the reason, the worker's paths cut out.
+        # Any other error reading the scene (its archive gone from the store, a reader's bug on odd input): the
+        # scene is invalid with the reason, the worker's paths cut out; the job fails with the error's reason.
         problem = archive_relative(f"could not be read: {type(exc).__name__}: {exc}", cache)
         _record(ctx, scene_id, validation_status=ValidationStatus.invalid.value, validation_error=problem)
-        raise JobFailure("scene_invalid", problem) from None
+        if reason == ErrorReason.worker_error:
+            log.exception("validate_scene %s: unexpected error", scene_id)
+        raise JobFailure(reason.value, problem) from None
     train = scene.indices("train")
     centres = scene.camera_centres[train if len(train) else slice(None)]
     _record(
