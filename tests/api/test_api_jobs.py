@@ -411,6 +411,36 @@ def test_a_view_ratio_counts_against_the_view_limit_once_the_scene_is_counted(ap
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "ratio"]
 
 
+def test_the_density_volume_grid_counts_against_its_limit(api, shared_data):
+    scene = api.client.post("/v1/scenes", files={"archive": ("k.zip", zip_bytes(seven_scenes_files(shared_data)))})
+    scene_id = scene.json()["id"]
+    checkpoint = {"job_id": nerf_job(api, scene_id)["id"]}
+    indoor = {"kind": "poses", "checkpoint": checkpoint, "preset": "indoor", "n": 10}
+    # Not validated yet: only the cube r_v^3 is known, 128^3 = 2,097,152 cells, under LENS_MAX_VOLUME_CELLS (2^26).
+    assert submit(api, indoor).status_code == 202
+    db = Database(api.server.database_url)
+    with db.session() as session:  # a corridor: training cameras along 100 m of x, 1 m of y and z
+        row = session.get(Scene, scene_id)
+        row.validation_status, row.frames, row.split_sizes = "valid", 15, {"train": 12, "val": 0, "test": 3}
+        row.bounds, row.metric_scale = {"min": [0.0, 0.0, 0.0], "max": [100.0, 1.0, 1.0]}, 1.0
+    db.dispose()
+    # B+ grows by the indoor preset's E_max = 0.2 m: edges 100.4 x 1.4 x 1.4, spacing 1.4 / 128 = 0.0109375, so
+    # ceil(100.4 / 0.0109375) = 9,180 cells along x times 128 x 128 = 150,405,120 cells > 67,108,864: refused.
+    refused = submit(api, indoor)
+    assert refused.status_code == 422, refused.text
+    issue = refused.json()["detail"][0]
+    assert (issue["loc"], issue["type"]) == (["body", "preset"], "less_than_equal")
+    assert "r_v = 128 gives a density volume of 150405120 cells" in issue["msg"]
+    assert "LENS_MAX_VOLUME_CELLS" in issue["msg"]
+    # r_v = 64: spacing 0.021875, ceil(100.4 / 0.021875) = 4,590 x 64 x 64 = 18,800,640 cells: taken.
+    parameters = {"grid": "3d", "r_v": 64, "d_max_m": 0.5, "d_sigma_m": 0.2, "e_max_m": 0.2, "theta_deg": 20.0}
+    assert submit(api, {**indoor, "preset": None, "parameters": parameters}).status_code == 202
+    # ... and r_v = 128 spelled out is refused naming the parameter.
+    refused = submit(api, {**indoor, "preset": None, "parameters": {**parameters, "r_v": 128}})
+    assert refused.status_code == 422
+    assert refused.json()["detail"][0]["loc"] == ["body", "parameters", "r_v"]
+
+
 def test_references_are_checked(api, scene_id):
     missing = str(uuid.uuid4())
     checkpoint = nerf_job(api, scene_id)
