@@ -64,7 +64,7 @@ def test_error_responses_are_per_route(spec):
     # broker or store down; only uploads can meet an unsupported content type.
     assert sorted(ops[("get", "/v1/jobs/{job_id}")]["responses"]) == ["200", "401", "404", "422"]
     assert sorted(ops[("get", "/v1/jobs")]["responses"]) == ["200", "401", "422"]
-    assert sorted(ops[("post", "/v1/jobs")]["responses"]) == ["202", "400", "401", "413", "422", "503"]
+    assert sorted(ops[("post", "/v1/jobs")]["responses"]) == ["202", "400", "401", "409", "413", "422"]
     assert sorted(ops[("post", "/v1/scenes")]["responses"]) == ["201", "400", "401", "413", "415", "422", "503"]
     assert sorted(ops[("delete", "/v1/scenes/{scene_id}")]["responses"]) == ["204", "401", "404", "409", "422"]
     assert "416" in ops[("get", "/v1/artifacts/{key}")]["responses"]

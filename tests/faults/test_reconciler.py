@@ -221,7 +221,7 @@ def test_a_fresh_claim_refuses_duplicates_and_a_redelivery_takes_over(db):
 def test_lost_entry_stage_and_finaliser_messages_are_sent_again(settings, db, reconciler, redis_server):
     old = utcnow() - timedelta(seconds=60)
     queued = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=old)
-    never_dispatched = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=None)  # the API's 503
+    never_dispatched = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=None)  # left to the outbox
     pipeline = add_job(db, JobKind.pipeline, ("nerf_train", "poses", "render", "train_regressor"),
                        state=JobState.running.value, stage="poses", updated_at=old)
     with db.session() as session:
