@@ -86,9 +86,10 @@ def test_wrong_scene_content_is_invalid_and_named(secure_api, shared_data):
             assert scene["validation"]["status"] == "valid" and scene["frames"] == 2, scene
             continue
         assert scene["validation"] == {**scene["validation"], "status": "invalid", "error": message}, name
-        # A job on it is refused at once, naming the field and the scene's problem.
+        # A job on it is refused at once (409: the scene is in a state no job can use), naming the field and the
+        # scene's problem.
         response = secure_api.client.post("/v1/jobs", json={"kind": "nerf_train", "scene_id": uploaded[name]})
-        assert response.status_code == 422, response.text
+        assert response.status_code == 409, response.text
         error = response.json()["error"]
-        assert error["field"] == "scene_id" and error["message"] == (
+        assert (error["code"], error["field"]) == ("scene_invalid", "scene_id") and error["message"] == (
             f"scene_id: scene {uploaded[name]} failed validation: {message}")
