@@ -323,11 +323,14 @@ class JobTask(Task):
         """Raise WaitForDependencies while a job this one depends on runs or its scene's validation is pending,
         JobFailure when one failed or the scene is invalid: no stage runs on a scene that is not valid."""
         if ctx.job.scene_id is not None and ctx.job.kind != JobKind.validate_scene:
-            scene = ctx.scene_record(ctx.job.scene_id)
-            if scene.validation_status == ValidationStatus.invalid:
-                raise JobFailure("scene_invalid", f"scene {scene.id} failed validation: {scene.validation_error}")
-            if scene.validation_status != ValidationStatus.valid:
-                raise WaitForDependencies(f"the validation of scene {scene.id}")
+            with ctx.session() as session:
+                scene = session.get(Scene, ctx.job.scene_id)
+                status, problem = (None, None) if scene is None else (scene.validation_status, scene.validation_error)
+            # (A deleted scene is no business of this check: a stage that reads it fails with input_missing.)
+            if status == ValidationStatus.invalid:
+                raise JobFailure("scene_invalid", f"scene {ctx.job.scene_id} failed validation: {problem}")
+            if status == ValidationStatus.pending:
+                raise WaitForDependencies(f"the validation of scene {ctx.job.scene_id}")
         if not ctx.job.depends_on:
             return
         with ctx.session() as session:

@@ -272,7 +272,7 @@ class Reconciler:
                 log.warning("reconciler: outbox %s (job %s): send %d failed: %s", record.task_id, record.job_id,
                             record.attempts + 1, exc)
                 report.outbox_failed.append(record.task_id)
-                continue
+                break  # the broker is down: the other records wait for the next pass, not a timeout each
             with self.db.session() as session:
                 outbox.mark_sent(session, record.job_id, utcnow(), record.id)
             log.warning("reconciler: outbox %s (job %s) sent after %d failed sends", record.task_id, record.job_id,

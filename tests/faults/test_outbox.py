@@ -160,3 +160,18 @@ def test_two_reconcilers_send_a_record_once(settings, db, redis_server):
         first.close()
         second.close()
     assert waiting_ids(redis_server) == [job_id]
+
+
+def test_a_dead_broker_costs_one_failed_send_a_pass(settings, db, tmp_path):
+    now = utcnow()
+    jobs = [add_job_with_record(db, now) for _ in range(3)]
+    dead = Reconciler(_settings(tmp_path, "redis://127.0.0.1:9/0"))
+    try:
+        with pytest.raises(redis.ConnectionError):
+            dead.run_once(now=now + timedelta(seconds=RETRY_S))
+    finally:
+        dead.close()
+    # The first due record's send failed; the pass stopped there instead of waiting a timeout for each of the
+    # three: the other two are still due, with their one failure from the API.
+    attempts = sorted(record_of(db, job_id).attempts for job_id in jobs)
+    assert attempts == [1, 1, 2]
