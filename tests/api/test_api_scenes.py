@@ -307,3 +307,16 @@ def test_truncated_tar_is_422(sqlite_api, shared_data):
     response = upload(sqlite_api.client, data[: len(data) // 2])
     assert response.status_code == 422
     assert response.json()["error"]["code"] == "not_an_archive"
+
+
+def test_cancelling_a_validation_ends_the_scene_invalid(api, shared_data):
+    # A scene whose validation will never run is not left pending (jobs on it would wait for ever): it ends
+    # invalid, and a job on it is refused with 409.
+    scene = upload(api.client, zip_bytes(seven_scenes_files(shared_data))).json()
+    job_id = scene["validation"]["job_id"]
+    assert api.client.post(f"/v1/jobs/{job_id}/cancel").status_code == 200
+    shown = api.client.get(f"/v1/scenes/{scene['id']}").json()["validation"]
+    assert (shown["status"], shown["error"]) == ("invalid", f"its validation job {job_id} was cancelled; upload the "
+                                                            "scene again")
+    refused = api.client.post("/v1/jobs", json={"kind": "nerf_train", "scene_id": scene["id"]})
+    assert (refused.status_code, refused.json()["error"]["code"]) == (409, "scene_invalid")
