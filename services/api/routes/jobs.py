@@ -1,7 +1,9 @@
 """Jobs: submit (202 + Location, Idempotency-Key, priority), list, read, cancel.
 
-The API validates the body and every job or scene it refers to, stores the body as JSON, and sends the kind's
-entry task by name with the job id only (`services.domain.stages.ENTRY_TASKS`). Job states are written by the
+The API validates the body and every job or scene it refers to, stores the body as JSON with the kind's entry task
+as a dispatch outbox record in the same transaction, and sends that task by name with the job id only
+(`services.domain.stages.ENTRY_TASKS`) after the commit; what it could not send the reconciler sends
+(`services.domain.outbox`). Job states are written by the
 domain's state machine (`services.domain.states`).
 """
 
