@@ -35,7 +35,7 @@ from services.contracts import JobPayload
 from services.db import Scene, utcnow
 from services.dispatch import send_task
 from services.domain.stages import STAGE_TASKS, TaskName, next_stage, stage_task_id
-from services.domain.vocabulary import TERMINAL_STATES, ErrorReason, JobState, Stage
+from services.domain.vocabulary import TERMINAL_STATES, ErrorReason, JobKind, JobState, Stage, ValidationStatus
 from services.storage import ObjectNotFound, ObjectStore, StorageError
 from services.storage.keys import job_manifest_key, job_prefix
 from services.storage.manifest import write_manifest
@@ -320,7 +320,17 @@ class JobTask(Task):
             return jobstate.mark_running(session, job.id, self.stage, utcnow())
 
     def check_dependencies(self, ctx: JobContext) -> None:
-        """Raise WaitForDependencies while a job this one depends on runs, JobFailure when one failed."""
+        """Raise WaitForDependencies while a job this one depends on runs or its scene's validation is pending,
+        JobFailure when one failed or the scene is invalid: no stage runs on a scene that is not valid."""
+        if ctx.job.scene_id is not None and ctx.job.kind != JobKind.validate_scene:
+            with ctx.session() as session:
+                scene = session.get(Scene, ctx.job.scene_id)
+                status, problem = (None, None) if scene is None else (scene.validation_status, scene.validation_error)
+            # (A deleted scene is no business of this check: a stage that reads it fails with input_missing.)
+            if status == ValidationStatus.invalid:
+                raise JobFailure("scene_invalid", f"scene {ctx.job.scene_id} failed validation: {problem}")
+            if status == ValidationStatus.pending:
+                raise WaitForDependencies(f"the validation of scene {ctx.job.scene_id}")
         if not ctx.job.depends_on:
             return
         with ctx.session() as session:

@@ -16,7 +16,7 @@ from sqlalchemy import create_engine, inspect, select, text, update
 
 from services.contracts import JobKind, JobPayload, JobState, TaskName
 from services.db import Database, Job, JobStage, RenderChunk, utcnow
-from services.db.session import migrate
+from services.db.session import head_revision, migrate
 from services.dispatch import Dispatcher
 from workers import jobstate
 from workers.reconciler import Reconciler, broker_task_ids, queue_keys
@@ -221,7 +221,7 @@ def test_a_fresh_claim_refuses_duplicates_and_a_redelivery_takes_over(db):
 def test_lost_entry_stage_and_finaliser_messages_are_sent_again(settings, db, reconciler, redis_server):
     old = utcnow() - timedelta(seconds=60)
     queued = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=old)
-    never_dispatched = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=None)  # the API's 503
+    never_dispatched = add_job(db, JobKind.nerf_train, ("nerf_train",), dispatched_at=None)  # left to the outbox
     pipeline = add_job(db, JobKind.pipeline, ("nerf_train", "poses", "render", "train_regressor"),
                        state=JobState.running.value, stage="poses", updated_at=old)
     with db.session() as session:
@@ -258,7 +258,7 @@ def test_a_version_1_job_store_gains_the_chunk_lease(tmp_path):
                                 "INTEGER, first_pose INTEGER, pose_count INTEGER, state VARCHAR(16), attempts "
                                 "INTEGER, worker VARCHAR(255), started_at DATETIME, finished_at DATETIME, "
                                 "error_message TEXT)"))
-    assert migrate(engine) == "0001"
+    assert migrate(engine) == head_revision()
     assert "heartbeat_at" in {column["name"] for column in inspect(engine).get_columns("render_chunks")}
     engine.dispose()
 
