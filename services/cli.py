@@ -5,7 +5,7 @@ here, at the application layer: `admin` (API keys) and `serve` (the API under uv
 live in this module; worker-side commands are named by import path and loaded only when
 invoked, so the API's CLI never imports worker code.
 
-Also runnable alone: `python -m services.cli admin create-key --name NAME`.
+Also runnable alone: `python -m services.cli admin create-key --name NAME [--owner OWNER] [--role admin]`.
 """
 
 from __future__ import annotations
@@ -23,9 +23,10 @@ from pydantic import ValidationError
 from sqlalchemy.engine import make_url
 from sqlalchemy.exc import OperationalError
 
-from services.api.auth import create_key, list_keys, revoke_key
+from services.api.auth import BadOwner, check_owner, create_key, list_keys, revoke_key
 from services.db import Database, SchemaTooNewError
 from services.db import session as schema
+from services.domain.vocabulary import Role
 from services.settings import Settings, load_settings
 
 
@@ -50,28 +51,37 @@ def admin() -> None:
 
 @admin.command("create-key")
 @click.option("--name", required=True, help="Who or what the key is for.")
-def create_key_command(name: str) -> None:
+@click.option("--owner", default=None, help="The owner (principal) the key acts for; several keys may share one. "
+              "Its scenes and jobs are the owner's. Default: the key's name.")
+@click.option("--role", type=click.Choice([role.value for role in Role]), default=Role.user.value, show_default=True,
+              help="user: sees its owner's scenes and jobs only; admin: sees every owner's.")
+def create_key_command(name: str, owner: str | None, role: str) -> None:
     """Create an API key and print it once (it cannot be shown again)."""
     settings = _settings()
+    try:
+        check_owner(name if owner is None else owner)
+    except BadOwner as exc:
+        raise click.BadParameter(str(exc), param_hint="--owner") from None
     db = _database(settings)
     try:
         with db.session() as session:
-            key = create_key(session, settings.secret_key.get_secret_value(), name)
+            key = create_key(session, settings.secret_key.get_secret_value(), name, owner, Role(role))
     finally:
         db.dispose()
-    click.echo(f"id: {key.id}", err=True)
+    click.echo(f"id: {key.id} owner: {key.owner} role: {key.role}", err=True)
     click.echo(key.token)
 
 
 @admin.command("list-keys")
 def list_keys_command() -> None:
-    """List API keys: id, prefix, name, created, revoked."""
+    """List API keys: id, prefix, name, owner, role, created, revoked."""
     db = _database(_settings())
     try:
         with db.session() as session:
             for key in list_keys(session):
                 revoked = key.revoked_at.isoformat() if key.revoked_at else "-"
-                click.echo(f"{key.id}\t{key.prefix}...\t{key.name}\t{key.created_at.isoformat()}\t{revoked}")
+                click.echo(f"{key.id}\t{key.prefix}...\t{key.name}\t{key.owner}\t{key.role}\t"
+                           f"{key.created_at.isoformat()}\t{revoked}")
     finally:
         db.dispose()
 

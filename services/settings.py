@@ -104,6 +104,19 @@ class Settings(BaseSettings):
     localize_threads: int = Field(1, ge=1, le=64)
     """Threads ONNX Runtime uses inside one model run (intra-op); runs of different requests go in parallel."""
 
+    quota_running_jobs: int = Field(32, ge=1, le=1_000_000)
+    """Per owner: a job submitted while the owner already has this many jobs running is refused (429, quota
+    `running_jobs`). Checked at submission; the workers do not hold back jobs already queued."""
+    quota_queued_jobs: int = Field(1000, ge=1, le=10_000_000)
+    """Per owner: a job submitted while the owner already has this many jobs queued is refused (429, quota
+    `queued_jobs`). Scene validation jobs count toward neither job quota."""
+    quota_stored_bytes: int = Field(1024**4, ge=1024)
+    """Per owner: bytes the job store records for the owner (scene archives plus each job's artifacts, counted when
+    its stages end). A scene upload that would pass it, or a job submitted once it is reached, is refused (429,
+    quota `stored_bytes`); deleting scenes frees room. Default 1 TiB."""
+    quota_retry_after_s: int = Field(30, ge=1, le=86_400)
+    """The `Retry-After` (seconds) of a 429 past a quota."""
+
     @field_validator("database_url", "storage_url", "broker_url")
     @classmethod
     def _strip(cls, value: str) -> str:

@@ -344,19 +344,22 @@ class JobTask(Task):
             return
         next_stage = self.next_stage(ctx.job)
         if next_stage is None:
-            write_job_manifest(ctx.store, ctx.job)
+            stored = write_job_manifest(ctx.store, ctx.job)
             with ctx.session() as session:
                 now = utcnow()
                 won = jobstate.finish_stage(session, ctx.job_id, self.stage, None, now)
                 if won:
                     jobstate.succeed_job(session, ctx.job_id, now)
+                    jobstate.record_artifact_bytes(session, ctx.job_id, stored)
                     self.record_stage_duration(ctx, session, now)
             ctx.info("job succeeded" if won else "stage already finished by another task")
             return
+        stored = sum(info.size for info in ctx.store.list(job_prefix(ctx.job_id)))
         with ctx.session() as session:
             now = utcnow()
             won = jobstate.finish_stage(session, ctx.job_id, self.stage, next_stage, now)
             if won:
+                jobstate.record_artifact_bytes(session, ctx.job_id, stored)
                 self.record_stage_duration(ctx, session, now)
         if won:
             self.send_stage(ctx, next_stage)
@@ -408,8 +411,10 @@ class JobTask(Task):
             raise exc
 
 
-def write_job_manifest(store: ObjectStore, job: JobRecord) -> None:
-    """`jobs/{id}/manifest.json`: every artifact of the job, written after all of them."""
+def write_job_manifest(store: ObjectStore, job: JobRecord) -> int:
+    """`jobs/{id}/manifest.json`: every artifact of the job, written after all of them. Returns the bytes stored
+    under the job's prefix, the manifest included."""
     key = job_manifest_key(job.id)
     objects = [info for info in store.list(job_prefix(job.id)) if info.key != key]
-    write_manifest(store, key, objects, {"job_id": job.id, "kind": job.kind.value, "scene_id": job.scene_id})
+    manifest = write_manifest(store, key, objects, {"job_id": job.id, "kind": job.kind.value, "scene_id": job.scene_id})
+    return manifest.size + sum(info.size for info in objects)

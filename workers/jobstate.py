@@ -37,6 +37,7 @@ __all__ = [
     "claim_chunk",
     "end_chunk",
     "ensure_chunks",
+    "record_artifact_bytes",
     "fail_job",
     "finish_stage",
     "job_state",
@@ -129,6 +130,11 @@ def add_progress(session: Session, job_id: str, stage: str, count: int = 1) -> J
         update(Job).where(Job.id == job_id).values(progress_done=Job.progress_done + count).returning(Job.state)
     ).scalar_one_or_none()
     return None if state is None else JobState(state)
+
+
+def record_artifact_bytes(session: Session, job_id: str, size: int) -> None:
+    """The bytes now stored under the job's prefix (its owner's stored-bytes quota reads them)."""
+    session.execute(update(Job).where(Job.id == job_id).values(artifact_bytes=size))
 
 
 def stage_started_at(session: Session, job_id: str, stage: str) -> datetime | None:

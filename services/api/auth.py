@@ -10,7 +10,9 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from services.db.models import ApiKey, utcnow
+from services.db.models import OWNER_LENGTH, ApiKey, utcnow
+from services.domain.text import control_character
+from services.domain.vocabulary import Role
 
 KEY_PREFIX = "lens_"
 DISPLAY_PREFIX_LENGTH = 12
@@ -28,15 +30,38 @@ class NewKey:
     id: str
     name: str
     token: str
+    owner: str
+    role: Role
 
 
-def create_key(session: Session, secret: str, name: str) -> NewKey:
-    """Create and store a key named `name`."""
+class BadOwner(ValueError):
+    """An owner name that cannot be stored: empty, too long, or holding a control character."""
+
+
+def check_owner(owner: str) -> str:
+    """`owner` stripped; BadOwner naming the problem. The empty owner is no key's (services.db.models.NO_OWNER)."""
+    owner = owner.strip()
+    if not owner:
+        raise BadOwner("owner: an owner is 1 to 200 printable characters; got an empty one")
+    if len(owner) > OWNER_LENGTH:
+        raise BadOwner(f"owner: an owner is at most {OWNER_LENGTH} characters; got {len(owner)}")
+    found = control_character(owner)
+    if found:
+        raise BadOwner(f"owner: the owner holds the control character {found}")
+    return owner
+
+
+def create_key(session: Session, secret: str, name: str, owner: str | None = None,
+               role: Role | str = Role.user) -> NewKey:
+    """Create and store a key named `name` for `owner` (default: an owner named like the key) with `role`."""
+    owner = check_owner(name if owner is None else owner)
+    role = Role(role)
     token = KEY_PREFIX + secrets.token_urlsafe(32)
-    row = ApiKey(name=name, prefix=token[:DISPLAY_PREFIX_LENGTH], key_hash=hash_key(secret, token))
+    row = ApiKey(name=name, prefix=token[:DISPLAY_PREFIX_LENGTH], key_hash=hash_key(secret, token), owner=owner,
+                 role=role)
     session.add(row)
     session.flush()
-    return NewKey(row.id, name, token)
+    return NewKey(row.id, name, token, owner, role)
 
 
 def find_key(session: Session, secret: str, token: str) -> ApiKey | None:

@@ -1,5 +1,6 @@
 """FastAPI dependencies (Annotated): settings, database session, object store, dispatcher, regressor cache,
-current API key."""
+and the `Principal` a request acts for (its API key's owner and role; services/api/tenancy.py scopes queries to
+it)."""
 
 from __future__ import annotations
 
@@ -15,9 +16,10 @@ from sqlalchemy.orm import Session
 
 from services.api.auth import find_key, hash_key
 from services.api.errors import ApiError
-from services.api.keycache import ApiKeyCache, AuthenticatedKey
+from services.api.keycache import ApiKeyCache
 from services.api.localizer import RegressorCache
 from services.api.metrics import HttpMetrics, JobStoreCollector
+from services.api.tenancy import Principal
 from services.db import Database
 from services.dispatch import Dispatcher
 from services.prometheus import QueueDepthCollector
@@ -107,21 +109,22 @@ BEARER = HTTPBearer(
     "`Authorization: Bearer <key>`.",
 )
 """The OpenAPI security scheme of every route that needs a key (Swagger's Authorize button, generated clients);
-`current_api_key` checks the header itself, with the farm's own error bodies."""
+`current_principal` checks the header itself, with the farm's own error bodies."""
 
 
-def _lookup_key(services: AppServices, token: str) -> AuthenticatedKey | None:
+def _lookup_key(services: AppServices, token: str) -> Principal | None:
     with services.db.sessions() as session:
         row = find_key(session, services.settings.secret_key.get_secret_value(), token)
-        return None if row is None else AuthenticatedKey(id=row.id, name=row.name)
+        return None if row is None else Principal(key_id=row.id, key_name=row.name, owner=row.owner, role=row.role)
 
 
-async def current_api_key(
+async def current_principal(
     request: Request,
     services: ServicesDep,
     _documented: Annotated[HTTPAuthorizationCredentials | None, Security(BEARER)] = None,
-) -> AuthenticatedKey:
-    """The API key of `Authorization: Bearer <key>`; 401 when missing, malformed, unknown or revoked.
+) -> Principal:
+    """Who the request acts for: the owner and role of the API key of `Authorization: Bearer <key>`; 401 when the
+    key is missing, malformed, unknown or revoked.
 
     A key the job store confirmed less than `LENS_API_KEY_CACHE_S` ago is taken from the app's `ApiKeyCache`
     (no session, no thread); anything else is looked up."""
@@ -142,4 +145,6 @@ async def current_api_key(
     return key
 
 
-ApiKeyDep = Annotated[AuthenticatedKey, Depends(current_api_key)]
+PrincipalDep = Annotated[Principal, Depends(current_principal)]
+"""The request's principal; every route that reads or writes scenes and jobs scopes them with it
+(`services.api.tenancy.scoped` / `owned`)."""

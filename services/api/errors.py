@@ -26,6 +26,7 @@ _CODE_OF_STATUS = {
     415: "unsupported_media_type",
     416: "range_not_satisfiable",
     422: "validation_error",
+    429: "quota_exceeded",
     503: "unavailable",
 }
 
@@ -42,9 +43,18 @@ class ValidationIssue(BaseModel):
     type: str
 
 
+class QuotaIssue(BaseModel):
+    name: str = Field(description="The owner's quota that was reached: `running_jobs`, `queued_jobs` or "
+                      "`stored_bytes`.", examples=["queued_jobs"])
+    limit: int = Field(description="The quota (LENS_QUOTA_<NAME>).")
+    used: int = Field(description="What the owner has now (jobs, or bytes).")
+    setting: str = Field(description="The setting that sets the quota.", examples=["LENS_QUOTA_QUEUED_JOBS"])
+
+
 class ErrorResponse(BaseModel):
     error: ErrorBody
     detail: list[ValidationIssue] | None = Field(None, description="Every validation problem (422 only).")
+    quota: QuotaIssue | None = Field(None, description="The quota that was reached (429 only).")
 
 
 _WHEN = {
@@ -56,6 +66,7 @@ _WHEN = {
     415: "The request's content type is not one this route takes.",
     416: "The byte range starts past the end; `Content-Range: bytes */size`.",
     422: "A field or parameter is invalid: `error.field` names it, `detail` lists every problem.",
+    429: "The owner reached a quota (`quota` names it); retry after `Retry-After` seconds.",
     503: "The database, broker or object store does not answer; retry after `Retry-After` seconds when given.",
 }
 
@@ -99,6 +110,14 @@ class FieldErrors(ApiError):
         self.issues = list(issues)
         first = self.issues[0]
         super().__init__(422, "validation_error", f"{field_path(first.loc)}: {first.msg}", field_path(first.loc))
+
+
+class QuotaExceeded(ApiError):
+    """A 429: the request's owner reached one of its quotas (`services.api.quotas`)."""
+
+    def __init__(self, quota: QuotaIssue, message: str, retry_after_s: int) -> None:
+        self.quota = quota
+        super().__init__(429, "quota_exceeded", message, headers={"Retry-After": str(retry_after_s)})
 
 
 def not_found(what: str, ident: str) -> ApiError:
@@ -153,6 +172,8 @@ async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
         return validation_error_response([exc.issue])
     if isinstance(exc, FieldErrors):
         return validation_error_response(exc.issues)
+    if isinstance(exc, QuotaExceeded):
+        return error_response(exc.status, exc.code, exc.message, exc.field, exc.headers, quota=exc.quota)
     return error_response(exc.status, exc.code, exc.message, exc.field, exc.headers)
 
 

@@ -13,23 +13,15 @@ import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+
+from services.api.tenancy import Principal
 
 DEFAULT_MAX_ENTRIES = 10_000
 
 
-@dataclass(frozen=True)
-class AuthenticatedKey:
-    """The API key a request came with, once checked against the job store."""
-
-    id: str
-    """`api_keys.id` of the key (jobs and scenes record it as their owner)."""
-    name: str
-    """The key's name, as given to `lens admin create-key`."""
-
-
 class ApiKeyCache:
-    """Confirmed keys by token HMAC, each trusted for `ttl_s` seconds after the database confirmed it."""
+    """Confirmed keys (as the `Principal` they act for) by token HMAC, each trusted for `ttl_s` seconds after the
+    database confirmed it."""
 
     def __init__(
         self, ttl_s: float, max_entries: int = DEFAULT_MAX_ENTRIES, clock: Callable[[], float] = time.monotonic
@@ -38,13 +30,13 @@ class ApiKeyCache:
         self.max_entries = max_entries
         self.clock = clock
         self._lock = threading.Lock()
-        self._entries: OrderedDict[str, tuple[float, AuthenticatedKey]] = OrderedDict()  # digest -> (expiry, key)
+        self._entries: OrderedDict[str, tuple[float, Principal]] = OrderedDict()  # digest -> (expiry, key)
 
     @property
     def enabled(self) -> bool:
         return self.ttl_s > 0 and self.max_entries > 0
 
-    def get(self, digest: str) -> AuthenticatedKey | None:
+    def get(self, digest: str) -> Principal | None:
         """The key confirmed under `digest` less than `ttl_s` ago, or None (and an expired entry is dropped)."""
         if not self.enabled:
             return None
@@ -58,7 +50,7 @@ class ApiKeyCache:
                 return None
             return key
 
-    def put(self, digest: str, key: AuthenticatedKey) -> None:
+    def put(self, digest: str, key: Principal) -> None:
         """Remember that the database confirmed `key` just now."""
         if not self.enabled:
             return

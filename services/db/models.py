@@ -20,7 +20,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from services.domain.vocabulary import ErrorReason, JobKind, JobState, Stage, ValidationStatus, Vocabulary
+from services.domain.vocabulary import ErrorReason, JobKind, JobState, Role, Stage, ValidationStatus, Vocabulary
 
 
 def new_id() -> str:
@@ -81,8 +81,15 @@ class Base(DeclarativeBase):
     type_annotation_map = {datetime: UTCDateTime, dict[str, Any]: JSON, list[Any]: JSON}
 
 
+NO_OWNER = ""
+"""The owner of scenes and jobs recorded before owners existed without a key to inherit one from: no key's owner
+is empty, so only admin keys see them."""
+OWNER_LENGTH = 200
+
+
 class ApiKey(Base):
-    """An API key; only its HMAC-SHA256 is stored."""
+    """An API key; only its HMAC-SHA256 is stored. Several keys may share one owner (the principal that scenes
+    and jobs belong to)."""
 
     __tablename__ = "api_keys"
 
@@ -90,6 +97,9 @@ class ApiKey(Base):
     name: Mapped[str] = mapped_column(String(200))
     prefix: Mapped[str] = mapped_column(String(16))
     key_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    owner: Mapped[str] = mapped_column(String(OWNER_LENGTH), server_default=NO_OWNER)
+    """The principal the key acts for: what it creates is the owner's, and a `user` key sees only that."""
+    role: Mapped[Role] = mapped_column(VocabularyType(Role, 16), default=Role.user, server_default=Role.user.value)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     revoked_at: Mapped[datetime | None] = mapped_column(default=None)
 
@@ -109,6 +119,8 @@ class Scene(Base):
     archive_members: Mapped[int] = mapped_column(Integer)
     source_uri: Mapped[str | None] = mapped_column(String(2048), default=None)
     api_key_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), default=None)
+    owner: Mapped[str] = mapped_column(String(OWNER_LENGTH), default=NO_OWNER, server_default=NO_OWNER)
+    """The owner of the key that uploaded the scene (kept when that key is revoked or deleted)."""
     validation_status: Mapped[ValidationStatus] = mapped_column(
         VocabularyType(ValidationStatus, 16), default=ValidationStatus.pending
     )
@@ -121,7 +133,7 @@ class Scene(Base):
     validated_at: Mapped[datetime | None] = mapped_column(default=None)
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
 
-    __table_args__ = (Index("ix_scenes_created", "created_at"),)
+    __table_args__ = (Index("ix_scenes_created", "created_at"), Index("ix_scenes_owner", "owner", "created_at"))
 
 
 class Job(Base):
@@ -139,6 +151,10 @@ class Job(Base):
     request_hash: Mapped[str] = mapped_column(String(64))
     idempotency_key: Mapped[str | None] = mapped_column(String(255), default=None)
     api_key_id: Mapped[str | None] = mapped_column(ForeignKey("api_keys.id", ondelete="SET NULL"), default=None)
+    owner: Mapped[str] = mapped_column(String(OWNER_LENGTH), default=NO_OWNER, server_default=NO_OWNER)
+    """The owner of the key that submitted the job (a scene's validation job: the scene's owner)."""
+    artifact_bytes: Mapped[int] = mapped_column(BigInteger, default=0, server_default="0")
+    """Bytes stored under `jobs/{id}/`, as counted when the job's last stage ended (the stored-bytes quota)."""
     stage: Mapped[Stage | None] = mapped_column(VocabularyType(Stage, 64), default=None)
     progress_done: Mapped[int] = mapped_column(BigInteger, default=0)
     progress_total: Mapped[int] = mapped_column(BigInteger, default=0)
@@ -160,6 +176,7 @@ class Job(Base):
         Index("ix_jobs_state_kind", "state", "kind"),
         Index("ix_jobs_scene", "scene_id"),
         Index("ix_jobs_created", "created_at"),
+        Index("ix_jobs_owner_state", "owner", "state"),
     )
 
 

@@ -58,6 +58,14 @@ ACTIVE_STATES = (JobState.queued, JobState.running)
 """States a job, a stage or a chunk can still leave."""
 
 
+class Role(Vocabulary):
+    """What an API key may see (`api_keys.role`): a `user` key sees its owner's scenes and jobs only, an `admin`
+    key every owner's."""
+
+    user = "user"
+    admin = "admin"
+
+
 class ValidationStatus(Vocabulary):
     """Validation state of an uploaded scene."""
 

@@ -13,7 +13,7 @@ import redis
 # The helper modules beside this file (farm_servers, scene_archives), whatever pytest's import mode.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from farm_servers import REDIS_TEST_DB, ApiServer, MotoServer, ScratchPostgres, free_port  # noqa: E402
+from farm_servers import REDIS_TEST_DB, TEST_OWNER, ApiServer, MotoServer, ScratchPostgres, free_port  # noqa: E402
 from regressor_model import regressor_model  # noqa: E402, F401  (a pytest fixture, found by name)
 
 
@@ -31,7 +31,7 @@ class ServerPool:
             folder = self.workdir / kind
             folder.mkdir()
             self.servers[kind] = getattr(self, f"_start_{kind}")(folder)
-            self.keys[kind] = self.servers[kind].create_key(f"{kind}-tests")
+            self.keys[kind] = self.servers[kind].create_key(f"{kind}-tests", owner=TEST_OWNER)
         return self.servers[kind]
 
     def _start_sqlite(self, folder) -> ApiServer:

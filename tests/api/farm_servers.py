@@ -18,6 +18,8 @@ BIN = Path(sys.executable).parent
 POSTGRES_ADMIN_URL = "postgresql://postgres@127.0.0.1:5432/test"
 REDIS_TEST_DB = 13
 TEST_SECRET = "lens-api-tests-secret-0123456789abcdef"
+TEST_OWNER = "api-tests"
+"""The owner of the API tests' pool keys (a test adds keys of this owner to see the same scenes and jobs)."""
 AWS_TEST_ENV = {
     "AWS_ACCESS_KEY_ID": "testing",
     "AWS_SECRET_ACCESS_KEY": "testing",
@@ -169,15 +171,16 @@ class ApiServer:
         except httpx.HTTPError:
             return False
 
-    def create_key(self, name: str = "test") -> str:
-        """A fresh API key, created through the same job store the server uses."""
+    def create_key(self, name: str = "test", owner: str | None = None, role: str = "user") -> str:
+        """A fresh API key for `owner` (default: an owner named like the key) with `role`, created through the same
+        job store the server uses."""
         from services.api.auth import create_key
         from services.db import Database
 
         db = Database(self.database_url)
         try:
             with db.session() as session:
-                return create_key(session, TEST_SECRET, name).token
+                return create_key(session, TEST_SECRET, name, owner, role).token
         finally:
             db.dispose()
 

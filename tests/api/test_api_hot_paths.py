@@ -10,9 +10,11 @@ from scene_archives import seven_scenes_files, zip_bytes
 from sqlalchemy import select, update
 
 from services.api.auth import create_key, hash_key
-from services.api.keycache import ApiKeyCache, AuthenticatedKey
+from services.api.keycache import ApiKeyCache
+from services.api.tenancy import Principal
 from services.contracts import PIPELINE_STAGES
 from services.db import ApiKey, Database, Job, JobStage, utcnow
+from services.domain.vocabulary import Role
 
 IDENTITY = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 RESOLUTION = {"width": 160, "height": 120}
@@ -26,8 +28,8 @@ class FakeClock:
         return self.now
 
 
-ALICE = AuthenticatedKey(id="key-alice", name="alice")
-BOB = AuthenticatedKey(id="key-bob", name="bob")
+ALICE = Principal(key_id="key-alice", key_name="alice", owner="alice", role=Role.user)
+BOB = Principal(key_id="key-bob", key_name="bob", owner="bob", role=Role.user)
 
 
 def test_key_cache_trusts_a_confirmation_for_ttl_seconds_only():
@@ -61,7 +63,7 @@ def test_key_cache_holds_at_most_max_entries_oldest_confirmation_first_out():
     cache.put("digest-a", ALICE)
     cache.put("digest-b", BOB)
     cache.put("digest-a", ALICE)  # a is now the newest confirmation; b the oldest
-    cache.put("digest-c", AuthenticatedKey(id="key-carol", name="carol"))
+    cache.put("digest-c", Principal(key_id="key-carol", key_name="carol", owner="carol", role=Role.user))
     assert len(cache) == 2
     assert cache.get("digest-b") is None  # evicted
     assert cache.get("digest-a") == ALICE and cache.get("digest-c").id == "key-carol"

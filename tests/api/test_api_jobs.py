@@ -7,6 +7,7 @@ import json
 import uuid
 
 import pytest
+from farm_servers import TEST_OWNER
 from scene_archives import seven_scenes_files, zip_bytes
 
 from services.contracts import JobState
@@ -188,7 +189,7 @@ def test_idempotency_key_is_per_api_key(api, scene_id):
     key = str(uuid.uuid4())
     body = {"kind": "nerf_train", "scene_id": scene_id}
     mine = submit(api, body, **{"Idempotency-Key": key}).json()
-    other_client_key = api.server.create_key("other")
+    other_client_key = api.server.create_key("other", owner=TEST_OWNER)  # same owner, so the scene is found
     theirs = api.client.post(
         "/v1/jobs", json=body, headers={"Idempotency-Key": key, "Authorization": f"Bearer {other_client_key}"}
     ).json()

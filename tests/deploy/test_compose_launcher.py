@@ -19,6 +19,8 @@ from deploy_files import REPO_ROOT  # noqa: E402
 from farm_harness import RedisProcess  # noqa: E402
 from farm_servers import MotoServer  # noqa: E402
 
+from services.db import head_revision  # noqa: E402
+
 
 def load_create_bucket():
     import importlib.util
@@ -67,7 +69,7 @@ def test_the_compose_api_and_bucket_job_come_up_natively(tmp_path):
         # The one-shot migration brought the schema to the newest revision; the API only checked it.
         migrate_job = launcher.service("migrate")
         assert migrate_job.exit_code() == 0
-        assert "job store schema at revision 0001" in migrate_job.log.read_text()
+        assert f"job store schema at revision {head_revision()}" in migrate_job.log.read_text()
         assert api.env["LENS_MIGRATE_ON_START"] == "false"
         assert api.healthy and api.exit_code() is None  # its compose health check (GET /readyz) passed
         ready = httpx.get(f"{api.base_url}/readyz", timeout=10).json()

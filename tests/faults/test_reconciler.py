@@ -16,7 +16,7 @@ from sqlalchemy import create_engine, inspect, select, text, update
 
 from services.contracts import JobKind, JobPayload, JobState, TaskName
 from services.db import Database, Job, JobStage, RenderChunk, utcnow
-from services.db.session import migrate
+from services.db.session import head_revision, migrate
 from services.dispatch import Dispatcher
 from workers import jobstate
 from workers.reconciler import Reconciler, broker_task_ids, queue_keys
@@ -258,7 +258,7 @@ def test_a_version_1_job_store_gains_the_chunk_lease(tmp_path):
                                 "INTEGER, first_pose INTEGER, pose_count INTEGER, state VARCHAR(16), attempts "
                                 "INTEGER, worker VARCHAR(255), started_at DATETIME, finished_at DATETIME, "
                                 "error_message TEXT)"))
-    assert migrate(engine) == "0001"
+    assert migrate(engine) == head_revision()
     assert "heartbeat_at" in {column["name"] for column in inspect(engine).get_columns("render_chunks")}
     engine.dispose()
 

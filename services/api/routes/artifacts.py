@@ -12,10 +12,11 @@ from typing import Annotated
 from fastapi import APIRouter, Header, Query, Request
 from fastapi.responses import StreamingResponse
 
-from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
+from services.api.deps import PrincipalDep, ServicesDep, SessionDep
 from services.api.errors import ApiError, FieldError, error_responses, not_found
 from services.api.schemas.artifacts import ArtifactList, ArtifactPublic
 from services.api.schemas.common import IdPath
+from services.api.tenancy import is_visible, owned_store_key
 from services.db import Job, utcnow
 from services.storage import InvalidKey, ObjectInfo, ObjectNotFound, StorageError, validate_key
 from services.storage.keys import JOBS, artifact_kind, job_prefix
@@ -32,12 +33,13 @@ def list_artifacts(
     request: Request,
     services: ServicesDep,
     session: SessionDep,
-    api_key: ApiKeyDep,
+    principal: PrincipalDep,
     limit: Annotated[int, Query(ge=1, le=MAX_ARTIFACT_PAGE)] = DEFAULT_ARTIFACT_PAGE,
     after: Annotated[str | None, Query(min_length=1, max_length=1024, description="Key to start after.")] = None,
 ) -> ArtifactList:
-    """Checkpoints, pose file, rendered views, dataset manifest, regressor metrics and plots of a job."""
-    if session.get(Job, job_id) is None:
+    """Checkpoints, pose file, rendered views, dataset manifest, regressor metrics and plots of a job. Download
+    URLs (presigned ones included) are issued only for a job of the key's owner."""
+    if not is_visible(session, Job, job_id, principal):
         raise not_found("job", job_id)
     session.commit()
     prefix = job_prefix(job_id)
@@ -80,11 +82,12 @@ def list_artifacts(
 def download_artifact(
     key: str,
     services: ServicesDep,
-    api_key: ApiKeyDep,
+    session: SessionDep,
+    principal: PrincipalDep,
     range_header: Annotated[str | None, Header(alias="range", description="`bytes=start-end`, one range.")] = None,
     if_range: Annotated[str | None, Header(description="Serve the range only if the ETag still matches.")] = None,
 ) -> StreamingResponse:
-    """Stream one artifact from the store. Only keys under `jobs/` that the server built are served.
+    """Stream one artifact from the store. Only keys under `jobs/{id}/` of a job of the key's owner are served.
 
     A single `Range: bytes=...` (start-end, start-, or -suffix) is answered 206 with `Content-Range`, so
     interrupted downloads resume; with `If-Range` the range is served only while the object's ETag (or
@@ -94,8 +97,9 @@ def download_artifact(
         validate_key(key)
     except InvalidKey as exc:
         raise FieldError(("path", "key"), str(exc)) from None
-    if not key.startswith(JOBS + "/"):
+    if not key.startswith(JOBS + "/") or not owned_store_key(session, key, principal):
         raise ApiError(404, "not_found", f"no artifact {key!r}")
+    session.commit()  # the ownership read is done: no transaction stays open while the object streams
     try:
         info = services.store.stat(key)
     except ObjectNotFound:

@@ -19,7 +19,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import StreamingResponse
 from sqlalchemy import select
 
-from services.api.deps import ApiKeyDep, AppServices, ServicesDep
+from services.api.deps import AppServices, PrincipalDep, ServicesDep
 from services.api.errors import FieldError, error_responses, not_found
 from services.api.events import (
     MAX_TOKEN_LENGTH,
@@ -30,6 +30,7 @@ from services.api.events import (
     is_final,
 )
 from services.api.schemas.common import IdPath
+from services.api.tenancy import Principal, scoped
 from services.db import Job, JobStage
 from services.storage import StorageError
 from services.storage.keys import ArtifactKind, artifact_kind, job_prefix
@@ -42,10 +43,11 @@ STREAM_HEADERS = {"Cache-Control": "no-cache", "X-Accel-Buffering": "no", "Conne
 """No caching, and no buffering by nginx (X-Accel-Buffering) between the stream and the client."""
 
 
-def _rows(services: AppServices, job_id: str) -> tuple[Any, list[Any]] | None:
-    """The job's row, then its stages' (in this order: see services/api/events.py)."""
+def _rows(services: AppServices, job_id: str, principal: Principal) -> tuple[Any, list[Any]] | None:
+    """The job's row, then its stages' (in this order: see services/api/events.py); None when the principal has no
+    such job."""
     with services.db.sessions() as session:
-        job = session.execute(select(Job.__table__).where(Job.id == job_id)).first()
+        job = session.execute(scoped(select(Job.__table__).where(Job.id == job_id), Job, principal)).first()
         if job is None:
             return None
         stages = session.execute(
@@ -78,7 +80,7 @@ def sse(event: dict[str, Any]) -> bytes:
     return f"id: {event['id']}\nevent: {event['type']}\ndata: {json.dumps(event, separators=(',', ':'))}\n\n".encode()
 
 
-async def _stream(services: AppServices, job_id: str, snapshot: Snapshot,
+async def _stream(services: AppServices, job_id: str, principal: Principal, snapshot: Snapshot,
                   first: tuple[Any, list[Any]]) -> AsyncIterator[bytes]:
     settings = services.settings
     yield f"retry: {RETRY_MS}\n\n".encode()
@@ -101,7 +103,7 @@ async def _stream(services: AppServices, job_id: str, snapshot: Snapshot,
             silent_s = 0.0
         await anyio.sleep(settings.events_poll_s)
         silent_s += settings.events_poll_s
-        rows = await run_in_threadpool(_rows, services, job_id)
+        rows = await run_in_threadpool(_rows, services, job_id, principal)
 
 
 @router.get(
@@ -116,7 +118,7 @@ async def _stream(services: AppServices, job_id: str, snapshot: Snapshot,
 async def job_events(
     job_id: IdPath,
     services: ServicesDep,
-    api_key: ApiKeyDep,
+    principal: PrincipalDep,
     last_event_id: Annotated[str | None, Header(max_length=MAX_TOKEN_LENGTH,
                                                 description="Resume after this event (reconnecting clients).")] = None,
 ) -> StreamingResponse:
@@ -124,7 +126,7 @@ async def job_events(
 
     `curl -N -H "Authorization: Bearer $KEY" $URL/v1/jobs/$JOB/events`; reconnect with `Last-Event-ID: <id>` to
     get only what came after it."""
-    rows = await run_in_threadpool(_rows, services, job_id)
+    rows = await run_in_threadpool(_rows, services, job_id, principal)
     if rows is None:
         raise not_found("job", job_id)
     count = len(rows[1])
@@ -132,5 +134,5 @@ async def job_events(
         snapshot = Snapshot.start(count) if not last_event_id else Snapshot.parse(last_event_id, count)
     except BadEventId as exc:
         raise FieldError(("header", "Last-Event-ID"), str(exc)) from None
-    return StreamingResponse(_stream(services, job_id, snapshot, rows), media_type="text/event-stream",
+    return StreamingResponse(_stream(services, job_id, principal, snapshot, rows), media_type="text/event-stream",
                              headers=STREAM_HEADERS)

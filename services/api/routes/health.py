@@ -10,7 +10,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel
 
-from services.api.deps import ApiKeyDep, ServicesDep
+from services.api.deps import PrincipalDep, ServicesDep
 from services.api.errors import error_responses
 from services.api.metrics import CONTENT_TYPE
 from services.prometheus import exposition
@@ -67,7 +67,7 @@ def readyz(services: ServicesDep) -> JSONResponse:
     responses=error_responses(401),
     tags=["health"],
 )
-async def metrics(services: ServicesDep, key: ApiKeyDep) -> Response:
+async def metrics(services: ServicesDep, principal: PrincipalDep) -> Response:
     """Prometheus metrics (needs an API key: configure the scrape job with `authorization: credentials`): requests
     by route and status, latency histograms, jobs by kind and state, scenes, queue depths. Under several uvicorn
     workers (`lens serve --workers N`) every process's counts are summed, whichever process answers."""

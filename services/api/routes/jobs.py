@@ -18,7 +18,8 @@ from sqlalchemy import Row, func, insert, inspect, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
+from services.api import quotas
+from services.api.deps import PrincipalDep, ServicesDep, SessionDep
 from services.api.errors import ApiError, FieldError, error_responses, not_found
 from services.api.responses import ModelResponse
 from services.api.schemas.common import DEFAULT_PAGE_SIZE, MAX_OFFSET, MAX_PAGE_SIZE, IdPath
@@ -39,6 +40,7 @@ from services.api.schemas.jobs import (
     Timings,
     TrainRegressorJobCreate,
 )
+from services.api.tenancy import Principal, owned, owned_store_key, scoped
 from services.contracts import JobPayload
 from services.db import Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
@@ -118,16 +120,18 @@ def canonical_hash(request: dict) -> str:
 
 
 class _References:
-    """What a job body points to, once checked: its scene and the jobs it depends on."""
+    """What a job body points to, once checked: its scene and the jobs it depends on. Only the principal's own
+    scenes, jobs and store keys are found; another owner's are answered like ids that do not exist."""
 
-    def __init__(self, session: Session, services: ServicesDep) -> None:
+    def __init__(self, session: Session, services: ServicesDep, principal: Principal) -> None:
         self.session = session
         self.services = services
+        self.principal = principal
         self.scene_id: str | None = None
         self.depends_on: list[str] = []
 
     def scene(self, scene_id: str, loc: tuple) -> None:
-        scene = self.session.get(Scene, scene_id)
+        scene = owned(self.session, Scene, scene_id, self.principal)
         if scene is None:
             raise FieldError(loc, f"no scene with id {scene_id!r}", "not_found")
         if scene.validation_status == ValidationStatus.invalid.value:
@@ -142,7 +146,7 @@ class _References:
         return scene.split_sizes.get("train")
 
     def job(self, job_id: str, kinds: tuple[JobKind, ...], loc: tuple) -> None:
-        job = self.session.get(Job, job_id)
+        job = owned(self.session, Job, job_id, self.principal)
         if job is None:
             raise FieldError(loc, f"no job with id {job_id!r}", "not_found")
         if job.kind not in kinds:
@@ -160,7 +164,7 @@ class _References:
         key = self.services.store.key_from_uri(ref.uri or "")
         if key is None:
             raise FieldError((*loc, "uri"), f"{ref.uri!r} is not inside the farm's store {self.services.store.url}")
-        if not self.services.store.exists(key):
+        if not owned_store_key(self.session, key, self.principal) or not self.services.store.exists(key):
             raise FieldError((*loc, "uri"), f"no object at {ref.uri!r}", "not_found")
 
 
@@ -224,8 +228,8 @@ def _check_view_count(body: JobCreate, refs: _References, settings: Settings) ->
                          "(LENS_MAX_POSES)", "too_long")
 
 
-def _check_references(body: JobCreate, session: Session, services: ServicesDep) -> _References:
-    refs = _References(session, services)
+def _check_references(body: JobCreate, session: Session, services: ServicesDep, principal: Principal) -> _References:
+    refs = _References(session, services, principal)
     if isinstance(body, NerfTrainJobCreate | PipelineJobCreate):
         refs.scene(body.scene_id, ("body", "scene_id"))
     elif isinstance(body, PosesJobCreate):
@@ -261,7 +265,8 @@ def _dispatch(services: ServicesDep, session: Session, job: Job) -> None:
 
 
 def _new_job(
-    body: JobCreate, refs: _References, request: dict, request_hash: str, idempotency_key: str | None, api_key_id: str
+    body: JobCreate, refs: _References, request: dict, request_hash: str, idempotency_key: str | None,
+    principal: Principal,
 ) -> Job:
     """A transient `Job` with its stages and every column set (what the database would fill in, too), so the
     202 answer can be built from it without reading the rows back."""
@@ -278,7 +283,9 @@ def _new_job(
         request=request,
         request_hash=request_hash,
         idempotency_key=idempotency_key,
-        api_key_id=api_key_id,
+        api_key_id=principal.key_id,
+        owner=principal.owner,
+        artifact_bytes=0,
         stage=None,
         progress_done=0,
         progress_total=len(body.poses) if isinstance(body, RenderJobCreate) and body.poses else 0,
@@ -342,30 +349,33 @@ def _replay(services: ServicesDep, session: Session, job: Job, request_hash: str
     return _accepted(job, replayed=True)
 
 
-@router.post("/jobs", status_code=202, response_model=JobPublic, responses=error_responses(400, 401, 413, 422, 503))
+@router.post("/jobs", status_code=202, response_model=JobPublic,
+             responses=error_responses(400, 401, 413, 422, 429, 503))
 def create_job(
     body: Annotated[JobCreate, Body()],
     services: ServicesDep,
     session: SessionDep,
-    api_key: ApiKeyDep,
+    principal: PrincipalDep,
     idempotency_key: Annotated[str | None, Header(min_length=1, max_length=255)] = None,
 ) -> ModelResponse:
-    """Submit a job; 202 with `Location: /v1/jobs/{id}`. Reusing an `Idempotency-Key` returns the same job."""
+    """Submit a job; 202 with `Location: /v1/jobs/{id}`. Reusing an `Idempotency-Key` returns the same job.
+    The scene and jobs it names must be the key owner's; 429 once the owner is at one of its quotas."""
     request = body.model_dump(mode="json")
     request_hash = canonical_hash(request)
-    if idempotency_key is not None and (existing := _find_idempotent(session, api_key.id, idempotency_key)):
+    if idempotency_key is not None and (existing := _find_idempotent(session, principal.key_id, idempotency_key)):
         return _replay(services, session, existing, request_hash)
     _check_limits(body, services.settings)
-    refs = _check_references(body, session, services)
+    refs = _check_references(body, session, services, principal)
     _check_view_count(body, refs, services.settings)
-    job = _new_job(body, refs, request, request_hash, idempotency_key, api_key.id)
+    quotas.check_new_job(session, principal, services.settings)
+    job = _new_job(body, refs, request, request_hash, idempotency_key, principal)
     try:
         _insert_job(session, job)
         session.commit()
     except IntegrityError:
         # Two requests raced with the same Idempotency-Key; the other one's job stands.
         session.rollback()
-        existing = _find_idempotent(session, api_key.id, idempotency_key) if idempotency_key else None
+        existing = _find_idempotent(session, principal.key_id, idempotency_key) if idempotency_key else None
         if existing is None:
             raise
         return _replay(services, session, existing, request_hash)
@@ -376,15 +386,15 @@ def create_job(
 @router.get("/jobs", response_model=JobList, responses=error_responses(401, 422))
 def list_jobs(
     session: SessionDep,
-    api_key: ApiKeyDep,
+    principal: PrincipalDep,
     state: JobState | None = None,
     kind: JobKind | None = None,
     scene_id: Annotated[str | None, Query(min_length=1, max_length=64)] = None,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = DEFAULT_PAGE_SIZE,
     offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> JobList:
-    """Jobs, newest first, filtered by state, kind and scene."""
-    query = select(Job)
+    """The owner's jobs (an admin key: every owner's), newest first, filtered by state, kind and scene."""
+    query = scoped(select(Job), Job, principal)
     if state is not None:
         query = query.where(Job.state == state.value)
     if kind is not None:
@@ -397,10 +407,10 @@ def list_jobs(
 
 
 @router.get("/jobs/{job_id}", response_model=JobPublic, responses=error_responses(401, 404, 422))
-def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ModelResponse:
+def get_job(job_id: IdPath, session: SessionDep, principal: PrincipalDep) -> ModelResponse:
     """A job: state, progress, stage, timings, error, attempts."""
     # Plain rows, not ORM objects: this is what pollers hit, and the identity map would only cost CPU here.
-    job = session.execute(select(Job.__table__).where(Job.id == job_id)).first()
+    job = session.execute(scoped(select(Job.__table__).where(Job.id == job_id), Job, principal)).first()
     if job is None:
         raise not_found("job", job_id)
     stages = session.execute(
@@ -410,9 +420,9 @@ def get_job(job_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ModelRes
 
 
 @router.post("/jobs/{job_id}/cancel", response_model=JobPublic, responses=error_responses(401, 404, 409, 422))
-def cancel_job(job_id: IdPath, services: ServicesDep, session: SessionDep, api_key: ApiKeyDep) -> JobPublic:
+def cancel_job(job_id: IdPath, services: ServicesDep, session: SessionDep, principal: PrincipalDep) -> JobPublic:
     """Cancel a queued or running job (running work stops at its next check); 409 once it has finished."""
-    job = session.get(Job, job_id, with_for_update=True)
+    job = owned(session, Job, job_id, principal, with_for_update=True)
     if job is None:
         raise not_found("job", job_id)
     if not states.cancel_job(session, job_id, utcnow()):

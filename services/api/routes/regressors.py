@@ -20,7 +20,7 @@ from starlette.datastructures import UploadFile
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from lens_core.localizer import MODEL_FORMAT_VERSION
-from services.api.deps import ApiKeyDep, RegressorsDep, ServicesDep
+from services.api.deps import PrincipalDep, RegressorsDep, ServicesDep
 from services.api.errors import (
     ApiError,
     ErrorResponse,
@@ -35,6 +35,7 @@ from services.api.localizer import MODEL_FILE, ModelUnusable, Regressor, Regress
 from services.api.responses import ModelResponse
 from services.api.schemas.common import BINARY_SCHEMA, IdPath, form_request_body
 from services.api.schemas.regressors import LocalizedImage, LocalizeResult, RegressorModel
+from services.api.tenancy import Principal, scoped
 from services.contracts import JobKind
 from services.db import Job
 from services.settings import Settings
@@ -81,12 +82,14 @@ def image_limits(settings: Settings) -> ImageLimits:
     return ImageLimits(max_bytes=settings.localize_max_image_bytes, max_pixels=settings.localize_max_image_pixels)
 
 
-def _load_regressor(services: ServicesDep, regressors: RegressorCache, job_id: str) -> tuple[Regressor, str]:
-    """The job's regressor (from the cache, else from the store); 404 for an unknown job or one with no model.
+def _load_regressor(services: ServicesDep, regressors: RegressorCache, job_id: str,
+                    principal: Principal) -> tuple[Regressor, str]:
+    """The job's regressor (from the cache, else from the store); 404 for an unknown job, another owner's, or one
+    with no model. Ownership is read before the cache is: a model cached for its owner serves nobody else.
     The job is read as two columns on a pooled connection, not as an ORM `Job` (whose stages load eagerly): on
     the hot path that ORM load cost about as much CPU as a third of the model's forward pass."""
     with services.db.engine.connect() as connection:
-        row = connection.execute(select(Job.kind, Job.state).where(Job.id == job_id)).first()
+        row = connection.execute(scoped(select(Job.kind, Job.state).where(Job.id == job_id), Job, principal)).first()
     kind, state = (row.kind, row.state) if row is not None else (None, None)
     if kind is None:
         raise ApiError(404, "not_found", f"no job with id {job_id!r}")
@@ -182,11 +185,11 @@ def _localize(regressor: Regressor, uploads: list[_Upload], limits: ImageLimits)
     return answers
 
 
-def _find_and_localize(services: ServicesDep, regressors: RegressorCache, job_id: str,
+def _find_and_localize(services: ServicesDep, regressors: RegressorCache, job_id: str, principal: Principal,
                        uploads: list[_Upload]) -> tuple[Regressor, str, list[LocalizedImage]]:
     """The job's regressor and its answers for `uploads`: one trip to the thread pool per request (the body has
     been read; a job with no model still answers 404 before any image is decoded)."""
-    regressor, key = _load_regressor(services, regressors, job_id)
+    regressor, key = _load_regressor(services, regressors, job_id, principal)
     return regressor, key, _localize(regressor, uploads, image_limits(services.settings))
 
 
@@ -224,7 +227,7 @@ async def localize(
     request: Request,
     services: ServicesDep,
     regressors: RegressorsDep,
-    api_key: ApiKeyDep,
+    principal: PrincipalDep,
     name: Annotated[str | None, Query(min_length=1, max_length=MAX_NAME_LENGTH,
                                       description="Name echoed for a raw-body image (default `image`).")] = None,
 ) -> ModelResponse:
@@ -248,7 +251,8 @@ async def localize(
         raise ApiError(415, "unsupported_media_type",
                        f"send an image ({', '.join(IMAGE_MEDIA_TYPES)}) or multipart/form-data with image files; "
                        f"got {content_type or 'no Content-Type'}")
-    regressor, key, images = await run_in_threadpool(_find_and_localize, services, regressors, job_id, uploads)
+    regressor, key, images = await run_in_threadpool(_find_and_localize, services, regressors, job_id, principal,
+                                                     uploads)
     info = regressor.info
     model = RegressorModel(key=key, input_width=info.input_width, input_height=info.input_height,
                            format_version=MODEL_FORMAT_VERSION, position_unit=info.position_unit,

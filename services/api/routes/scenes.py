@@ -19,7 +19,8 @@ from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 from starlette.datastructures import UploadFile
 
-from services.api.deps import ApiKeyDep, ServicesDep, SessionDep
+from services.api import quotas
+from services.api.deps import PrincipalDep, ServicesDep, SessionDep
 from services.api.errors import (
     ApiError,
     FieldError,
@@ -45,9 +46,10 @@ from services.api.schemas.scenes import (
     ScenePublic,
     SceneValidation,
 )
+from services.api.tenancy import Principal, owned, owned_store_key, scoped
 from services.archives import ArchiveError, ArchiveLimits, ArchiveSummary, inspect_archive
 from services.contracts import ValidateScenePayload
-from services.db import ApiKey, Job, JobStage, Scene, new_id, utcnow
+from services.db import Job, JobStage, Scene, new_id, utcnow
 from services.dispatch import DispatchError
 from services.domain import states
 from services.domain.stages import TaskName, stages_of
@@ -104,11 +106,21 @@ def _inspect(fileobj: BinaryIO, limits: ArchiveLimits, field: str) -> ArchiveSum
         raise ApiError(413 if exc.too_large else 422, exc.code, str(exc), field) from None
 
 
+def _check_room(services: ServicesDep, principal: Principal, size: int) -> None:
+    """429 when `size` more bytes would take the owner past its stored-bytes quota."""
+    with services.db.sessions() as session:
+        quotas.check_new_bytes(session, principal, services.settings, size)
+
+
 def register_archive(
-    services: ServicesDep, fileobj: BinaryIO, name: str, api_key: ApiKey, field: str, source_uri: str | None = None
+    services: ServicesDep, fileobj: BinaryIO, name: str, principal: Principal, field: str,
+    source_uri: str | None = None,
 ) -> Scene:
-    """Check the archive, store it and its manifest, record the scene and queue its validation."""
+    """Check the archive and the owner's room for it, store it and its manifest, record the scene and queue its
+    validation."""
     summary = _inspect(fileobj, services.settings.archive_limits, field)
+    fileobj.seek(0, 2)
+    _check_room(services, principal, fileobj.tell())
     scene_id, store = new_id(), services.store
     fileobj.seek(0)
     try:
@@ -140,7 +152,8 @@ def register_archive(
         archive_bytes=archive.size,
         archive_members=summary.member_count,
         source_uri=source_uri,
-        api_key_id=api_key.id,
+        api_key_id=principal.key_id,
+        owner=principal.owner,
     )
     job = Job(
         kind=JobKind.validate_scene.value,
@@ -148,7 +161,8 @@ def register_archive(
         priority=5,
         request={"scene_id": scene_id},
         request_hash="",
-        api_key_id=api_key.id,
+        api_key_id=principal.key_id,
+        owner=principal.owner,
         dispatched_at=utcnow(),
         stages=[JobStage(position=i, name=name) for i, name in enumerate(stages_of(JobKind.validate_scene))],
     )
@@ -185,7 +199,7 @@ def _name_from(filename: str | None, given: str | None) -> str:
     return (stem or "scene")[:200]
 
 
-async def _from_upload(request: Request, services: ServicesDep, api_key: ApiKey) -> Scene:
+async def _from_upload(request: Request, services: ServicesDep, principal: Principal) -> Scene:
     form = await request.form(max_files=1, max_fields=_MAX_FORM_FIELDS, max_part_size=_MAX_FORM_TEXT_BYTES)
     try:
         upload, name = form.get("archive"), form.get("name")
@@ -194,17 +208,21 @@ async def _from_upload(request: Request, services: ServicesDep, api_key: ApiKey)
         if name is not None and (not isinstance(name, str) or not 1 <= len(name) <= 200):
             raise ApiError(422, "validation_error", "name: 1 to 200 characters", "name")
         return await run_in_threadpool(
-            register_archive, services, upload.file, _name_from(upload.filename, name), api_key, "archive"
+            register_archive, services, upload.file, _name_from(upload.filename, name), principal, "archive"
         )
     finally:
         await form.close()
 
 
-def _from_uri(services: ServicesDep, body: SceneFromUri, api_key: ApiKey) -> Scene:
+def _from_uri(services: ServicesDep, body: SceneFromUri, principal: Principal) -> Scene:
     store = services.store
     key = store.key_from_uri(body.uri)
     if key is None:
         raise ApiError(422, "validation_error", f"uri: {body.uri!r} is not inside the farm's store {store.url}", "uri")
+    with services.db.sessions() as session:
+        readable = owned_store_key(session, key, principal)
+    if not readable:  # another owner's scene or job: answered as if nothing were there
+        raise ApiError(422, "validation_error", f"uri: no object at {body.uri!r}", "uri")
     try:
         size = store.stat(key).size
         if size > services.settings.max_upload_bytes:
@@ -214,7 +232,8 @@ def _from_uri(services: ServicesDep, body: SceneFromUri, api_key: ApiKey) -> Sce
         with tempfile.TemporaryFile() as local:
             for chunk in store.iter_chunks(key, _COPY_CHUNK):
                 local.write(chunk)
-            return register_archive(services, local, _name_from(key, body.name), api_key, "uri", source_uri=body.uri)
+            return register_archive(services, local, _name_from(key, body.name), principal, "uri",
+                                    source_uri=body.uri)
     except ObjectNotFound:
         raise ApiError(422, "validation_error", f"uri: no object at {body.uri!r}", "uri") from None
 
@@ -223,14 +242,15 @@ def _from_uri(services: ServicesDep, body: SceneFromUri, api_key: ApiKey) -> Sce
     "/scenes",
     status_code=201,
     response_model=ScenePublic,
-    responses=error_responses(400, 401, 413, 415, 422, 503),
+    responses=error_responses(400, 401, 413, 415, 422, 429, 503),
     openapi_extra=_UPLOAD_OPENAPI,
 )
-async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyDep) -> JSONResponse:
-    """Upload a scene archive (multipart field `archive`) or name one in the object store (JSON `uri`)."""
+async def create_scene(request: Request, services: ServicesDep, principal: PrincipalDep) -> JSONResponse:
+    """Upload a scene archive (multipart field `archive`) or name one in the object store (JSON `uri`); 429 when
+    the archive would take the key's owner past its stored-bytes quota."""
     content_type = media_type(request)
     if content_type == "multipart/form-data":
-        scene = await _from_upload(request, services, api_key)
+        scene = await _from_upload(request, services, principal)
     elif content_type == "application/json":
         limit = services.settings.max_request_bytes  # this route's own limit is the much larger upload one
         raw = await read_body(request, limit, lambda: ApiError(413, "content_too_large",
@@ -240,7 +260,7 @@ async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyD
         except ValidationError as exc:
             errors = [{**error, "loc": ("body", *error["loc"])} for error in exc.errors()]
             return validation_error_response(validation_issues(errors))
-        scene = await run_in_threadpool(_from_uri, services, body, api_key)
+        scene = await run_in_threadpool(_from_uri, services, body, principal)
     else:
         raise ApiError(415, "unsupported_media_type", "send multipart/form-data (field `archive`) or JSON (`uri`)")
     public = scene_public(scene)
@@ -250,13 +270,13 @@ async def create_scene(request: Request, services: ServicesDep, api_key: ApiKeyD
 @router.get("/scenes", response_model=SceneList, responses=error_responses(401, 422))
 def list_scenes(
     session: SessionDep,
-    api_key: ApiKeyDep,
+    principal: PrincipalDep,
     limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE)] = DEFAULT_PAGE_SIZE,
     offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
     validation: ValidationStatus | None = None,
 ) -> SceneList:
-    """Scenes, newest first."""
-    query = select(Scene)
+    """The owner's scenes (an admin key: every owner's), newest first."""
+    query = scoped(select(Scene), Scene, principal)
     if validation is not None:
         query = query.where(Scene.validation_status == validation.value)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
@@ -265,9 +285,9 @@ def list_scenes(
 
 
 @router.get("/scenes/{scene_id}", response_model=ScenePublic, responses=error_responses(401, 404, 422))
-def get_scene(scene_id: IdPath, session: SessionDep, api_key: ApiKeyDep) -> ScenePublic:
+def get_scene(scene_id: IdPath, session: SessionDep, principal: PrincipalDep) -> ScenePublic:
     """A scene: format, frames, split sizes, bounds and validation status."""
-    scene = session.get(Scene, scene_id)
+    scene = owned(session, Scene, scene_id, principal)
     if scene is None:
         raise not_found("scene", scene_id)
     return scene_public(scene)
@@ -283,9 +303,9 @@ def _active_jobs_using(session: Session, scene: Scene) -> list[str]:
 
 
 @router.delete("/scenes/{scene_id}", status_code=204, responses=error_responses(401, 404, 409, 422))
-def delete_scene(scene_id: IdPath, services: ServicesDep, session: SessionDep, api_key: ApiKeyDep) -> Response:
+def delete_scene(scene_id: IdPath, services: ServicesDep, session: SessionDep, principal: PrincipalDep) -> Response:
     """Delete a scene and its stored archive; 409 while a queued or running job uses it."""
-    scene = session.get(Scene, scene_id)
+    scene = owned(session, Scene, scene_id, principal)
     if scene is None:
         raise not_found("scene", scene_id)
     users = _active_jobs_using(session, scene)
