@@ -12,40 +12,11 @@ import re
 
 import pytest
 from farm_servers import TEST_SECRET
-from fastapi.routing import iter_route_contexts
+from route_table import HEALTH, STATIC, app_and_routes, concrete, documentation
 from sqlalchemy import select, update
-from starlette.routing import Mount
 
 from services.api import auth
-from services.api.main import create_app
 from services.db import ApiKey, Database, Job, JobStage, Scene, utcnow
-from services.settings import Settings
-
-HEALTH = {"/healthz", "/readyz"}
-STATIC = {"/", "/dashboard/{name}"}
-"""The web dashboard's page, script and style sheet: static files holding no data; the page asks for a key and
-sends it with every API call it makes (services/api/routes/dashboard.py)."""
-
-
-def app_and_routes(tmp_path) -> tuple[object, list[tuple[str, str]]]:
-    """The app as `create_app` builds it, and every (method, path template) it serves, included routers too."""
-    app = create_app(Settings(data_dir=tmp_path, broker_url="redis://127.0.0.1:1/0"))
-    routes = []
-    for context in iter_route_contexts(app.routes):
-        route = context.original_route
-        if isinstance(route, Mount):
-            routes.append(("GET", context.path.rstrip("/") + "/index.html"))
-        else:
-            routes.extend((method, context.path) for method in sorted(set(route.methods) - {"HEAD"}))
-    return app, routes
-
-
-def documentation(app) -> set[str]:
-    """The API's own description: the OpenAPI document and the pages that render it, Swagger UI and ReDoc with
-    their assets served by the API itself (services/api/routes/docs.py; public, like its README)."""
-    from services.api.routes.docs import ASSETS_PATH
-
-    return {app.openapi_url, "/docs", "/redoc", f"{ASSETS_PATH}/{{name}}"}
 
 
 @pytest.fixture(scope="module")
@@ -65,11 +36,6 @@ def records(secure_api) -> dict[str, str]:
             return {"scene_id": scene.id, "job_id": job.id, "key": f"jobs/{job.id}/manifest.json"}
     finally:
         db.dispose()
-
-
-def concrete(path: str, records: dict[str, str]) -> str:
-    """A path template with its parameters filled from `records`."""
-    return re.sub(r"\{(\w+)(?::path)?\}", lambda match: records.get(match.group(1), "x"), path)
 
 
 def test_the_route_list_is_read_from_the_app(tmp_path):
