@@ -6,7 +6,7 @@ from __future__ import annotations
 import httpx
 from pydantic import ValidationError
 
-from lens_client.models import ErrorResponse, Job, ValidationIssue
+from lens_client.models import ErrorResponse, Job, QuotaIssue, ValidationIssue
 
 MAX_TEXT_IN_MESSAGE = 500
 
@@ -86,6 +86,12 @@ class InvalidRequest(ApiError):
     """422: the body, a query parameter or a path named a bad value; `field` and `detail` say where."""
 
 
+class QuotaExceeded(ApiError):
+    """429: the key's owner reached a quota (`quota` names it; `headers["retry-after"]` says when to try again)."""
+
+    quota: QuotaIssue | None = None
+
+
 class ServiceUnavailable(ApiError):
     """503: the broker or the store is down (retried with backoff before this is raised)."""
 
@@ -104,6 +110,7 @@ _ERROR_OF_STATUS: dict[int, type[ApiError]] = {
     415: UnsupportedMediaType,
     416: RangeNotSatisfiable,
     422: InvalidRequest,
+    429: QuotaExceeded,
     503: ServiceUnavailable,
 }
 
@@ -120,7 +127,10 @@ def error_for(response: httpx.Response) -> ApiError:
         snippet = text[:MAX_TEXT_IN_MESSAGE].strip() or response.reason_phrase or "error"
         return cls(status, "http_error", snippet, body=text, headers=headers)
     error = parsed.error
-    return cls(status, error.code, error.message, error.field, parsed.detail, text, headers)
+    typed = cls(status, error.code, error.message, error.field, parsed.detail, text, headers)
+    if isinstance(typed, QuotaExceeded):
+        typed.quota = parsed.quota
+    return typed
 
 
 class WaitTimeout(LensClientError):

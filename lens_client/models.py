@@ -292,6 +292,16 @@ class ValidationIssue(_Response):
     type: str
 
 
+class QuotaIssue(_Response):
+    """The owner's quota a 429 names: `running_jobs`, `queued_jobs` or `stored_bytes`."""
+
+    name: str
+    limit: int
+    used: int
+    setting: str
+
+
 class ErrorResponse(_Response):
     error: ErrorBody
     detail: list[ValidationIssue] | None = None
+    quota: QuotaIssue | None = None

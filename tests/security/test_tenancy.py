@@ -18,6 +18,7 @@ from PIL import Image
 from route_table import app_and_routes, concrete, path_parameters, public_paths
 from scene_archives import seven_scenes_files, zip_bytes
 
+from lens_client import LensClient, QuotaExceeded
 from services.db import Database, utcnow
 from services.domain import states
 from services.storage import LocalStore
@@ -254,7 +255,8 @@ def refused(response: httpx.Response, name: str, limit: int, used: int) -> bool:
 def test_quotas_answer_429_with_retry_after(quota_farm):
     server, archive = quota_farm
     size = len(archive)
-    carol = client(server, server.create_key("carol"))
+    carol_key = server.create_key("carol")
+    carol = client(server, carol_key)
     dave = client(server, server.create_key("dave"))
     db = Database(server.database_url)
     try:
@@ -263,6 +265,10 @@ def test_quotas_answer_429_with_retry_after(quota_farm):
         second = submit(carol, {"kind": "nerf_train", "scene_id": scene})
         # Queued: 2 of 2 (the scene's validation job is the farm's, not counted); a third is refused.
         assert refused(carol.post("/v1/jobs", json={"kind": "nerf_train", "scene_id": scene}), "queued_jobs", 2, 2)
+        # The typed client raises it as QuotaExceeded (not retried: the caller decides whether to wait).
+        with LensClient(server.base_url, api_key=carol_key) as farm, pytest.raises(QuotaExceeded) as error:
+            farm.create_job({"kind": "nerf_train", "scene_id": scene})
+        assert error.value.quota.name == "queued_jobs" and error.value.headers["retry-after"] == "7"
         # Another owner's quota is its own: Dave's first job goes in.
         submit(dave, {"kind": "nerf_train", "scene_id": upload(dave, archive, "dave")})
         # One of Carol's jobs starts (the worker's own transition): running 1 of 1, queued 1 of 2.
