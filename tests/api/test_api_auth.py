@@ -113,6 +113,35 @@ def test_cli_create_list_revoke_in_process(sqlite_api):
     client.close()
 
 
+def test_cli_keys_of_one_owner_share_its_jobs_and_an_admin_key_sees_every_owner(sqlite_api):
+    runner = CliRunner()
+    env = _cli_env(sqlite_api)
+
+    def key(*args: str) -> str:
+        created = runner.invoke(cli, ["admin", "create-key", *args], env=env)
+        assert created.exit_code == 0, created.output
+        return created.stdout.strip().splitlines()[-1]
+
+    desk, laptop = key("--name", "erin desk", "--owner", "erin"), key("--name", "erin laptop", "--owner", "erin")
+    admin = key("--name", "operator", "--owner", "ops", "--role", "admin")
+    listed = runner.invoke(cli, ["admin", "list-keys"], env=env).stdout.splitlines()
+    # id, prefix, name, owner, role, created, revoked
+    rows = {line.split("\t")[2]: line.split("\t")[3:5] for line in listed}
+    assert rows["erin desk"] == rows["erin laptop"] == ["erin", "user"] and rows["operator"] == ["ops", "admin"]
+    bad = runner.invoke(cli, ["admin", "create-key", "--name", "x", "--owner", " "], env=env)
+    assert bad.exit_code == 2 and "--owner" in bad.output and "empty" in bad.output
+    wrong_role = runner.invoke(cli, ["admin", "create-key", "--name", "x", "--role", "root"], env=env)
+    assert wrong_role.exit_code == 2 and "--role" in wrong_role.output
+
+    def scenes(token: str) -> dict:
+        with httpx.Client(base_url=sqlite_api.server.base_url, headers={"Authorization": f"Bearer {token}"}) as api:
+            return api.get("/v1/scenes", params={"limit": 200}).json()
+
+    # A fresh owner has nothing: 0 scenes for erin's keys; the admin sees at least the pool's own scenes.
+    assert scenes(desk) == scenes(laptop) and scenes(desk)["total"] == 0
+    assert scenes(admin)["total"] >= scenes(sqlite_api.key)["total"]
+
+
 def test_cli_as_a_real_process(api):
     command = [sys.executable, "-m", "services.cli", "admin", "create-key", "--name", "process"]
     result = subprocess.run(command, cwd=REPO_ROOT, env=api.server.env, capture_output=True, text=True, timeout=60)

@@ -66,7 +66,7 @@ def test_key_cache_holds_at_most_max_entries_oldest_confirmation_first_out():
     cache.put("digest-c", Principal(key_id="key-carol", key_name="carol", owner="carol", role=Role.user))
     assert len(cache) == 2
     assert cache.get("digest-b") is None  # evicted
-    assert cache.get("digest-a") == ALICE and cache.get("digest-c").id == "key-carol"
+    assert cache.get("digest-a") == ALICE and cache.get("digest-c").key_id == "key-carol"
 
 
 def _revoke(database_url: str, token: str) -> None:

@@ -61,11 +61,12 @@ def test_every_route_but_the_probes_declares_the_bearer_scheme(spec):
 def test_error_responses_are_per_route(spec):
     ops = operations(spec)
     # A read of one resource can miss it; a list cannot; only the routes that upload or dispatch can find the
-    # broker or store down; only uploads can meet an unsupported content type.
+    # broker or store down; only uploads can meet an unsupported content type; only submissions meet a quota.
     assert sorted(ops[("get", "/v1/jobs/{job_id}")]["responses"]) == ["200", "401", "404", "422"]
     assert sorted(ops[("get", "/v1/jobs")]["responses"]) == ["200", "401", "422"]
-    assert sorted(ops[("post", "/v1/jobs")]["responses"]) == ["202", "400", "401", "413", "422", "503"]
-    assert sorted(ops[("post", "/v1/scenes")]["responses"]) == ["201", "400", "401", "413", "415", "422", "503"]
+    assert sorted(ops[("post", "/v1/jobs")]["responses"]) == ["202", "400", "401", "413", "422", "429", "503"]
+    assert sorted(ops[("post", "/v1/scenes")]["responses"]) == ["201", "400", "401", "413", "415", "422", "429",
+                                                                 "503"]
     assert sorted(ops[("delete", "/v1/scenes/{scene_id}")]["responses"]) == ["204", "401", "404", "409", "422"]
     assert "416" in ops[("get", "/v1/artifacts/{key}")]["responses"]
 
