@@ -141,7 +141,7 @@ def s3_farm(tmp_path_factory):
     try:
         db = Database(api.database_url)
         with db.session() as session:
-            job = Job(kind="render", state="succeeded", request={}, request_hash="")
+            job = Job(kind="render", state="succeeded", request={}, request_hash="", owner="s3")  # the key's owner
             session.add(job)
             session.flush()
             job_id = job.id

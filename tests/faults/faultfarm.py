@@ -31,6 +31,8 @@ from farm_servers import AWS_TEST_ENV, ApiServer, MotoServer, ScratchPostgres  #
 
 BUCKET = "lens-faults"
 PREFIX = "farm"
+KEY_OWNER = "faults"
+"""The owner of the API key the fault farm submits with (and of the jobs it writes straight into the job store)."""
 CHUNK_LEASE_S = 3.0
 RECONCILE_INTERVAL_S = 0.5
 RECONCILE_GRACE_S = 1.5
@@ -145,7 +147,7 @@ class FaultFarm(JobsOverHttp):
             self.nerf_job = self.add_checkpoint()
             for worker in (*self.gpu, self.cpu):
                 worker.wait_ready()
-            self.open_client(server.base_url, server.create_key("faults"))
+            self.open_client(server.base_url, server.create_key(KEY_OWNER))
         except BaseException:
             self.stop()
             raise
@@ -212,6 +214,7 @@ class FaultFarm(JobsOverHttp):
         try:
             with database.session() as session:
                 job = Job(kind="nerf_train", state=JobState.succeeded.value, request={}, request_hash="",
+                          owner=KEY_OWNER,
                           stages=[JobStage(position=0, name="nerf_train", state=JobState.succeeded.value)])
                 session.add(job)
                 session.flush()
