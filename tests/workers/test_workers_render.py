@@ -97,6 +97,10 @@ def test_plan_chunks_and_finalise(workers, nerf_job):
     listed = {item["key"] for item in json.loads(manifest.read_text())["objects"]}
     assert {view_key(job_id, i) for i in range(VIEWS)} | {f"jobs/{job_id}/dataset.json"} <= listed
     written = manifest.stat().st_mtime_ns
+    # The job store records what the job stores (its owner's stored-bytes quota): every file under jobs/{id}/,
+    # the manifest included, summed from the folder here.
+    stored = sum(path.stat().st_size for path in (workers.store.root / f"jobs/{job_id}").rglob("*") if path.is_file())
+    assert stored > 0 and workers.job(job_id).artifact_bytes == stored
 
     # A second finaliser (a racing or redelivered one) changes nothing: the stage was finished exactly once.
     workers.run(TaskName.finalize_render.value, job_id=job_id)
