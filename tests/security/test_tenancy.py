@@ -295,3 +295,14 @@ def test_quotas_answer_429_with_retry_after(quota_farm):
         db.dispose()
         carol.close()
         dave.close()
+
+
+def test_a_scene_in_use_names_only_the_owners_own_jobs(owners):
+    # The admin may run a job on Alice's scene; Alice's delete is refused (409) for it too, but the answer names
+    # only her own jobs (her queued nerf_train job among them) and counts the admin's without its id.
+    admin_job = submit(owners.admin, {"kind": "nerf_train", "scene_id": owners.ids["scene_id"]})
+    response = owners.a.delete(f"/v1/scenes/{owners.ids['scene_id']}")
+    assert response.status_code == 409, response.text
+    message = response.json()["error"]["message"]
+    assert owners.ids["job_id"] in message and admin_job not in message and "active jobs" in message
+    assert owners.admin.post(f"/v1/jobs/{admin_job}/cancel").status_code == 200

@@ -293,13 +293,16 @@ def get_scene(scene_id: IdPath, session: SessionDep, principal: PrincipalDep) ->
     return scene_public(scene)
 
 
-def _active_jobs_using(session: Session, scene: Scene) -> list[str]:
+def _active_jobs_using(session: Session, scene: Scene, principal: Principal) -> tuple[int, list[str]]:
+    """How many queued or running jobs use the scene (an admin's jobs on a user's scene too), and the ids of at
+    most 10 of them that the principal may see."""
     query = select(Job.id).where(
         Job.scene_id == scene.id,
         Job.kind != JobKind.validate_scene.value,
         Job.state.not_in([state.value for state in TERMINAL_STATES]),
     )
-    return list(session.scalars(query.limit(10)))
+    count = session.scalar(select(func.count()).select_from(query.subquery())) or 0
+    return count, list(session.scalars(scoped(query, Job, principal).limit(10))) if count else []
 
 
 @router.delete("/scenes/{scene_id}", status_code=204, responses=error_responses(401, 404, 409, 422))
@@ -308,9 +311,10 @@ def delete_scene(scene_id: IdPath, services: ServicesDep, session: SessionDep, p
     scene = owned(session, Scene, scene_id, principal)
     if scene is None:
         raise not_found("scene", scene_id)
-    users = _active_jobs_using(session, scene)
-    if users:
-        raise ApiError(409, "scene_in_use", f"scene {scene_id} is used by active jobs: {', '.join(users)}")
+    count, shown = _active_jobs_using(session, scene, principal)
+    if count:
+        raise ApiError(409, "scene_in_use", f"scene {scene_id} is used by {count} active jobs"
+                       + (f": {', '.join(shown)}" if shown else ""))
     now = utcnow()
     validations = session.scalars(
         select(Job.id).where(
