@@ -4,7 +4,8 @@ Every scene and job belongs to an owner (`scenes.owner`, `jobs.owner`), the owne
 it; several keys may share one owner. A `user` key sees its owner's records only, an `admin` key every owner's.
 Another owner's id is answered exactly like an id that does not exist (404, or the 422 `not_found` of a body
 reference), so ids do not leak. Routes never filter by owner by hand: they go through `scoped` (lists, counts),
-`owned` (one record by id) and `owned_store_key` (object-store keys named in a request or a download).
+`owned` / `is_visible` (one record by id), `Prebuilt` (a hot path's statement built once) and `owned_store_key`
+(object-store keys named in a request or a download).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TypeVar
 
-from sqlalchemy import Select, select
+from sqlalchemy import Select, bindparam, select
 from sqlalchemy.orm import Session
 
 from services.db import Job, Scene
@@ -43,6 +44,18 @@ class Principal:
 def scoped(query: Select, model: type[Job] | type[Scene], principal: Principal) -> Select:
     """`query` limited to the principal's own rows of `model` (unchanged for an admin)."""
     return query if principal.is_admin else query.where(model.owner == principal.owner)
+
+
+class Prebuilt:
+    """A statement built once for a hot path, and its owner-scoped twin: `statement(principal)` gives the one for
+    the principal and the parameters it binds (`owner`, for a user key)."""
+
+    def __init__(self, query: Select, model: type[Job] | type[Scene]) -> None:
+        self.everyone = query
+        self.own = query.where(model.owner == bindparam("owner"))
+
+    def statement(self, principal: Principal) -> tuple[Select, dict[str, str]]:
+        return (self.everyone, {}) if principal.is_admin else (self.own, {"owner": principal.owner})
 
 
 def owned(session: Session, model: type[Owned], ident: str, principal: Principal,
