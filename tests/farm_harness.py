@@ -56,6 +56,8 @@ __all__ = ["BIN", "CPU_WORKER", "FINISHED", "REPO_ROOT", "TRAINER", "Chunk", "Co
            "scene_archive"]
 
 FINISHED = ("succeeded", "failed", "cancelled")
+FARM_OWNER = "farm"
+"""The owner of the farm's API key (`Farm.key`), so of the records the harness writes straight into the job store."""
 Owned = TypeVar("Owned")
 
 
@@ -352,7 +354,7 @@ class Farm:
         if options.compose is None:  # compose services are up once their health checks pass
             for worker in self.workers:
                 worker.wait_ready()
-        self.key = self.create_key("farm")
+        self.key = self.create_key(FARM_OWNER)
         self.http = self._own(httpx.Client(base_url=self.api.base_url, timeout=30,
                                            headers={"Authorization": f"Bearer {self.key}"}), "close")
         if options.scene is not None:
@@ -435,14 +437,15 @@ class Farm:
                          if w.log.exists())
 
     # ---- clients -------------------------------------------------------------------------------------------------
-    def create_key(self, name: str) -> str:
-        """A fresh API key, created in the job store with the API's own LENS_SECRET_KEY."""
+    def create_key(self, name: str, owner: str | None = None, role: str = "user") -> str:
+        """A fresh API key for `owner` (default: an owner named like the key), created in the job store with the
+        API's own LENS_SECRET_KEY."""
         from services.api.auth import create_key
 
         database = self.database()
         try:
             with database.session() as session:
-                return create_key(session, self.api.env["LENS_SECRET_KEY"], name).token
+                return create_key(session, self.api.env["LENS_SECRET_KEY"], name, owner, role).token
         finally:
             database.dispose()
 
@@ -494,6 +497,7 @@ class Farm:
         try:
             with database.session() as session:
                 job = Job(kind="nerf_train", state=JobState.succeeded.value, request={}, request_hash="",
+                          owner=FARM_OWNER,
                           stages=[JobStage(position=0, name="nerf_train", state=JobState.succeeded.value)])
                 session.add(job)
                 session.flush()
