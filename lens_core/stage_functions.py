@@ -43,22 +43,33 @@ class NerfStageResult:
 
 def train_nerf_stage(scene: Scene, config: NerfConfig, folder: Path, device: str | None = None,
                      progress: bool | None = False, log: Callable[[str], None] | None = None,
-                     on_progress: ProgressFn | None = None, should_stop: StopFn | None = None) -> NerfStageResult:
+                     on_progress: ProgressFn | None = None, should_stop: StopFn | None = None,
+                     resume: bool = False,
+                     on_checkpoint: Callable[[int, Path], None] | None = None) -> NerfStageResult:
     """Stage `nerf_train`: NeRF-W on the scene's training frames for the step budget (or until the wall-time
     bound), evaluated on held-out ones, its checkpoint written to `folder`.
 
     on_progress(done, total): 0 of the iterations before training, each step of the projected total
     (lens_core.events.nerf_budget_progress), then the steps done of themselves; None: no reports. should_stop: asked
     before every step (lens_core.stopping); a stopped run keeps its checkpoint and says so in result.stopped.
+    resume: continue from the checkpoint already in `folder` (its weights, Adam moments, random generator and step
+    counter; a fresh run when there is none). on_checkpoint(step, folder): after every periodic checkpoint
+    (`train.checkpoint_every` steps).
     """
     from lens_core.events import nerf_budget_progress
+    from lens_core.nerf.checkpoint import METADATA_FILE
     from lens_core.nerf.train import Trainer
 
     if on_progress is not None:
         on_progress(0, config.train.iterations)
-    trainer = Trainer(scene, config, out=folder, device=device, progress=progress, log=log)
+    if resume and (Path(folder) / METADATA_FILE).is_file():
+        trainer = Trainer.resume(folder, scene, config, folder, device=device, progress=progress, log=log)
+        if log is not None:
+            log(f"resumed from step {trainer.step} of {config.train.iterations}")
+    else:
+        trainer = Trainer(scene, config, out=folder, device=device, progress=progress, log=log)
     result = trainer.fit(on_step=None if on_progress is None else nerf_budget_progress(config.train, on_progress),
-                         should_stop=should_stop)
+                         should_stop=should_stop, on_checkpoint=on_checkpoint)
     if on_progress is not None:
         on_progress(result.steps, result.steps)
     return NerfStageResult(trainer=trainer, result=result)
@@ -123,14 +134,15 @@ def train_regressor_stage(real: Scene, synthetic: Sequence[Scene], config: Regre
                           log: Callable[[str], None] | None = None,
                           on_epoch: Callable[[EpochRecord], None] | None = None,
                           on_step: Callable[[int, int], None] | None = None,
-                          should_stop: Callable[[], bool] | None = None) -> TrainedRegressor:
+                          should_stop: Callable[[], bool] | None = None, resume: bool = False) -> TrainedRegressor:
     """Stage `train_regressor`: CoordiNet on the real scene's training frames plus the synthetic scenes (LENS
     sec. 3.5), evaluated on the real test split, written to `folder` (lens_core.regress.train.train_regressor).
-    The embedded executor runs it twice, real only and real + LENS, to compare them."""
+    The embedded executor runs it twice, real only and real + LENS, to compare them. resume: continue the checkpoint
+    already in `folder` (weights, optimiser state and epoch; a fresh run when there is none)."""
     from lens_core.regress.train import train_regressor
 
-    return train_regressor(real, synthetic, config, folder, device=device, progress=progress, log=log,
-                           on_epoch=on_epoch, on_step=on_step, should_stop=should_stop)
+    return train_regressor(real, synthetic, config, folder, resume=resume, device=device, progress=progress,
+                           log=log, on_epoch=on_epoch, on_step=on_step, should_stop=should_stop)
 
 
 STAGE_FUNCTIONS: Mapping[str, Callable] = MappingProxyType({

@@ -9,9 +9,14 @@ A task receives ids only (a `services.contracts` payload). `JobTask.__call__`:
 4. records what happened: `Outcome.stage_done` finishes the stage with a conditional UPDATE (exactly one task
    can win it) and sends the next pipeline stage, or writes the job manifest and marks the job succeeded;
    `Outcome.continues` leaves the stage to later tasks (the render fan-out); `JobCancelled` (the adapter saw
-   the API's cancel flag) stops quietly; `JobFailure` fails the job with its stable reason; transient errors
+   the API's cancel flag) stops quietly; a stage past its wall-time limit (`LENS_STAGE_WALL_TIME_S`) fails with
+   `wall_time_exceeded`; `JobFailure` fails the job with its stable reason; transient errors
    (storage, database, broker) are retried with backoff, then fail the job; anything else fails it as
    `worker_error` and is re-raised so that the worker logs the traceback.
+
+While a task that opens a stage runs (render chunks aside, which hold their own), it holds the stage's lease,
+renewed from a thread (`workers.leases.StageLeaseKeeper`): a worker that dies leaves a lease that lapses within
+`LENS_STAGE_LEASE_S`, and the reconciler sends the stage again.
 
 Adapters talk to the job store only through `JobContext` (progress, cancellation checks, sending tasks).
 """
@@ -41,6 +46,7 @@ from services.storage.keys import job_manifest_key, job_prefix
 from services.storage.manifest import write_manifest
 from workers import jobstate
 from workers.jobstate import ChunkClaim, JobRecord
+from workers.leases import StageLeaseKeeper
 from workers.runtime import WorkerServices, process_name
 from workers.settings import WorkerSettings
 
@@ -108,6 +114,12 @@ def error_reason(exc: BaseException) -> ErrorReason | None:
     return ErrorReason.worker_error
 
 
+def keeps_resume_checkpoint(exc: BaseException) -> bool:
+    """Whether a stage that ended with `exc` is carried on later (a retry of a transient error, a stage handed to
+    another worker, a worker shutting down), so its resume checkpoint (`workers.resume`) is kept."""
+    return not isinstance(exc, Exception) or isinstance(exc, LeaseLost | Retry) or error_reason(exc) is None
+
+
 def transient_reason(exc: BaseException) -> ErrorReason:
     """The stable reason of a transient error (the store, the database or the broker unreachable)."""
     if isinstance(exc, StorageError):
@@ -144,6 +156,11 @@ class JobContext:
     started_at: float = field(default_factory=time.time)
     """When the task began (epoch seconds)."""
     last_cancel_check: float = 0.0
+    deadline: float | None = None
+    """When the stage passes its wall-time limit (epoch seconds), counted from its first start; None: no limit
+    known (the task does not open a stage)."""
+    lease: StageLeaseKeeper | None = None
+    """The stage's lease while the task holds it."""
 
     @property
     def job_id(self) -> str:
@@ -192,8 +209,11 @@ class JobContext:
         self._raise_if_cancelled(state)
 
     def cancel_requested(self) -> bool:
-        """Whether the job was cancelled, asking the job store at most every `cancel_check_interval_s`
-        (a `should_stop` callback for long lens_core loops)."""
+        """Whether the stage should stop: the job was cancelled (the job store is asked at most every
+        `cancel_check_interval_s`), the stage passed its wall-time limit, or its lease was handed to another
+        worker. A `should_stop` callback for long lens_core loops; `stop` then raises what the stop means."""
+        if self.out_of_time() or (self.lease is not None and self.lease.lost.is_set()):
+            return True
         now = time.monotonic()
         if now - self.last_cancel_check < self.settings.cancel_check_interval_s:
             return False
@@ -201,9 +221,35 @@ class JobContext:
         with self.session() as session:
             return jobstate.job_state(session, self.job_id) == JobState.cancelled
 
+    def out_of_time(self) -> bool:
+        """Whether the stage is past its wall-time limit."""
+        return self.deadline is not None and time.time() >= self.deadline
+
+    def wall_time_failure(self) -> JobFailure:
+        limit = self.settings.wall_time_s(self.stage)
+        return JobFailure(ErrorReason.wall_time_exceeded,
+                          f"stage {self.stage} ran past its wall-time limit of {limit:g} s (LENS_STAGE_WALL_TIME_S, "
+                          "LENS_STAGE_WALL_TIME_LIMITS)")
+
+    def stop(self, where: str | None = None) -> None:
+        """A long loop stopped because `cancel_requested` answered True: raise why (JobFailure
+        `wall_time_exceeded`, JobCancelled, or LeaseLost when the stage was handed to another worker)."""
+        if where:
+            self.info(where)
+        if self.out_of_time():
+            raise self.wall_time_failure()
+        with self.session() as session:
+            state = jobstate.job_state(session, self.job_id)
+        if state == JobState.running and self.lease is not None and self.lease.lost.is_set():
+            raise LeaseLost(f"stage {self.stage} of job {self.job_id} is no longer {self.worker}'s")
+        self._raise_if_cancelled(state)
+        raise JobCancelled(self.job_id)
+
     def _raise_if_cancelled(self, state: JobState | None) -> None:
         if state == JobState.cancelled:
             raise JobCancelled(self.job_id)
+        if state == JobState.running and self.out_of_time():
+            raise self.wall_time_failure()
         if state is None or state in TERMINAL_STATES:
             raise JobFailure("job_finished", f"job {self.job_id} is {state} while a task still ran")
 
@@ -293,8 +339,12 @@ class JobTask(Task):
 
     # ---- hooks ----------------------------------------------------------------------------------------------------
     def holding(self, ctx: JobContext) -> AbstractContextManager:
-        """What the task holds while it runs and records its outcome (a render chunk: its lease)."""
-        return nullcontext()
+        """What the task holds while it runs and records its outcome: the stage's lease for a task that opens a
+        stage (a render chunk: the chunk's lease; the render stage itself is leased chunk by chunk)."""
+        if not self.opens_stage or self.stage is None or self.stage == Stage.render:
+            return nullcontext()
+        ctx.lease = StageLeaseKeeper(ctx.services.db, ctx.job_id, self.stage, ctx.worker, ctx.settings.stage_lease_s)
+        return ctx.lease
 
     def begin(self, ctx: JobContext) -> bool:
         """Load the job and mark it running; False skips the task."""
@@ -317,7 +367,11 @@ class JobTask(Task):
             return job.state == JobState.running
         self.check_dependencies(ctx)
         with ctx.session() as session:
-            return jobstate.mark_running(session, job.id, self.stage, utcnow())
+            started = jobstate.mark_running(session, job.id, self.stage, utcnow(), ctx.worker)
+            stage_started = None if self.stage is None else jobstate.stage_started_at(session, job.id, self.stage)
+        if stage_started is not None:
+            ctx.deadline = stage_started.timestamp() + ctx.settings.wall_time_s(self.stage)
+        return started
 
     def check_dependencies(self, ctx: JobContext) -> None:
         """Raise WaitForDependencies while a job this one depends on runs, JobFailure when one failed."""

@@ -112,3 +112,20 @@ def upload_folder(store: ObjectStore, folder: Path, prefix: str, last: Sequence[
         with path.open("rb") as data:
             stored.append(store.put_file(prefix + path.name, data))
     return stored
+
+
+def download_prefix(store: ObjectStore, prefix: str, folder: Path) -> list[Path]:
+    """Copy every object directly under `prefix` into `folder` (created), by name; the local files."""
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    copies = []
+    for info in store.list(prefix):
+        name = info.key[len(prefix):]
+        if not name or "/" in name:
+            continue
+        target = folder / name
+        with target.open("wb") as out:
+            for chunk in store.iter_chunks(info.key):
+                out.write(chunk)
+        copies.append(target)
+    return copies

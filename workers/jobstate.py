@@ -24,6 +24,7 @@ from services.domain.states import (
     mark_running,
     succeed_job,
     touch_chunk,
+    touch_stage,
 )
 from services.domain.vocabulary import ACTIVE_STATES, JobKind, JobState
 
@@ -48,6 +49,7 @@ __all__ = [
     "stage_started_at",
     "succeed_job",
     "touch_chunk",
+    "touch_stage",
     "unfinished_chunks",
 ]
 

@@ -12,7 +12,8 @@ the task ids present in the broker (waiting in a queue, or delivered and not yet
 2. a queued render chunk of a running job with no message, last sent more than `LENS_RECONCILE_GRACE_S` ago,
    is sent again;
 3. a queued job (dispatched, never started) whose entry task is missing is sent again;
-4. a running job whose current stage is queued (a pipeline's next stage) and whose stage task is missing gets it;
+4. a running job whose current stage is queued (a pipeline's next stage, or a stage requeued by 6.) and whose stage
+   task is missing gets it;
 5. a running render stage whose plan is missing (no ledger yet) or whose finaliser is missing (every chunk
    succeeded) gets that task again.
 
@@ -20,9 +21,17 @@ Each re-send is claimed first by a conditional UPDATE (the row still stale), so 
 every worker consuming `cpu`) send a lost message once; a duplicate that slips through is harmless, because
 tasks are idempotent and a chunk has one owner at a time (`services.domain.states.claim_chunk`).
 
-Not reconciled: a running stage other than rendering (NeRF-W training, virtual cameras, CoordiNet) with no
-message. Its worker may still be running it after a broker restart; a killed one is redelivered by the broker
-after the visibility timeout.
+6. a running stage other than rendering (NeRF-W training, the poses plan, CoordiNet training, a scene's
+   validation) whose lease lapsed (no heartbeat for `LENS_STAGE_LEASE_S`: its worker was killed or lost) goes back
+   to queued and its task is sent again, where NeRF-W and CoordiNet training resume from their last checkpoint
+   (`workers.resume`); once the stage was started `LENS_CHUNK_MAX_ATTEMPTS` times it fails its job instead
+   (`worker_lost`, naming the stage and the cap). The render stage is leased chunk by chunk (1.);
+7. a running stage past its wall-time limit (`LENS_STAGE_WALL_TIME_S`, `LENS_STAGE_WALL_TIME_LIMITS`) by more than
+   a lease fails its job with `wall_time_exceeded` (its worker stops by itself at the limit when it can; this
+   catches one that cannot, and a render stage, whose chunks do not check the limit).
+
+A running stage whose worker is alive but which has no message (a broker restart) is not re-sent: its lease is
+renewed, and the worker finishes it.
 
 Runs inside every `lens worker` that consumes `cpu` (`ReconcilerStep`, every `LENS_RECONCILE_INTERVAL_S`), or
 alone: `python -m workers.reconciler [--once] [--interval S]`.
@@ -54,7 +63,7 @@ from services.db import Database, Job, JobStage, RenderChunk, utcnow
 from services.dispatch import Dispatcher
 from services.domain import states
 from services.domain.stages import ENTRY_TASKS, STAGE_TASKS, Queue, TaskName, stage_task_id
-from services.domain.vocabulary import ErrorReason, JobKind, JobState
+from services.domain.vocabulary import ErrorReason, JobKind, JobState, Stage
 from workers.settings import WorkerSettings, load_worker_settings
 from workers.tasks.render import RENDER_STAGE, chunk_cap_message, chunk_task_id, finalize_task_id
 
@@ -127,10 +136,21 @@ class ReconcileReport:
     """Queued jobs whose entry task was missing."""
     resent_stages: list[str] = field(default_factory=list)
     """Stage openers, render plans and finalisers that were missing."""
+    lost_stages: list[str] = field(default_factory=list)
+    """Running stages whose lease lapsed, sent again (`{job id}:{stage}`)."""
+    failed_stages: list[str] = field(default_factory=list)
+    """Running stages whose lease lapsed at the attempt cap: their job failed (`worker_lost`)."""
+    overdue_stages: list[str] = field(default_factory=list)
+    """Running stages past their wall-time limit: their job failed (`wall_time_exceeded`)."""
 
     @property
     def sent(self) -> int:
-        return len(self.lost_chunks) + len(self.resent_chunks) + len(self.resent_jobs) + len(self.resent_stages)
+        return (len(self.lost_chunks) + len(self.resent_chunks) + len(self.resent_jobs) + len(self.resent_stages)
+                + len(self.lost_stages))
+
+    @property
+    def failed(self) -> int:
+        return len(self.failed_chunks) + len(self.failed_stages) + len(self.overdue_stages)
 
 
 @dataclass(frozen=True)
@@ -143,6 +163,20 @@ class _Chunk:
     worker: str | None
     heartbeat_at: datetime | None
     job_state: str
+    priority: int
+
+
+@dataclass(frozen=True)
+class _Stage:
+    job_id: str
+    kind: str
+    scene_id: str | None
+    name: str
+    worker: str | None
+    heartbeat_at: datetime | None
+    started_at: datetime | None
+    attempts: int
+    """Starts of the job's current stage (`jobs.attempts`)."""
     priority: int
 
 
@@ -181,6 +215,7 @@ class Reconciler:
                 .where(Job.state == JobState.running.value, Job.updated_at < grace_cutoff)
             ).all()
             stage_states = self._stage_states(session, [row.id for row in stale_running_jobs])
+            running_stages = self._running_stages(session)
         present = broker_task_ids(self.redis, self.settings.broker_key_prefix,
                                   unacked_max_age_s=self.settings.reconcile_grace_s, now=now.timestamp())
         for chunk in stale_running:
@@ -193,6 +228,11 @@ class Reconciler:
                 self._resend_entry(job, now, grace_cutoff, report)
         for job in stale_running_jobs:
             self._resend_stage(job, stage_states.get(job.id, {}), present, now, grace_cutoff, report)
+        stage_cutoff = now - timedelta(seconds=self.settings.stage_lease_s)
+        for stage in running_stages:
+            if not self._overdue_stage(stage, now, report) and stage.name != RENDER_STAGE \
+                    and stage.heartbeat_at is not None and stage.heartbeat_at < stage_cutoff:
+                self._lost_stage(stage, now, stage_cutoff, report)
         return report
 
     # ---- reading ---------------------------------------------------------------------------------------------------
@@ -205,6 +245,17 @@ class Reconciler:
             .order_by(RenderChunk.job_id, RenderChunk.index)
         ).all()
         return [_Chunk(*row) for row in rows]
+
+    def _running_stages(self, session: Session) -> list[_Stage]:
+        """Every running stage of a running job."""
+        rows = session.execute(
+            select(JobStage.job_id, Job.kind, Job.scene_id, JobStage.name, JobStage.worker, JobStage.heartbeat_at,
+                   JobStage.started_at, Job.attempts, Job.priority)
+            .join(Job, Job.id == JobStage.job_id)
+            .where(JobStage.state == JobState.running.value, Job.state == JobState.running.value)
+            .order_by(JobStage.job_id, JobStage.position)
+        ).all()
+        return [_Stage(*row) for row in rows]
 
     def _stage_states(self, session: Session, job_ids: list[str]) -> dict[str, dict[str, tuple[str, int, int]]]:
         """Per job: stage name -> (state, ledger rows, unfinished ledger rows)."""
@@ -258,6 +309,51 @@ class Reconciler:
                        task_id, chunk.priority)
             report.lost_chunks.append(task_id)
 
+    def _overdue_stage(self, stage: _Stage, now: datetime, report: ReconcileReport) -> bool:
+        """Fail the job of a stage running a lease past its wall-time limit; whether it did."""
+        limit = self.settings.wall_time_s(stage.name)
+        started_before = now - timedelta(seconds=limit + self.settings.stage_lease_s)
+        if stage.started_at is None or stage.started_at >= started_before:
+            return False
+        ran = (now - stage.started_at).total_seconds()
+        message = (f"stage {stage.name} ran past its wall-time limit of {limit:g} s (LENS_STAGE_WALL_TIME_S, "
+                   f"LENS_STAGE_WALL_TIME_LIMITS): running for {ran:.0f} s")
+        with self.db.session() as session:
+            failed = states.fail_overdue_stage(session, stage.job_id, stage.name, started_before, message, now)
+        if failed:
+            log.error("reconciler: job %s failed: %s", stage.job_id, message)
+            report.overdue_stages.append(f"{stage.job_id}:{stage.name}")
+        return failed
+
+    def _lost_stage(self, stage: _Stage, now: datetime, cutoff: datetime, report: ReconcileReport) -> None:
+        """A running stage whose lease lapsed: back to queued and sent again, or past the cap its job fails."""
+        silent = (now - stage.heartbeat_at).total_seconds()
+        reason = (f"worker {stage.worker} lost: no heartbeat for {silent:.1f} s "
+                  f"(stage lease {self.settings.stage_lease_s:g} s)")
+        name = f"{stage.job_id}:{stage.name}"
+        cap = self.settings.chunk_max_attempts
+        if stage.attempts >= cap:
+            message = (f"stage {stage.name} was started {stage.attempts} times and lost its worker each time "
+                       f"(cap LENS_CHUNK_MAX_ATTEMPTS = {cap}); last: {reason}")
+            with self.db.session() as session:
+                if states.end_lost_stage(session, stage.job_id, stage.name, JobState.failed, cutoff, now, reason):
+                    states.fail_job(session, stage.job_id, stage.name, ErrorReason.worker_lost, message, now)
+                    report.failed_stages.append(name)
+                    log.error("reconciler: job %s failed: %s", stage.job_id, message)
+            return
+        with self.db.session() as session:
+            requeued = states.end_lost_stage(session, stage.job_id, stage.name, JobState.queued, cutoff, now, reason)
+        if not requeued:
+            return
+        kind = JobKind(stage.kind)
+        task_id = stage_task_id(stage.job_id, stage.name) if kind == JobKind.pipeline else stage.job_id
+        payload: BaseModel = (ValidateScenePayload(job_id=stage.job_id, scene_id=stage.scene_id)
+                              if stage.name == Stage.validate_scene and stage.scene_id else
+                              JobPayload(job_id=stage.job_id))
+        log.warning("reconciler: job %s stage %s: %s; sent again", stage.job_id, stage.name, reason)
+        self._send(STAGE_TASKS[stage.name], payload, task_id, stage.priority)
+        report.lost_stages.append(name)
+
     def _resend_queued_chunk(self, chunk: _Chunk, now: datetime, cutoff: datetime, report: ReconcileReport) -> None:
         task_id = chunk_task_id(chunk.job_id, chunk.index)
         with self.db.session() as session:
@@ -296,7 +392,8 @@ class Reconciler:
         opener_id = stage_task_id(job.id, stage) if pipeline else job.id
         task: TaskName | None = None
         task_id = opener_id
-        if state == JobState.queued.value and pipeline:
+        if state == JobState.queued.value and stage != Stage.validate_scene:  # a pipeline's next stage, or a stage
+            # requeued after its lease lapsed (a validation's needs its scene id: 6. sends it)
             task = STAGE_TASKS[stage]
         elif state == JobState.running.value and stage == RENDER_STAGE:
             if chunks == 0:
@@ -339,7 +436,7 @@ class ReconcilerLoop:
                 except Exception as exc:  # the broker or the database is down: next tick
                     log.warning("reconciler: pass failed: %s: %s", type(exc).__name__, exc)
                     continue
-                if report.sent or report.failed_chunks or report.orphaned_chunks:
+                if report.sent or report.failed or report.orphaned_chunks:
                     log.info("reconciler: %s", json.dumps(asdict(report)))
         finally:
             reconciler.close()

@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field, model_validator
+from pydantic import Field, PositiveFloat, model_validator
 
+from services.domain.vocabulary import Stage
 from services.settings import Settings
 
 
@@ -19,7 +20,8 @@ class WorkerSettings(Settings):
     visibility_timeout_s: int = Field(6 * 3600, ge=60)
     """Seconds before Redis hands an unacknowledged task to another worker; well above the longest chunk."""
     chunk_max_attempts: int = Field(3, ge=1, le=100)
-    """A render chunk started this many times without finishing fails its job, naming the chunk."""
+    """A render chunk started this many times without finishing fails its job, naming the chunk; so does a stage
+    whose lease lapsed (its worker lost) after it was started this many times (`jobs.attempts`)."""
     task_max_retries: int = Field(3, ge=0, le=100)
     """Retries of a task after a transient error (storage or database unreachable) before its job fails."""
     retry_delay_s: float = Field(2.0, ge=0)
@@ -48,6 +50,23 @@ class WorkerSettings(Settings):
     chunk_lease_s: float = Field(120.0, gt=0)
     """Lease of a claimed render chunk, seconds. Its worker renews it every quarter of this while the process
     lives (`workers.leases`); a chunk whose lease expired lost its worker, and the reconciler hands it on."""
+    stage_lease_s: float = Field(120.0, gt=0)
+    """Lease of a running stage (NeRF-W training, the poses plan, CoordiNet training, a render plan, a scene's
+    validation), seconds: its worker renews it every quarter of this while the process lives (`workers.leases`);
+    a stage whose lease lapsed lost its worker, and the reconciler sends it again (up to `chunk_max_attempts`
+    starts), where NeRF-W and CoordiNet training resume from their last periodic checkpoint."""
+    stage_wall_time_s: float = Field(24 * 3600.0, gt=0)
+    """Wall-time limit of every stage, seconds, counted from the stage's first start (re-sends included): a stage
+    still running past it fails its job with `wall_time_exceeded`. The worker stops at its next cancellation
+    check; the reconciler fails a stage that is still running a lease after its limit."""
+    stage_wall_time_limits: dict[Stage, PositiveFloat] = Field(default_factory=dict)
+    """Per-stage wall-time limits overriding `stage_wall_time_s`, seconds, as JSON:
+    `LENS_STAGE_WALL_TIME_LIMITS='{"nerf_train": 86400, "poses": 3600}'` (keys: the stage names)."""
+    nerf_checkpoint_every: int = Field(1000, ge=1)
+    """NeRF-W training steps between two resume checkpoints, which the worker stores under
+    `jobs/{id}/resume/nerf_train/` (a re-sent stage continues from the last one; removed once the stage is done)."""
+    regressor_checkpoint_every: int = Field(1, ge=1)
+    """CoordiNet epochs between two resume checkpoints (`jobs/{id}/resume/train_regressor/`, as for NeRF-W)."""
     reconcile_interval_s: float = Field(30.0, ge=0)
     """How often the reconciler in each worker consuming `cpu` re-sends lost work, seconds; 0 turns it off."""
     reconcile_grace_s: float = Field(30.0, ge=0)
@@ -74,6 +93,10 @@ class WorkerSettings(Settings):
                 raise ValueError("LENS_CHUNK_HOOK: test hooks are for tests; they are refused unless "
                                  "LENS_ENV=development")
         return self
+
+    def wall_time_s(self, stage: Stage | str) -> float:
+        """The wall-time limit of `stage`, seconds: its own in `stage_wall_time_limits`, else `stage_wall_time_s`."""
+        return self.stage_wall_time_limits.get(Stage(stage), self.stage_wall_time_s)
 
     @property
     def resolved_cache_dir(self) -> Path:

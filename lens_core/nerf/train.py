@@ -235,13 +235,15 @@ class Trainer:
 
     # ---- the loop -----------------------------------------------------------------------
     def fit(self, final_eval: bool = True, on_step: Callable[[int, float], None] | None = None,
-            should_stop: StopFn | None = None) -> TrainResult:
+            should_stop: StopFn | None = None,
+            on_checkpoint: Callable[[int, Path], None] | None = None) -> TrainResult:
         """Train, checkpoint and evaluate as configured; returns a summary.
 
         final_eval=False skips the held-out evaluation at the end (result.eval is then None). on_step(step,
         elapsed_s) after every step (progress reports). should_stop() before every step and every evaluated
         view: True ends the run there (result.stopped; no final evaluation, the checkpoint is still written, so
-        a resume continues from the steps done).
+        a resume continues from the steps done). on_checkpoint(step, folder) after every periodic checkpoint
+        (every `train.checkpoint_every` steps; not the final one), e.g. to copy it where a resume finds it.
         """
         tc = self.config.train
         start_rays, session_time, stopped = self.rays_trained, 0.0, False
@@ -266,8 +268,11 @@ class Trainer:
                 except Stopped:
                     stopped = True
                     break
-            if self.out is not None and tc.checkpoint_every and self.step % tc.checkpoint_every == 0:
-                self.save()
+            if self.out is not None and tc.checkpoint_every and self.step % tc.checkpoint_every == 0 \
+                    and self.step < tc.iterations:
+                folder = self.save()
+                if on_checkpoint is not None:
+                    on_checkpoint(self.step, folder)
         bar.close()
         result = None
         if final_eval and not stopped:

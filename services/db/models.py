@@ -178,6 +178,11 @@ class JobStage(Base):
     started_at: Mapped[datetime | None] = mapped_column(default=None)
     finished_at: Mapped[datetime | None] = mapped_column(default=None)
     error_message: Mapped[str | None] = mapped_column(Text, default=None)
+    worker: Mapped[str | None] = mapped_column(String(255), default=None)
+    """The worker process that started the stage last (None before it started, or once it was handed on)."""
+    heartbeat_at: Mapped[datetime | None] = mapped_column(default=None)
+    """The stage's lease: set when it starts and renewed by its worker while the task runs (`workers.leases`). A
+    running stage whose heartbeat is older than `LENS_STAGE_LEASE_S` lost its worker (the reconciler re-sends it)."""
 
     job: Mapped[Job] = relationship(back_populates="stages")
 

@@ -9,6 +9,7 @@ returns False. Functions take an open session; the caller commits.
     job, stage   queued --start--> running --succeed--> succeeded
                  queued | running --fail--> failed,  --cancel--> cancelled
                  running --start--> running (a retry or a redelivery: one more attempt)
+    stage        running --requeue--> queued (its lease lapsed: its worker is lost; the reconciler sends it again)
     chunk        queued --claim--> running (running too, once its worker is lost) --succeed--> succeeded
                  running --fail--> failed,  --requeue--> queued (its retry),  queued | running --cancel--> cancelled
 """
@@ -66,8 +67,9 @@ STAGE_TRANSITIONS = _table({
     Transition.succeed: ((running,), succeeded),
     Transition.fail: ((queued, running), failed),
     Transition.cancel: ((queued, running), cancelled),
+    Transition.requeue: ((running,), queued),
 })
-"""A stage's transitions (`job_stages`)."""
+"""A stage's transitions (`job_stages`). Requeueing a running stage also needs its lease lapsed."""
 CHUNK_TRANSITIONS = _table({
     Transition.claim: ((queued, running), running),
     Transition.succeed: ((running,), succeeded),
@@ -103,21 +105,23 @@ def _complete(done, total):
 # ---- jobs and stages ---------------------------------------------------------------------------------------------
 
 
-def _move_stage(session: Session, job_id: str, stage: str, transition: Transition, **values: Any) -> bool:
-    """The guarded UPDATE of the job's stage named `stage` along `transition`; False when it was in no source
-    state of the transition (nothing written)."""
+def _move_stage(session: Session, job_id: str, stage: str, transition: Transition, *conditions,
+                **values: Any) -> bool:
+    """The guarded UPDATE of the job's stage named `stage` along `transition` (and `conditions`, when given); False
+    when it was in no source state of the transition (nothing written)."""
     result = session.execute(
         update(JobStage)
         .where(JobStage.job_id == job_id, JobStage.name == stage,
-               JobStage.state.in_(_sources(STAGE_TRANSITIONS, transition)))
+               JobStage.state.in_(_sources(STAGE_TRANSITIONS, transition)), *conditions)
         .values(**values)
     )
     return result.rowcount > 0
 
 
-def mark_running(session: Session, job_id: str, stage: str | None, now: datetime) -> bool:
+def mark_running(session: Session, job_id: str, stage: str | None, now: datetime, worker: str | None = None) -> bool:
     """start: job (and `stage`) running, one more start of its current stage (`Job.attempts`: above 1 means a
-    retry or a redelivery); False when the job already finished or was cancelled."""
+    retry or a redelivery); the stage's lease starts (its `worker`, its heartbeat now). False when the job already
+    finished or was cancelled."""
     values: dict[str, Any] = {
         "state": running,
         "started_at": func.coalesce(Job.started_at, _time(now)),
@@ -133,7 +137,7 @@ def mark_running(session: Session, job_id: str, stage: str | None, now: datetime
         return False
     if stage is not None:
         _move_stage(session, job_id, stage, Transition.start, state=running,
-                    started_at=func.coalesce(JobStage.started_at, _time(now)))
+                    started_at=func.coalesce(JobStage.started_at, _time(now)), worker=worker, heartbeat_at=now)
     return True
 
 
@@ -211,6 +215,44 @@ def cancel_job(session: Session, job_id: str, now: datetime, reason: ErrorReason
         return False
     _end_stages_and_chunks(session, job_id, now)
     return True
+
+
+def touch_stage(session: Session, job_id: str, stage: str, worker: str, now: datetime) -> bool:
+    """Renew `worker`'s lease on the running `stage`; False when the stage is no longer its own (it ended, or the
+    reconciler handed it on after its lease lapsed)."""
+    result = session.execute(
+        update(JobStage)
+        .where(JobStage.job_id == job_id, JobStage.name == stage, JobStage.worker == worker,
+               JobStage.state == running)
+        .values(heartbeat_at=now)
+    )
+    return result.rowcount == 1
+
+
+def end_lost_stage(session: Session, job_id: str, stage: str, state: JobState, cutoff: datetime, now: datetime,
+                   error: str) -> bool:
+    """The reconciler's move of a running stage whose heartbeat is older than `cutoff` (its worker is lost): back to
+    queued (`state` queued: requeue, to be sent again) or failed (past the attempt cap; the caller then fails the
+    job), `error` saying why. A stage with no heartbeat (started before stages had leases) is left alone. Only one of
+    several reconcilers wins it (the row must still be stale)."""
+    transition = Transition.requeue if JobState(state) == queued else Transition.fail
+    values: dict[str, Any] = {"state": STAGE_TRANSITIONS[transition].target, "heartbeat_at": now,
+                              "error_message": error, "worker": None}
+    if transition == Transition.fail:
+        values["finished_at"] = now
+    return _move_stage(session, job_id, stage, transition, JobStage.state == running,
+                       JobStage.heartbeat_at.is_not(None), JobStage.heartbeat_at < _time(cutoff), **values)
+
+
+def fail_overdue_stage(session: Session, job_id: str, stage: str, started_before: datetime, message: str,
+                       now: datetime) -> bool:
+    """fail: the job's running `stage` started before `started_before` (it is past its wall-time limit), so it and
+    the job fail with `wall_time_exceeded`; False when the stage is no longer running or started later."""
+    if not _move_stage(session, job_id, stage, Transition.fail, JobStage.state == running,
+                       JobStage.started_at < _time(started_before),
+                       state=failed, finished_at=now, error_message=message):
+        return False
+    return fail_job(session, job_id, stage, ErrorReason.wall_time_exceeded, message, now)
 
 
 def record_dispatch_failure(session: Session, job_id: str, message: str, final: bool, now: datetime) -> None:

@@ -93,6 +93,8 @@ class ErrorReason(Vocabulary):
     """The broker stayed unreachable through every retry."""
     worker_lost = "worker_lost"
     """The worker running the job was lost (killed or disconnected) and the work could not be handed on."""
+    wall_time_exceeded = "wall_time_exceeded"
+    """A stage ran longer than its wall-time limit (`LENS_STAGE_WALL_TIME_S`, `LENS_STAGE_WALL_TIME_LIMITS`)."""
     worker_error = "worker_error"
     """An unexpected error in the worker (its log has the traceback)."""
     scene_deleted = "scene_deleted"

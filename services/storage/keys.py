@@ -15,6 +15,8 @@ jobs/{job_id}/regressor/{name}             CoordiNet weights
 jobs/{job_id}/metrics.json                 regressor metrics
 jobs/{job_id}/plots/{name}                 plots
 jobs/{job_id}/manifest.json                every artifact of the job, written last
+jobs/{job_id}/resume/{stage}/{name}        a stage's last periodic checkpoint (NeRF-W, CoordiNet), which a re-sent
+                                           stage resumes from; removed when the stage ends
 """
 
 from __future__ import annotations
@@ -123,6 +125,11 @@ def dataset_manifest_key(job_id: str) -> str:
 
 def regressor_key(job_id: str, name: str = "model.safetensors") -> str:
     return f"{job_prefix(job_id)}regressor/{_id(name)}"
+
+
+def resume_prefix(job_id: str, stage: str) -> str:
+    """Folder of the stage's resume checkpoint (its files are stored under it by name, metadata last)."""
+    return f"{job_prefix(job_id)}resume/{_id(stage)}/"
 
 
 def metrics_key(job_id: str) -> str:

@@ -15,6 +15,8 @@ from sqlalchemy import create_engine, inspect, select, text
 from services.db import Base, Database, Job, JobStage, RenderChunk, SchemaTooNewError, downgrade, head_revision, utcnow
 from services.db.session import SchemaNotCurrentError, check_current, migrate
 
+HEAD = head_revision()
+"""The newest revision (each migration added moves it; the tests below hold at any head)."""
 TABLES = {"alembic_version", "api_keys", "scenes", "jobs", "job_stages", "render_chunks"}
 
 
@@ -30,7 +32,7 @@ def database_url(request, tmp_path):
 
 def test_schema_is_created_then_left_alone(database_url):
     db = Database(database_url)
-    assert db.migrate() == head_revision() == "0001"
+    assert db.migrate() == HEAD
     assert TABLES <= set(inspect(db.engine).get_table_names())
     # Several API processes starting at once (Alembic's context is per process): each ends at the head.
     starts = [
@@ -41,19 +43,19 @@ def test_schema_is_created_then_left_alone(database_url):
         )
         for _ in range(4)
     ]
-    assert [start.communicate(timeout=120)[0].strip() for start in starts] == ["0001"] * 4
+    assert [start.communicate(timeout=120)[0].strip() for start in starts] == [HEAD] * 4
     with db.engine.connect() as connection:
-        assert connection.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == ["0001"]
+        assert connection.execute(text("SELECT version_num FROM alembic_version")).scalars().all() == [HEAD]
     db.dispose()
 
 
 def test_upgrade_to_head_and_back_to_base(database_url):
     db = Database(database_url)
-    assert db.migrate() == "0001"
+    assert db.migrate() == HEAD
     assert downgrade(db.engine, "base") is None
     # Back at base only Alembic's bookkeeping table is left; then up again to a working store.
     assert set(inspect(db.engine).get_table_names()) == {"alembic_version"}
-    assert db.migrate() == "0001"
+    assert db.migrate() == HEAD
     with db.session() as session:
         session.add(Job(kind="render", request={}, request_hash="h"))
     db.dispose()
@@ -74,7 +76,7 @@ def test_a_newer_database_is_refused_and_a_behind_one_named(database_url):
     db = Database(database_url)
     assert check_current_raises(db, SchemaNotCurrentError, "run `lens admin migrate`")
     db.migrate()
-    assert check_current(db.engine) == "0001"
+    assert check_current(db.engine) == HEAD
     with db.engine.begin() as connection:  # as if newer code had migrated it
         connection.execute(text("UPDATE alembic_version SET version_num = '0999'"))
     with pytest.raises(SchemaTooNewError, match="revision 0999 is not one this code knows"):
@@ -101,7 +103,7 @@ def test_a_database_of_the_hand_written_steps_is_adopted(database_url):
                 "VALUES ('k1', 'ops', 'lens_ab', 'h', CURRENT_TIMESTAMP)"
             )
         )
-    assert migrate(engine) == "0001"
+    assert migrate(engine) == HEAD
     tables = set(inspect(engine).get_table_names())
     assert "lens_schema" not in tables and TABLES <= tables
     with engine.connect() as connection:  # the data survived the adoption
@@ -117,8 +119,8 @@ def test_lens_admin_migrate_command(tmp_path):
         return subprocess.run([*lens, *args], env=env, capture_output=True, text=True, timeout=120)
 
     behind = run("current")
-    assert behind.returncode == 1 and "database: none (empty)" in behind.stdout and "code:     0001" in behind.stdout
-    assert run().stdout.strip() == "job store schema at revision 0001"
+    assert behind.returncode == 1 and "database: none (empty)" in behind.stdout and f"code:     {HEAD}" in behind.stdout
+    assert run().stdout.strip() == f"job store schema at revision {HEAD}"
     assert run("current").returncode == 0
     down = run("downgrade", "base")
     assert down.returncode == 0 and "base (empty)" in down.stdout
@@ -163,5 +165,5 @@ def test_an_api_told_not_to_migrate_refuses_a_schema_that_is_behind(tmp_path):
     started = subprocess.run(uvicorn, env=env, capture_output=True, text=True, timeout=120)
     # uvicorn reports the failed lifespan and exits 3; the reason names the revisions and the command to run.
     assert started.returncode != 0
-    reason = "job store schema is at revision none (empty), this code needs 0001: run `lens admin migrate`"
+    reason = f"job store schema is at revision none (empty), this code needs {HEAD}: run `lens admin migrate`"
     assert reason in started.stderr

@@ -6,9 +6,10 @@ from __future__ import annotations
 from datetime import timedelta
 
 import pytest
+from sqlalchemy import select
 from sqlalchemy.exc import StatementError
 
-from services.db import Job, utcnow
+from services.db import Job, JobStage, utcnow
 from services.domain import states
 from services.domain.states import CHUNK_TRANSITIONS, JOB_TRANSITIONS, STAGE_TRANSITIONS, Transition
 from services.domain.vocabulary import ErrorReason, JobKind, JobState, Stage
@@ -31,8 +32,8 @@ def _job_transition(session, job_id: str, transition: Transition) -> bool:
 
 
 def test_the_tables_name_each_transition_once_and_nothing_leaves_a_terminal_state():
-    assert set(JOB_TRANSITIONS) == set(STAGE_TRANSITIONS) == {Transition.start, Transition.succeed, Transition.fail,
-                                                              Transition.cancel}
+    assert set(JOB_TRANSITIONS) == {Transition.start, Transition.succeed, Transition.fail, Transition.cancel}
+    assert set(STAGE_TRANSITIONS) == set(JOB_TRANSITIONS) | {Transition.requeue}  # a stage whose lease lapsed
     assert set(CHUNK_TRANSITIONS) == {Transition.claim, Transition.succeed, Transition.fail, Transition.cancel,
                                       Transition.requeue}
     for table in (JOB_TRANSITIONS, STAGE_TRANSITIONS, CHUNK_TRANSITIONS):
@@ -152,3 +153,91 @@ def test_a_word_outside_the_vocabulary_is_refused_by_the_column(store):
             session.get(Job, job_id).state = "exploded"
     with store.db.session() as session:
         assert session.get(Job, job_id).state is JobState.queued  # read back as the enum
+
+
+def _stage(store, job_id: str) -> JobStage:
+    with store.db.session() as session:
+        stage = session.scalars(select(JobStage).where(JobStage.job_id == job_id)).one()
+        session.expunge(stage)
+        return stage
+
+
+def _age_stage(store, job_id: str, heartbeat_age_s: float, started_age_s: float | None = None) -> None:
+    """Back-date the stage's heartbeat (and start): a test stand-in for a worker gone silent that long."""
+    with store.db.session() as session:
+        stage = session.scalars(select(JobStage).where(JobStage.job_id == job_id)).one()
+        stage.heartbeat_at = utcnow() - timedelta(seconds=heartbeat_age_s)
+        if started_age_s is not None:
+            stage.started_at = utcnow() - timedelta(seconds=started_age_s)
+
+
+def test_a_started_stage_holds_a_lease_only_its_worker_renews(store):
+    job_id = store.add_job(JobKind.nerf_train, JobState.queued)
+    with store.db.session() as session:
+        assert states.mark_running(session, job_id, Stage.nerf_train, utcnow(), worker="w1")
+    started = _stage(store, job_id)
+    assert (started.state, started.worker) == (JobState.running, "w1") and started.heartbeat_at is not None
+    _age_stage(store, job_id, 30.0)
+    with store.db.session() as session:
+        assert not states.touch_stage(session, job_id, Stage.nerf_train, "w2", utcnow())  # not w2's lease
+        assert states.touch_stage(session, job_id, Stage.nerf_train, "w1", utcnow())
+    assert (utcnow() - _stage(store, job_id).heartbeat_at).total_seconds() < 5  # renewed: 30 s old before
+    with store.db.session() as session:
+        assert states.cancel_job(session, job_id, utcnow())
+        assert not states.touch_stage(session, job_id, Stage.nerf_train, "w1", utcnow())  # the stage ended
+
+
+@pytest.mark.parametrize("target", [JobState.queued, JobState.failed])
+def test_the_reconciler_moves_a_stage_whose_lease_lapsed_once(store, target):
+    job_id = store.add_job(JobKind.nerf_train, JobState.queued)
+    with store.db.session() as session:
+        assert states.mark_running(session, job_id, Stage.nerf_train, utcnow(), worker="w1")
+    now = utcnow()
+    cutoff = now - timedelta(seconds=60)  # lease 60 s
+    _age_stage(store, job_id, 30.0)  # 30 s old: the lease holds, nothing moves
+    before = store.rows(job_id)
+    with store.db.session() as session:
+        assert not states.end_lost_stage(session, job_id, Stage.nerf_train, target, cutoff, now, "lost")
+    assert store.rows(job_id) == before
+    _age_stage(store, job_id, 120.0)  # 120 s > the 60 s lease: its worker is lost
+    with store.db.session() as session:
+        assert states.end_lost_stage(session, job_id, Stage.nerf_train, target, cutoff, now, "worker w1 lost")
+    moved = store.rows(job_id)
+    with store.db.session() as session:  # a second reconciler: the heartbeat is fresh now, or the stage ended
+        assert not states.end_lost_stage(session, job_id, Stage.nerf_train, target, cutoff, now, "worker w1 lost")
+    assert store.rows(job_id) == moved
+    stage = _stage(store, job_id)
+    assert (stage.state, stage.worker, stage.error_message) == (target, None, "worker w1 lost")
+    if target == JobState.queued:  # sent again: the next start is one more attempt of the job's stage
+        with store.db.session() as session:
+            assert states.mark_running(session, job_id, Stage.nerf_train, utcnow(), worker="w2")
+            assert session.get(Job, job_id).attempts == 2
+        assert _stage(store, job_id).worker == "w2"
+
+
+def test_a_stage_without_a_heartbeat_is_not_taken_for_lost(store):
+    job_id = store.add_job(JobKind.nerf_train, JobState.running)  # running from before stages had leases
+    now = utcnow()
+    before = store.rows(job_id)
+    with store.db.session() as session:
+        assert not states.end_lost_stage(session, job_id, Stage.nerf_train, JobState.queued, now, now, "lost")
+    assert store.rows(job_id) == before
+
+
+def test_a_stage_past_its_wall_time_fails_its_job_with_that_reason(store):
+    job_id = store.add_job(JobKind.nerf_train, JobState.queued)
+    with store.db.session() as session:
+        assert states.mark_running(session, job_id, Stage.nerf_train, utcnow(), worker="w1")
+    _age_stage(store, job_id, 1.0, started_age_s=100.0)  # started 100 s ago
+    now = utcnow()
+    with store.db.session() as session:  # a 200 s limit: started 100 s ago is within it
+        assert not states.fail_overdue_stage(session, job_id, Stage.nerf_train, now - timedelta(seconds=200),
+                                             "too long", now)
+    with store.db.session() as session:  # a 50 s limit: 100 s is past it
+        assert states.fail_overdue_stage(session, job_id, Stage.nerf_train, now - timedelta(seconds=50),
+                                         "stage nerf_train ran past its wall-time limit of 50 s", now)
+    assert store.states(job_id)[:2] == (JobState.failed, [JobState.failed])
+    with store.db.session() as session:
+        job = session.get(Job, job_id)
+        assert job.error_reason == ErrorReason.wall_time_exceeded
+        assert job.error_message == "stage nerf_train ran past its wall-time limit of 50 s"

@@ -16,7 +16,7 @@ from sqlalchemy import create_engine, inspect, select, text, update
 
 from services.contracts import JobKind, JobPayload, JobState, TaskName
 from services.db import Database, Job, JobStage, RenderChunk, utcnow
-from services.db.session import migrate
+from services.db.session import head_revision, migrate
 from services.dispatch import Dispatcher
 from workers import jobstate
 from workers.reconciler import Reconciler, broker_task_ids, queue_keys
@@ -258,8 +258,12 @@ def test_a_version_1_job_store_gains_the_chunk_lease(tmp_path):
                                 "INTEGER, first_pose INTEGER, pose_count INTEGER, state VARCHAR(16), attempts "
                                 "INTEGER, worker VARCHAR(255), started_at DATETIME, finished_at DATETIME, "
                                 "error_message TEXT)"))
-    assert migrate(engine) == "0001"
+        connection.execute(text("CREATE TABLE job_stages (id INTEGER PRIMARY KEY, job_id VARCHAR(36), position "
+                                "INTEGER, name VARCHAR(64), state VARCHAR(16), progress_done BIGINT, progress_total "
+                                "BIGINT, started_at DATETIME, finished_at DATETIME, error_message TEXT)"))
+    assert migrate(engine) == head_revision()  # stamped at the baseline 0001, then upgraded past it
     assert "heartbeat_at" in {column["name"] for column in inspect(engine).get_columns("render_chunks")}
+    assert {"worker", "heartbeat_at"} <= {column["name"] for column in inspect(engine).get_columns("job_stages")}
     engine.dispose()
 
 
@@ -277,3 +281,79 @@ def test_the_reconciler_runs_alone_as_a_command(settings, db, redis_server):
     assert result.returncode == 0, result.stderr
     assert json.loads(result.stdout.strip().splitlines()[-1])["resent_chunks"] == [chunk_task_id(job_id, 0)]
     assert [task_id for _, task_id, _ in messages(redis_server)] == [chunk_task_id(job_id, 0)]
+
+
+def started_stage(db, kind: JobKind, stages: tuple[str, ...], worker: str, at, attempts: int = 1) -> str:
+    """A job whose first stage `worker` started at `at` (its lease from then), started `attempts` times so far."""
+    from services.domain import states
+
+    job_id = add_job(db, kind, stages)
+    with db.session() as session:
+        assert states.mark_running(session, job_id, stages[0], at, worker)
+        session.execute(update(Job).where(Job.id == job_id).values(attempts=attempts))
+    return job_id
+
+
+def stage_row(db, job_id: str) -> JobStage:
+    with db.session() as session:
+        stage = session.scalars(select(JobStage).where(JobStage.job_id == job_id).order_by(JobStage.position)).first()
+        session.expunge(stage)
+        return stage
+
+
+def test_a_stage_whose_lease_lapsed_is_sent_again_or_fails_its_job_at_the_cap(settings, db, redis_server):
+    reconciler = Reconciler(settings.model_copy(update={"stage_lease_s": LEASE_S}))
+    now = utcnow()
+    pipeline_stages = ("nerf_train", "poses", "render", "train_regressor")
+    lost = started_stage(db, JobKind.nerf_train, ("nerf_train",), "gpu0@host/10", now)
+    alive = started_stage(db, JobKind.nerf_train, ("nerf_train",), "gpu1@host/11", now)
+    capped = started_stage(db, JobKind.pipeline, pipeline_stages, "gpu2@host/12", now, attempts=CAP)
+    later = now + timedelta(seconds=LEASE_S + 1)
+    with db.session() as session:  # gpu1 is alive: it renewed its lease just now
+        assert jobstate.touch_stage(session, alive, "nerf_train", "gpu1@host/11", later)
+    try:
+        report = reconciler.run_once(now=later)
+        assert report.lost_stages == [f"{lost}:nerf_train"] and report.failed_stages == [f"{capped}:nerf_train"]
+        # 11 s since gpu0 started the stage, with a 10 s lease: back to queued and sent again, under the job's id.
+        stage = stage_row(db, lost)
+        assert (stage.state, stage.worker) == ("queued", None)
+        assert stage.error_message == "worker gpu0@host/10 lost: no heartbeat for 11.0 s (stage lease 10 s)"
+        assert [(name, task_id) for name, task_id, _ in messages(redis_server)] == [("lens.nerf_train", lost)]
+        assert stage_row(db, alive).state == "running"
+        with db.session() as session:
+            job = session.get(Job, capped)
+            assert (job.state, job.error_reason) == ("failed", "worker_lost")
+            assert job.error_message == (
+                "stage nerf_train was started 3 times and lost its worker each time (cap LENS_CHUNK_MAX_ATTEMPTS = 3); "
+                "last: worker gpu2@host/12 lost: no heartbeat for 11.0 s (stage lease 10 s)")
+            assert [s.state for s in job.stages] == ["failed", "cancelled", "cancelled", "cancelled"]
+        # The next pass: the re-sent stage is queued with its message in the broker, nothing is sent twice.
+        assert reconciler.run_once(now=later + timedelta(seconds=1)).sent == 0
+    finally:
+        reconciler.close()
+
+
+def test_a_stage_past_its_wall_time_limit_fails_its_job_with_that_reason(settings, db, redis_server):
+    from services.domain.vocabulary import Stage
+
+    reconciler = Reconciler(settings.model_copy(update={
+        "stage_lease_s": LEASE_S, "stage_wall_time_s": 1000.0, "stage_wall_time_limits": {Stage.poses: 100.0}}))
+    now = utcnow()
+    poses = started_stage(db, JobKind.poses, ("poses",), "cpu0@host/10", now)
+    nerf = started_stage(db, JobKind.nerf_train, ("nerf_train",), "gpu0@host/11", now)
+    # 111 s later: poses is past its 100 s limit by more than its 10 s lease; nerf_train is within its 1000 s.
+    later = now + timedelta(seconds=100 + LEASE_S + 1)
+    with db.session() as session:  # both workers are alive
+        assert jobstate.touch_stage(session, poses, "poses", "cpu0@host/10", later)
+        assert jobstate.touch_stage(session, nerf, "nerf_train", "gpu0@host/11", later)
+    try:
+        report = reconciler.run_once(now=later)
+        assert report.overdue_stages == [f"{poses}:poses"] and report.sent == 0
+        with db.session() as session:
+            job = session.get(Job, poses)
+            assert (job.state, job.error_reason, job.stages[0].state) == ("failed", "wall_time_exceeded", "failed")
+            assert job.error_message == ("stage poses ran past its wall-time limit of 100 s (LENS_STAGE_WALL_TIME_S, "
+                                         "LENS_STAGE_WALL_TIME_LIMITS): running for 111 s")
+            assert session.get(Job, nerf).state == "running"
+    finally:
+        reconciler.close()

@@ -2,7 +2,8 @@
 
 Stores the pose query under `jobs/{id}/poses.json`, the rest of the plan (Cambridge pose file, density volume,
 summary) under `jobs/{id}/lens/` and its two figures under `jobs/{id}/plots/`. A cancel stops the plan between
-two chunks of density queries or two candidate grids of the cameras.
+two chunks of density queries or two candidate grids of the cameras; so does the stage's wall-time limit (the job
+then fails with `wall_time_exceeded`).
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ from services.domain.specs import PipelineJob, PosesJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
 from services.storage.keys import lens_output_key, plot_key, poses_key
-from workers.base import JobCancelled, JobContext, JobTask, Outcome
+from workers.base import JobContext, JobTask, Outcome
 from workers.job_requests import checkpoint_location, parse_request, poses_spec
 
 
@@ -50,8 +51,7 @@ def poses(ctx: JobContext) -> Outcome:
             staged = poses_stage(scene, loaded.model, loaded.bounds, config, work, seed=selection.seed,
                                  progress=False, should_stop=ctx.cancel_requested)
         except Stopped as stopped:
-            ctx.info(str(stopped))
-            raise JobCancelled(ctx.job_id) from None
+            ctx.stop(str(stopped))
         plan, files = staged.plan, staged.files
         ctx.check_cancelled()
         pose_query_last = sorted(_plan_keys(ctx.job_id, files).items(), key=lambda item: item[0] == files.pose_query)

@@ -2,7 +2,9 @@
 on the real scene's test split, and store the model (`jobs/{id}/regressor/`: the safetensors checkpoint and its
 ONNX export `regressor.onnx`, lens_core.regress.export, which the API's localize route runs), the metrics
 (`jobs/{id}/metrics.json`) and the error CDF plot (`jobs/{id}/plots/`). Progress is reported per epoch; a
-cancel stops training before the next step."""
+cancel (or the stage's wall-time limit) stops training before the next step. Every
+`LENS_REGRESSOR_CHECKPOINT_EVERY` epochs the checkpoint (weights, AdamW state, epoch counter) is stored as a resume
+checkpoint (`workers.resume`); a stage sent again after its worker was lost continues from that epoch."""
 
 from __future__ import annotations
 
@@ -16,8 +18,9 @@ from services.domain.specs import PipelineJob, TrainRegressorJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
 from services.storage.keys import metrics_key, plot_key, regressor_key
-from workers.base import JobCancelled, JobContext, JobTask, Outcome
+from workers.base import JobContext, JobTask, Outcome, keeps_resume_checkpoint
 from workers.job_requests import parse_request, regressor_spec, synthetic_manifests
+from workers.resume import ResumeCheckpoint
 from workers.trainer.datasets import synthetic_scene
 
 METADATA_FILE = "regress.json"
@@ -72,13 +75,29 @@ def train_regressor(ctx: JobContext) -> Outcome:
     synthetic = [synthetic_scene(ctx.services.files, ctx.store, key) for key in keys]
     frames = sum(len(scene) for scene in synthetic)
     config = regressor_spec(request).to_core(frames, cuda=torch.cuda.is_available())
-    ctx.progress(0, config.train.epochs)
+    every = ctx.settings.regressor_checkpoint_every
+    config = config.replace(train={"checkpoint_every": every})
+    epochs = config.train.epochs
+    resume = ResumeCheckpoint(ctx.store, ctx.job_id, Stage.train_regressor, METADATA_FILE)
+    ctx.progress(0, epochs)
     with ctx.workdir() as work:
-        result = train_regressor_stage(real, synthetic, config, work / "regressor", progress=False, log=ctx.info,
-                                       on_epoch=lambda record: ctx.progress(record.epoch, config.train.epochs),
-                                       should_stop=ctx.cancel_requested)
-        if result.stopped:
-            raise JobCancelled(ctx.job_id)
+        folder = work / "regressor"
+
+        def epoch_done(record) -> None:
+            if record.epoch % every == 0 and record.epoch < epochs:  # end_epoch wrote this epoch's checkpoint
+                resume.save(folder)
+            ctx.progress(record.epoch, epochs)
+
+        try:
+            result = train_regressor_stage(real, synthetic, config, folder, progress=False, log=ctx.info,
+                                           on_epoch=epoch_done, should_stop=ctx.cancel_requested,
+                                           resume=resume.fetch(folder))
+            if result.stopped:
+                ctx.stop()
+        except BaseException as exc:
+            if not keeps_resume_checkpoint(exc):
+                resume.drop()
+            raise
         export_model(ctx, result.folder)
         files = sorted(result.folder.iterdir(), key=lambda path: (path.name == METADATA_FILE, path.name))
         for path in files:
@@ -88,6 +107,7 @@ def train_regressor(ctx: JobContext) -> Outcome:
                 ctx.store.put_file(key, data)
     document = metrics_document(ctx, result, real, keys, frames)
     ctx.store.put_bytes(metrics_key(ctx.job_id), document.to_json(), "application/json")
+    resume.drop()
     ctx.info(f"median {document.median_translation_m} m, {document.median_rotation_deg} deg on "
              f"{document.frames} {document.split} frames")
     return Outcome.stage_done
