@@ -100,36 +100,38 @@ def job_state(session: Session, job_id: str) -> JobState | None:
 
 def set_progress(session: Session, job_id: str, stage: str, done: int, total: int) -> JobState | None:
     """Progress of `stage` and of the job (whatever its state: work that landed after a cancel still counts);
-    the job's state, so the caller sees a cancel in the same transaction."""
+    the job's state, so the caller sees a cancel in the same transaction. The job row is written first, as every
+    transition does (`services.domain.states`): the same lock order, so a cancel and a progress report never
+    deadlock."""
+    state = session.execute(
+        update(Job).where(Job.id == job_id).values(progress_done=done, progress_total=total).returning(Job.state)
+    ).scalar_one_or_none()
     session.execute(
         update(JobStage)
         .where(JobStage.job_id == job_id, JobStage.name == stage)
         .values(progress_done=done, progress_total=total)
     )
-    state = session.execute(
-        update(Job).where(Job.id == job_id).values(progress_done=done, progress_total=total).returning(Job.state)
-    ).scalar_one_or_none()
     return None if state is None else JobState(state)
 
 
 def set_total(session: Session, job_id: str, stage: str, total: int) -> None:
-    """The item count of `stage` (and of the job), keeping what is done."""
+    """The item count of `stage` (and of the job), keeping what is done (the job row first, as in set_progress)."""
+    session.execute(update(Job).where(Job.id == job_id, Job.state.in_(ACTIVE)).values(progress_total=total))
     session.execute(
         update(JobStage).where(JobStage.job_id == job_id, JobStage.name == stage).values(progress_total=total)
     )
-    session.execute(update(Job).where(Job.id == job_id, Job.state.in_(ACTIVE)).values(progress_total=total))
 
 
 def add_progress(session: Session, job_id: str, stage: str, count: int = 1) -> JobState | None:
-    """Add `count` done items to `stage` and to the job; the job's state."""
+    """Add `count` done items to `stage` and to the job (the job row first, as in set_progress); the job's state."""
+    state = session.execute(
+        update(Job).where(Job.id == job_id).values(progress_done=Job.progress_done + count).returning(Job.state)
+    ).scalar_one_or_none()
     session.execute(
         update(JobStage)
         .where(JobStage.job_id == job_id, JobStage.name == stage)
         .values(progress_done=JobStage.progress_done + count)
     )
-    state = session.execute(
-        update(Job).where(Job.id == job_id).values(progress_done=Job.progress_done + count).returning(Job.state)
-    ).scalar_one_or_none()
     return None if state is None else JobState(state)
 
 

@@ -105,6 +105,12 @@ def _complete(done, total):
 # ---- jobs and stages ---------------------------------------------------------------------------------------------
 
 
+def _lock_job(session: Session, job_id: str) -> None:
+    """Lock the job's row before one of its stages' (PostgreSQL; SQLite locks the whole file): every function here
+    that writes both writes the job first, so two of them racing (a cancel and a stage's end) never deadlock."""
+    session.execute(select(Job.id).where(Job.id == job_id).with_for_update())
+
+
 def _move_stage(session: Session, job_id: str, stage: str, transition: Transition, *conditions,
                 **values: Any) -> bool:
     """The guarded UPDATE of the job's stage named `stage` along `transition` (and `conditions`, when given); False
@@ -144,6 +150,7 @@ def mark_running(session: Session, job_id: str, stage: str | None, now: datetime
 def finish_stage(session: Session, job_id: str, stage: str | None, next_stage: str | None, now: datetime) -> bool:
     """succeed `stage` (its progress complete) and move the running job to `next_stage` (whose progress and attempt
     count start from zero); False when another task finished the stage first or the job is no longer running."""
+    _lock_job(session, job_id)
     if stage is not None:
         if not _move_stage(session, job_id, stage, Transition.succeed, state=succeeded, finished_at=now,
                            progress_done=_complete(JobStage.progress_done, JobStage.progress_total)):
@@ -240,6 +247,7 @@ def end_lost_stage(session: Session, job_id: str, stage: str, state: JobState, c
                               "error_message": error, "worker": None}
     if transition == Transition.fail:
         values["finished_at"] = now
+    _lock_job(session, job_id)
     return _move_stage(session, job_id, stage, transition, JobStage.state == running,
                        JobStage.heartbeat_at.is_not(None), JobStage.heartbeat_at < _time(cutoff), **values)
 
@@ -248,6 +256,7 @@ def fail_overdue_stage(session: Session, job_id: str, stage: str, started_before
                        now: datetime) -> bool:
     """fail: the job's running `stage` started before `started_before` (it is past its wall-time limit), so it and
     the job fail with `wall_time_exceeded`; False when the stage is no longer running or started later."""
+    _lock_job(session, job_id)
     if not _move_stage(session, job_id, stage, Transition.fail, JobStage.state == running,
                        JobStage.started_at < _time(started_before),
                        state=failed, finished_at=now, error_message=message):

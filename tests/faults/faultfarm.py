@@ -35,7 +35,11 @@ CHUNK_LEASE_S = 3.0
 RECONCILE_INTERVAL_S = 0.5
 RECONCILE_GRACE_S = 1.5
 CHUNK_MAX_ATTEMPTS = 3
+STAGE_LEASE_S = 6.0
+NERF_CHECKPOINT_EVERY = 8
 WORKER_ENV = {
+    "LENS_STAGE_LEASE_S": str(STAGE_LEASE_S),
+    "LENS_NERF_CHECKPOINT_EVERY": str(NERF_CHECKPOINT_EVERY),
     "LENS_CHUNK_LEASE_S": str(CHUNK_LEASE_S),
     "LENS_RECONCILE_INTERVAL_S": str(RECONCILE_INTERVAL_S),
     "LENS_RECONCILE_GRACE_S": str(RECONCILE_GRACE_S),
@@ -50,7 +54,9 @@ WORKER_ENV = {
 }
 """Worker settings of the fault farm: a chunk whose worker is silent for 3 s (its lease, renewed every 0.75 s) is
 handed on within 0.5 s more. The workers install this folder's fault injection (faultinjection.py) as their chunk
-hook; it does nothing until a test arms `LENS_FAULT_INJECTION`."""
+hook; it does nothing until a test arms `LENS_FAULT_INJECTION`. A stage whose worker is silent for 6 s (its lease)
+is sent again, and NeRF-W training stores a resume checkpoint every 8 steps (about 15 s of the fast preset on the
+toy world under load)."""
 VIEW_WIDTH, VIEW_HEIGHT = 96, 72
 """Render size of the fault tests' views: about 0.1 s per view with the tiny NeRF-W, so a test can stop a
 worker in the middle of a chunk."""

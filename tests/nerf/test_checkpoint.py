@@ -1,6 +1,7 @@
 """Checkpoints: safetensors + JSON round trip, resume, and refusal of anything that needs unpickling."""
 
 import json
+import shutil
 import pickle
 
 import numpy as np
@@ -117,3 +118,36 @@ def test_malicious_pickle_is_refused_and_never_runs(tmp_path):
     with pytest.raises(NerfCheckpointError, match="model.safetensors: not a readable safetensors file"):
         load_checkpoint(disguised)
     assert not marker.exists()
+
+
+def test_a_stage_resumes_from_its_last_periodic_checkpoint(tmp_path, sphere_scene, tiny_config):
+    """What a farm worker does: copy every periodic checkpoint away (to object storage); the worker is killed; the
+    re-sent stage starts from that copy and ends where an uninterrupted run ends."""
+    from lens_core.stage_functions import train_nerf_stage
+
+    straight = Trainer(sphere_scene, tiny_config("marching", iterations=6), device="cpu", progress=False)
+    straight.fit()
+    saved = tmp_path / "stored"
+    seen = []
+
+    def store(step: int, folder) -> None:
+        seen.append(step)
+        shutil.copytree(folder, saved, dirs_exist_ok=True)
+
+    def killed_after_step_4() -> bool:
+        return len(seen) == 2  # the checkpoints of steps 2 and 4 are stored: the worker dies before step 5
+
+    first = train_nerf_stage(sphere_scene, tiny_config("marching", iterations=6, checkpoint_every=2),
+                             tmp_path / "first", device="cpu", should_stop=killed_after_step_4, on_checkpoint=store)
+    # Checkpoints every 2 steps of 6: after steps 2 and 4 (the one at the end is the stage's own, not a periodic one).
+    assert seen == [2, 4] and first.result.stopped and load_checkpoint(saved).step == 4
+    said = []
+    resumed = train_nerf_stage(sphere_scene, tiny_config("marching", iterations=6, checkpoint_every=2), saved,
+                               device="cpu", log=said.append, resume=True, on_checkpoint=store)
+    assert "resumed from step 4 of 6" in said and resumed.result.steps == 6 and not resumed.result.stopped
+    assert seen == [2, 4]  # steps 5 and 6 wrote no periodic checkpoint (6 is the end)
+    for name, value in straight.model.state_dict().items():  # Adam moments and the generator came back too
+        assert torch.equal(value, resumed.trainer.model.state_dict()[name]), name
+    fresh = train_nerf_stage(sphere_scene, tiny_config("marching", iterations=2), tmp_path / "empty", device="cpu",
+                             log=said.append, resume=True)
+    assert fresh.result.steps == 2  # resume with no checkpoint there: a fresh run

@@ -85,3 +85,27 @@ def test_render_cache_drops_the_least_recently_used():
     # a, b loaded; a hit (b is now oldest); c evicts b; b is loaded again and evicts a.
     assert loaded == ["a", "b", "c", "b"] and "a" not in cache and len(cache) == 2
     assert (cache.stats.hits, cache.stats.loads, cache.stats.evictions) == (1, 4, 2)
+
+
+def test_a_running_stage_holds_a_lease_its_keeper_renews_until_the_stage_ends(workers):
+    import time
+
+    from services.domain.states import cancel_job
+    from workers.leases import StageLeaseKeeper
+
+    job_id = workers.add_job(JobKind.nerf_train.value, {}, ("nerf_train",))
+    with workers.db.session() as session:
+        assert jobstate.mark_running(session, job_id, "nerf_train", utcnow(), "gpu1@host/7")
+    started = workers.job(job_id).stages[0].heartbeat_at
+    # A 0.4 s lease is renewed every 0.1 s: after 0.5 s the heartbeat is newer than the start and under 0.4 s old.
+    with StageLeaseKeeper(workers.db, job_id, "nerf_train", "gpu1@host/7", lease_s=0.4) as lease:
+        time.sleep(0.5)
+        renewed = workers.job(job_id).stages[0].heartbeat_at
+        assert renewed > started and (utcnow() - renewed).total_seconds() < 0.4 and not lease.lost.is_set()
+        with workers.db.session() as session:  # the API cancels the job: its stage ends, the lease is not renewed
+            assert cancel_job(session, job_id, utcnow())
+        deadline = time.monotonic() + 5
+        while not lease.lost.is_set() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert lease.lost.is_set()
+    assert workers.job(job_id).stages[0].state == "cancelled"
