@@ -1,8 +1,8 @@
 """Checkpoints: safetensors + JSON round trip, resume, and refusal of anything that needs unpickling."""
 
 import json
-import shutil
 import pickle
+import shutil
 
 import numpy as np
 import pytest
