@@ -1,7 +1,7 @@
 """Cancelling a running `nerf_train` or `poses` job frees its worker within seconds: training asks the job store
 whether the job was cancelled before its next step, the poses stage before every chunk of density queries (at most
 every LENS_CANCEL_CHECK_INTERVAL_S, 1 s); the stage stops and the worker takes the render work that waited behind
-it. Real processes: Redis, PostgreSQL, moto, uvicorn, workers."""
+it; the same holds for a cancel during the camera placement. Real processes: Redis, PostgreSQL, moto, uvicorn, workers."""
 
 from __future__ import annotations
 
@@ -121,5 +121,40 @@ def test_cancelling_a_running_poses_job_frees_the_worker(farm, toy_scene_id):
     assert farm.job(poses_id)["state"] == "cancelled"
     log = worker.log.read_text(errors="replace")[log_start:]
     assert f"job {poses_id} poses: stopped during the density volume (chunk" in log, log[-3000:]
+    assert f"job {poses_id} poses: stopped: the job was cancelled" in log, log[-3000:]
+    assert farm.keys(f"jobs/{poses_id}/") == []
+
+
+def test_cancelling_a_poses_job_during_the_camera_placement_frees_the_worker(farm, toy_scene_id):
+    worker = farm.cpu
+    nerf_id = farm.submit({"kind": "nerf_train", "scene_id": toy_scene_id, "preset": "fast", "steps": 2})
+    assert farm.wait_job(nerf_id, 120)["state"] == "succeeded"
+    # E_max = 10 m makes B+ about 47 x 39 x 20 m (the toy cameras' flat box grown by 10 m on each side), so r_v = 8
+    # gives a density volume of about 19 x 16 x 8 = 2,400 cells (milliseconds). Then a 3d grid of candidate cameras,
+    # refined r_i = 1, 2, ... while fewer than n = 100 survive; none does, since d_max = 1 cm keeps only a candidate
+    # on a training camera (4 at most). Grid i holds about (47/20 i)(39/20 i)(i) = 4.6 i^3 candidates: up to
+    # i = 120 (LENS's cap of 8 million a grid), minutes of KD-tree queries, checked for a cancel before each grid
+    # (grid 50, 575,000 candidates, takes about a second).
+    parameters = {"grid": "3d", "r_v": 8, "t_sigma": 20.0, "d_max_m": 0.01, "d_sigma_m": 1.0, "e_max_m": 10.0,
+                  "theta_deg": 15.0}
+    poses_id = farm.submit({"kind": "poses", "checkpoint": {"job_id": nerf_id}, "parameters": parameters, "n": 100})
+    wait_for(lambda: farm.job(poses_id)["state"] == "running", 60, "poses running", farm)
+    log_start = worker.log.stat().st_size
+    render_id = farm.submit(farm.render_body(views=4, chunk_size=4))
+    time.sleep(4.0)  # the volume is done (milliseconds); the cameras are being placed (grid 60 or so here)
+    assert farm.chunks(render_id) == [] and farm.job(poses_id)["state"] == "running", farm.logs()
+
+    cancelled_at = time.monotonic()
+    response = farm.client.post(f"/v1/jobs/{poses_id}/cancel")
+    assert response.status_code == 200, response.text
+    wait_for(lambda: farm.chunks(render_id), FREE_WITHIN_S, "the render planned after the cancel", farm)
+    freed_s = time.monotonic() - cancelled_at
+    print(f"worker free {freed_s:.2f} s after the cancel")
+    assert freed_s < FREE_WITHIN_S
+
+    assert farm.wait_job(render_id, 60)["state"] == "succeeded"
+    assert farm.job(poses_id)["state"] == "cancelled"
+    log = worker.log.read_text(errors="replace")[log_start:]
+    assert f"job {poses_id} poses: stopped during the virtual camera placement (grid" in log, log[-3000:]
     assert f"job {poses_id} poses: stopped: the job was cancelled" in log, log[-3000:]
     assert farm.keys(f"jobs/{poses_id}/") == []
