@@ -1,7 +1,8 @@
 """Cancelling a running `nerf_train` or `poses` job frees its worker within seconds: training asks the job store
 whether the job was cancelled before its next step, the poses stage before every chunk of density queries (at most
 every LENS_CANCEL_CHECK_INTERVAL_S, 1 s); the stage stops and the worker takes the render work that waited behind
-it; the same holds for a cancel during the camera placement. Real processes: Redis, PostgreSQL, moto, uvicorn, workers."""
+it; the same holds for a cancel during the camera placement (asked before every candidate grid). Real processes:
+Redis, PostgreSQL, moto, uvicorn, workers."""
 
 from __future__ import annotations
 
