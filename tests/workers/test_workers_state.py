@@ -109,3 +109,25 @@ def test_a_running_stage_holds_a_lease_its_keeper_renews_until_the_stage_ends(wo
             time.sleep(0.05)
         assert lease.lost.is_set()
     assert workers.job(job_id).stages[0].state == "cancelled"
+
+
+def test_stage_wall_time_limits_come_from_the_settings_and_bad_values_fail_naming_the_field(monkeypatch):
+    import pytest
+    from pydantic import ValidationError
+
+    from workers.settings import load_worker_settings
+
+    monkeypatch.setenv("LENS_STAGE_WALL_TIME_S", "7200")
+    monkeypatch.setenv("LENS_STAGE_WALL_TIME_LIMITS", '{"nerf_train": 43200}')
+    settings = load_worker_settings()
+    # nerf_train has its own limit; every other stage gets the default of LENS_STAGE_WALL_TIME_S.
+    assert (settings.wall_time_s("nerf_train"), settings.wall_time_s("poses")) == (43200.0, 7200.0)
+    for name, value, field in [("LENS_STAGE_WALL_TIME_S", "0", "stage_wall_time_s"),
+                               ("LENS_STAGE_WALL_TIME_LIMITS", '{"nerf": 60}', "stage_wall_time_limits.nerf"),
+                               ("LENS_STAGE_WALL_TIME_LIMITS", '{"poses": -1}', "stage_wall_time_limits.poses"),
+                               ("LENS_STAGE_LEASE_S", "-5", "stage_lease_s"),
+                               ("LENS_NERF_CHECKPOINT_EVERY", "0", "nerf_checkpoint_every")]:
+        with monkeypatch.context() as patch:
+            patch.setenv(name, value)
+            with pytest.raises(ValidationError, match=field.replace(".", r"\.")):
+                load_worker_settings()
