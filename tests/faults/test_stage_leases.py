@@ -37,19 +37,32 @@ def stage_row(farm: FaultFarm, job_id: str):
         database.dispose()
 
 
+def stored_counter(farm: FaultFarm, resume: str, metadata: str, counter: str) -> int:
+    """The step (or epoch) of the resume checkpoint under `resume` that `latest.json` names; 0 when there is none.
+    Read from moto directly; a slot being rewritten is never the one named (workers.resume)."""
+    from services.storage import ObjectNotFound
+
+    store = farm.store(direct=True)
+    try:
+        slot = json.loads(store.get_bytes(f"{resume}latest.json"))["slot"]
+        return int(json.loads(store.get_bytes(f"{resume}{slot}/{metadata}"))[counter])
+    except ObjectNotFound:
+        return 0
+
+
 def test_a_sigkilled_nerf_train_resumes_from_its_last_checkpoint_and_finishes(farm, toy_scene_id):  # noqa: F811
     # 24 steps of the fast preset, a resume checkpoint every 8 (LENS_NERF_CHECKPOINT_EVERY): after steps 8 and 16.
     steps = 3 * NERF_CHECKPOINT_EVERY
     job_id = farm.submit({"kind": "nerf_train", "scene_id": toy_scene_id, "preset": "fast", "steps": steps})
     resume = f"jobs/{job_id}/resume/nerf_train/"
-    wait_for(lambda: f"{resume}checkpoint.json" in farm.keys(resume), 240, "the first resume checkpoint", farm)
+    wait_for(lambda: stored_counter(farm, resume, "checkpoint.json", "step"), 240, "the first resume checkpoint", farm)
     stage = stage_row(farm, job_id)
     victim = next(worker for worker in farm.gpu if worker.owns(stage.worker))
     survivors = [worker for worker in farm.gpu if worker is not victim]
     log_start = {worker.name: worker.log.stat().st_size for worker in survivors}
     victim.kill()
     killed_at = time.monotonic()
-    stored_step = json.loads(farm.store(direct=True).get_bytes(f"{resume}checkpoint.json"))["step"]
+    stored_step = stored_counter(farm, resume, "checkpoint.json", "step")
     assert stored_step in (NERF_CHECKPOINT_EVERY, 2 * NERF_CHECKPOINT_EVERY)  # 8 or 16: a periodic one, not step 0
 
     # The lease lapses 6 s after the last renewal; the reconciler (every 0.5 s) requeues the stage and sends it; the
@@ -156,3 +169,33 @@ def test_cancelling_a_running_train_regressor_frees_the_trainer(farm, toy_scene_
     assert f"job {long_id} train_regressor: stopped: the job was cancelled" in log, log[-3000:]
     assert f"job {long_id} train_regressor failed" not in log and "retry" not in log, log[-3000:]
     assert farm.keys(f"jobs/{long_id}/") == []
+
+
+def test_a_sigkilled_train_regressor_resumes_from_its_last_epoch_checkpoint(farm, toy_scene_id, trainer):  # noqa: F811
+    # 30 epochs of one mini-batch each, a resume checkpoint after every epoch (LENS_REGRESSOR_CHECKPOINT_EVERY = 1).
+    epochs = 30
+    job_id = farm.submit({"kind": "train_regressor", "scene_id": toy_scene_id, "backbone": "mobilenet_v3_small",
+                          "batch_size": 4, "epochs": epochs})
+    resume = f"jobs/{job_id}/resume/train_regressor/"
+
+    wait_for(lambda: stored_counter(farm, resume, "regress.json", "epoch") >= 2, 240, "a resume checkpoint of epoch 2",
+             farm)
+    trainer.kill()
+    killed_at = time.monotonic()
+    stored = stored_counter(farm, resume, "regress.json", "epoch")
+    assert 2 <= stored < epochs
+    log_start = trainer.log.stat().st_size
+    trainer.start()  # the only trainer comes back; the stage is sent again once its 6 s lease lapsed
+    trainer.wait_ready()
+    wait_for(lambda: farm.job(job_id)["attempts"] == 2, RESUMED_WITHIN_S, "the stage started again", farm)
+    assert time.monotonic() - killed_at < RESUMED_WITHIN_S
+
+    job = farm.wait_job(job_id, 300)
+    assert job["state"] == "succeeded", f"{job}\n{farm.logs()}"
+    log = trainer.log.read_text(errors="replace")[log_start:]
+    found = re.search(rf"job {job_id} train_regressor: resuming \S+ at epoch (\d+)", log)
+    assert found, log[-3000:]
+    assert int(found.group(1)) >= stored >= 2  # from the stored epoch, not from epoch 0
+    metrics = json.loads(farm.store(direct=True).get_bytes(f"jobs/{job_id}/metrics.json"))
+    assert metrics["epochs"] == epochs and len(metrics["history"]) == epochs  # the resumed run kept the history
+    assert farm.keys(resume) == []
