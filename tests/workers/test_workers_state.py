@@ -131,3 +131,31 @@ def test_stage_wall_time_limits_come_from_the_settings_and_bad_values_fail_namin
             patch.setenv(name, value)
             with pytest.raises(ValidationError, match=field.replace(".", r"\.")):
                 load_worker_settings()
+
+
+def test_a_resume_checkpoint_is_read_from_the_last_complete_slot(tmp_path):
+    import json
+
+    from services.storage.local import LocalStore
+    from workers.resume import ResumeCheckpoint
+
+    store = LocalStore(tmp_path / "store")
+    saver = ResumeCheckpoint(store, "job-1", "nerf_train", "checkpoint.json")
+    assert not ResumeCheckpoint(store, "job-1", "nerf_train", "checkpoint.json").fetch(tmp_path / "none")
+    for step in (8, 16):
+        folder = tmp_path / f"step-{step}"
+        folder.mkdir()
+        (folder / "model.safetensors").write_bytes(bytes([step]) * 4)
+        (folder / "checkpoint.json").write_text(json.dumps({"step": step}))
+        saver.save(folder)
+    # Step 8 went to slot a, step 16 to slot b; latest.json names b.
+    assert json.loads(store.get_bytes("jobs/job-1/resume/nerf_train/latest.json")) == {"slot": "b"}
+    # A worker killed while it rewrites slot a (its metadata not written yet) leaves b named and whole.
+    store.delete("jobs/job-1/resume/nerf_train/a/checkpoint.json")
+    store.put_bytes("jobs/job-1/resume/nerf_train/a/model.safetensors", b"half")
+    resumed = tmp_path / "resumed"
+    assert ResumeCheckpoint(store, "job-1", "nerf_train", "checkpoint.json").fetch(resumed)
+    assert json.loads((resumed / "checkpoint.json").read_text()) == {"step": 16}
+    assert (resumed / "model.safetensors").read_bytes() == bytes([16]) * 4
+    saver.drop()
+    assert store.list("jobs/job-1/") == []
