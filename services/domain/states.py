@@ -264,19 +264,6 @@ def fail_overdue_stage(session: Session, job_id: str, stage: str, started_before
     return fail_job(session, job_id, stage, ErrorReason.wall_time_exceeded, message, now)
 
 
-def record_dispatch_failure(session: Session, job_id: str, message: str, final: bool, now: datetime) -> None:
-    """The API could not send a queued job's entry task: the job is left undispatched with the reason, and with
-    `final` (no Idempotency-Key, so nobody can send it again) it fails."""
-    values: dict[str, Any] = {"dispatched_at": None, "error_reason": ErrorReason.dispatch_failed,
-                              "error_message": message}
-    if final:
-        values |= {"state": failed, "finished_at": now}
-    session.execute(
-        update(Job).where(Job.id == job_id, Job.state.in_(_sources(JOB_TRANSITIONS, Transition.fail)))
-        .values(**values)
-    )
-
-
 # ---- the render ledger -------------------------------------------------------------------------------------------
 
 

@@ -17,7 +17,7 @@ from services.db.session import SchemaNotCurrentError, check_current, migrate
 
 HEAD = head_revision()
 """The newest revision (each migration added moves it; the tests below hold at any head)."""
-TABLES = {"alembic_version", "api_keys", "scenes", "jobs", "job_stages", "render_chunks"}
+TABLES = {"alembic_version", "api_keys", "scenes", "jobs", "job_stages", "render_chunks", "dispatch_outbox"}
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
@@ -94,7 +94,9 @@ def check_current_raises(db: Database, error: type[Exception], text_in_message: 
 def test_a_database_of_the_hand_written_steps_is_adopted(database_url):
     engine = create_engine(database_url)
     with engine.begin() as connection:  # version 2 of the earlier steps: today's tables plus their own table
-        Base.metadata.create_all(connection)
+        # (the tables of that time: the dispatch outbox came with revision 0002)
+        Base.metadata.create_all(connection, tables=[t for t in Base.metadata.sorted_tables
+                                                     if t.name != "dispatch_outbox"])
         connection.execute(text("CREATE TABLE lens_schema (version INTEGER PRIMARY KEY, description VARCHAR(200))"))
         connection.execute(text("INSERT INTO lens_schema VALUES (1, 'initial schema'), (2, 'chunk heartbeat')"))
         connection.execute(

@@ -8,9 +8,10 @@ import uuid
 
 import pytest
 from scene_archives import seven_scenes_files, zip_bytes
+from sqlalchemy import select
 
 from services.contracts import JobState
-from services.db import Database, Job, Scene
+from services.db import Database, DispatchRecord, Job, Scene
 
 IDENTITY = [[1.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]]
 UNIT_POSE = {"position": [0.0, 1.0, 2.0], "quaternion": [1.0, 0.0, 0.0, 0.0]}
@@ -410,6 +411,36 @@ def test_a_view_ratio_counts_against_the_view_limit_once_the_scene_is_counted(ap
     assert refused.status_code == 422 and refused.json()["detail"][0]["loc"] == ["body", "ratio"]
 
 
+def test_the_density_volume_grid_counts_against_its_limit(api, shared_data):
+    scene = api.client.post("/v1/scenes", files={"archive": ("k.zip", zip_bytes(seven_scenes_files(shared_data)))})
+    scene_id = scene.json()["id"]
+    checkpoint = {"job_id": nerf_job(api, scene_id)["id"]}
+    indoor = {"kind": "poses", "checkpoint": checkpoint, "preset": "indoor", "n": 10}
+    # Not validated yet: only the cube r_v^3 is known, 128^3 = 2,097,152 cells, under LENS_MAX_VOLUME_CELLS (2^26).
+    assert submit(api, indoor).status_code == 202
+    db = Database(api.server.database_url)
+    with db.session() as session:  # a corridor: training cameras along 100 m of x, 1 m of y and z
+        row = session.get(Scene, scene_id)
+        row.validation_status, row.frames, row.split_sizes = "valid", 15, {"train": 12, "val": 0, "test": 3}
+        row.bounds, row.metric_scale = {"min": [0.0, 0.0, 0.0], "max": [100.0, 1.0, 1.0]}, 1.0
+    db.dispose()
+    # B+ grows by the indoor preset's E_max = 0.2 m: edges 100.4 x 1.4 x 1.4, spacing 1.4 / 128 = 0.0109375, so
+    # ceil(100.4 / 0.0109375) = 9,180 cells along x times 128 x 128 = 150,405,120 cells > 67,108,864: refused.
+    refused = submit(api, indoor)
+    assert refused.status_code == 422, refused.text
+    issue = refused.json()["detail"][0]
+    assert (issue["loc"], issue["type"]) == (["body", "preset"], "less_than_equal")
+    assert "r_v = 128 gives a density volume of 150405120 cells" in issue["msg"]
+    assert "LENS_MAX_VOLUME_CELLS" in issue["msg"]
+    # r_v = 64: spacing 0.021875, ceil(100.4 / 0.021875) = 4,590 x 64 x 64 = 18,800,640 cells: taken.
+    parameters = {"grid": "3d", "r_v": 64, "d_max_m": 0.5, "d_sigma_m": 0.2, "e_max_m": 0.2, "theta_deg": 20.0}
+    assert submit(api, {**indoor, "preset": None, "parameters": parameters}).status_code == 202
+    # ... and r_v = 128 spelled out is refused naming the parameter.
+    refused = submit(api, {**indoor, "preset": None, "parameters": {**parameters, "r_v": 128}})
+    assert refused.status_code == 422
+    assert refused.json()["detail"][0]["loc"] == ["body", "parameters", "r_v"]
+
+
 def test_references_are_checked(api, scene_id):
     missing = str(uuid.uuid4())
     checkpoint = nerf_job(api, scene_id)
@@ -469,8 +500,8 @@ def test_invalid_scene_or_dead_checkpoint_is_refused(api, scene_id, shared_data)
         session.get(Job, checkpoint["id"]).state = JobState.failed.value
     db.dispose()
     response = submit(api, {"kind": "nerf_train", "scene_id": bad_scene})
-    assert response.status_code == 422
-    assert response.json()["detail"][0]["type"] == "scene_invalid"
+    assert response.status_code == 409
+    assert (response.json()["error"]["code"], response.json()["error"]["field"]) == ("scene_invalid", "scene_id")
     assert "frame-000000.pose.txt:2" in response.json()["error"]["message"]
     response = submit(api, {"kind": "poses", "checkpoint": {"job_id": checkpoint["id"]}, "preset": "indoor", "n": 1})
     assert response.status_code == 422
@@ -571,7 +602,7 @@ def test_malformed_json_is_422(sqlite_api):
     assert response.json()["detail"][0]["type"] == "json_invalid"
 
 
-def test_broker_down_is_503_and_recorded(no_broker_api, shared_data):
+def test_broker_down_keeps_the_job_in_the_outbox(no_broker_api, shared_data):
     api = no_broker_api
     scene = api.client.post("/v1/scenes", files={"archive": ("k.zip", zip_bytes(seven_scenes_files(shared_data)))})
     # The scene's validation cannot be queued: the upload is refused as a whole.
@@ -585,17 +616,25 @@ def test_broker_down_is_503_and_recorded(no_broker_api, shared_data):
         "resolution": RESOLUTION,
     }
     (api.server.workdir / "storage" / "ckpt").write_bytes(b"weights")
+    # A job is accepted all the same: it and its dispatch record committed together, and the reconciler sends
+    # the record once the broker is back (tests/faults/test_outbox.py). It is queued, not yet dispatched.
     response = submit(api, body)
-    assert response.status_code == 503
-    assert response.headers["retry-after"] == "5"
-    jobs = api.client.get("/v1/jobs", params={"kind": "render"}).json()["items"]
-    assert jobs[0]["state"] == "failed"
-    assert jobs[0]["error"]["reason"] == "dispatch_failed"
-    # With an Idempotency-Key the job stays queued; replaying the request retries the send.
+    assert response.status_code == 202, response.text
+    job = response.json()
+    assert (job["state"], job["timings"]["dispatched_at"], job["error"]) == ("queued", None, None)
+    # With an Idempotency-Key, a replay is the same job (its send is tried again, and fails again).
     keyed = submit(api, body, **{"Idempotency-Key": "retry-me"})
-    assert keyed.status_code == 503
     replay = submit(api, body, **{"Idempotency-Key": "retry-me"})
-    assert replay.status_code == 503
+    assert (keyed.status_code, replay.status_code) == (202, 202)
+    assert replay.json()["id"] == keyed.json()["id"] and replay.headers["idempotent-replayed"] == "true"
     listed = api.client.get("/v1/jobs", params={"kind": "render", "state": "queued"}).json()
-    assert listed["total"] == 1
-    assert listed["items"][0]["error"]["reason"] == "dispatch_failed"
+    assert listed["total"] == 2
+    db = Database(api.server.database_url)
+    with db.session() as session:
+        records = {row.job_id: row for row in session.scalars(select(DispatchRecord))}
+    db.dispose()
+    # One record per job, unsent; the keyed job's send failed twice (the POST and its replay), the other once.
+    assert set(records) == {job["id"], keyed.json()["id"]}
+    assert all((record.sent_at, record.task) == (None, "lens.plan_render") for record in records.values())
+    assert (records[job["id"]].attempts, records[keyed.json()["id"]].attempts) == (1, 2)
+    assert "could not send" in records[job["id"]].last_error

@@ -10,9 +10,9 @@ import json
 import re
 import time
 
-import farm_harness
 import pytest
-from faultfarm import NERF_CHECKPOINT_EVERY, STAGE_LEASE_S, FaultFarm
+from farm_harness import Farm, WorkerProcess
+from faultfarm import NERF_CHECKPOINT_EVERY, STAGE_LEASE_S
 from sqlalchemy import select
 from test_cancel_stages import FREE_WITHIN_S, toy_scene_id, wait_for  # noqa: F401 (toy_scene_id: a fixture)
 
@@ -22,7 +22,7 @@ RESUMED_WITHIN_S = 120.0
 """The issue's bound, in the test settings: from the SIGKILL to the stage running again on another worker."""
 
 
-def stage_row(farm: FaultFarm, job_id: str):
+def stage_row(farm: Farm, job_id: str):
     """The job's first stage row, straight from the job store."""
     from services.db import JobStage
 
@@ -37,7 +37,7 @@ def stage_row(farm: FaultFarm, job_id: str):
         database.dispose()
 
 
-def stored_counter(farm: FaultFarm, resume: str, metadata: str, counter: str) -> int:
+def stored_counter(farm: Farm, resume: str, metadata: str, counter: str) -> int:
     """The step (or epoch) of the resume checkpoint under `resume` that `latest.json` names; 0 when there is none.
     Read from moto directly; a slot being rewritten is never the one named (workers.resume)."""
     from services.storage import ObjectNotFound
@@ -132,7 +132,7 @@ def test_a_stage_past_its_wall_time_limit_fails_with_that_reason(farm, toy_scene
 def trainer(fault_farm_session):
     """A `lens trainer` (queue `train`) beside the fault farm, for the CoordiNet tests."""
     farm = fault_farm_session
-    worker = farm_harness.WorkerProcess(farm.workdir, farm.env, "train1", ["trainer"])
+    worker = WorkerProcess(farm.workdir, farm.worker_env, "train1", ["trainer"])
     worker.start()
     try:
         worker.wait_ready()
@@ -152,7 +152,7 @@ def test_cancelling_a_running_train_regressor_frees_the_trainer(farm, toy_scene_
     assert farm.job(next_id)["state"] == "queued" and farm.job(long_id)["state"] == "running"
 
     cancelled_at = time.monotonic()
-    response = farm.client.post(f"/v1/jobs/{long_id}/cancel")
+    response = farm.http.post(f"/v1/jobs/{long_id}/cancel")
     assert response.status_code == 200, response.text
     wait_for(lambda: farm.job(next_id)["state"] != "queued", FREE_WITHIN_S, "the next training started", farm)
     freed_s = time.monotonic() - cancelled_at

@@ -5,8 +5,8 @@ heartbeat renewed while the task lives (workers.leases.StageLeaseKeeper); the re
 whose heartbeat is older than `LENS_STAGE_LEASE_S` (workers.reconciler). Both columns are NULL for stages that
 never started, and for stages started before this revision (which the reconciler leaves alone).
 
-Revision ID: 0002_issue18l
-Revises: 0001
+Revision ID: 0003_issue18l
+Revises: 0002_issue18o
 Create Date: 2026-12-18
 """
 
@@ -15,8 +15,8 @@ from __future__ import annotations
 import sqlalchemy as sa
 from alembic import op
 
-revision = "0002_issue18l"
-down_revision = "0001"
+revision = "0003_issue18l"
+down_revision = "0002_issue18o"
 branch_labels = None
 depends_on = None
 
