@@ -17,15 +17,19 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from farm_harness import CPU_WORKER, Chunk, Farm, FarmOptions, RedisProcess, gpu_workers  # noqa: E402
 from farm_servers import AWS_TEST_ENV  # noqa: E402
 
-__all__ = ["AWS_TEST_ENV", "BUCKET", "CHUNK_LEASE_S", "CHUNK_MAX_ATTEMPTS", "RedisProcess", "check_dataset",
-           "fault_farm_options"]
+__all__ = ["AWS_TEST_ENV", "BUCKET", "CHUNK_LEASE_S", "CHUNK_MAX_ATTEMPTS", "NERF_CHECKPOINT_EVERY", "STAGE_LEASE_S",
+           "RedisProcess", "check_dataset", "fault_farm_options"]
 
 BUCKET = "lens-faults"
 CHUNK_LEASE_S = 3.0
 RECONCILE_INTERVAL_S = 0.5
 RECONCILE_GRACE_S = 1.5
 CHUNK_MAX_ATTEMPTS = 3
+STAGE_LEASE_S = 6.0
+NERF_CHECKPOINT_EVERY = 8
 WORKER_ENV = {
+    "LENS_STAGE_LEASE_S": str(STAGE_LEASE_S),
+    "LENS_NERF_CHECKPOINT_EVERY": str(NERF_CHECKPOINT_EVERY),
     "LENS_CHUNK_LEASE_S": str(CHUNK_LEASE_S),
     "LENS_RECONCILE_INTERVAL_S": str(RECONCILE_INTERVAL_S),
     "LENS_RECONCILE_GRACE_S": str(RECONCILE_GRACE_S),
@@ -34,7 +38,8 @@ WORKER_ENV = {
     "OMP_NUM_THREADS": "1",
 }
 """Worker settings of the fault farm: a chunk whose worker is silent for 3 s (its lease, renewed every 0.75 s) is
-handed on within 0.5 s more."""
+handed on within 0.5 s more. A stage whose worker is silent for 6 s (its lease) is sent again, and NeRF-W training
+stores a resume checkpoint every 8 steps (about 15 s of the fast preset on the toy world under load)."""
 
 
 def fault_farm_options(gpu: int = 2) -> FarmOptions:

@@ -85,3 +85,77 @@ def test_render_cache_drops_the_least_recently_used():
     # a, b loaded; a hit (b is now oldest); c evicts b; b is loaded again and evicts a.
     assert loaded == ["a", "b", "c", "b"] and "a" not in cache and len(cache) == 2
     assert (cache.stats.hits, cache.stats.loads, cache.stats.evictions) == (1, 4, 2)
+
+
+def test_a_running_stage_holds_a_lease_its_keeper_renews_until_the_stage_ends(workers):
+    import time
+
+    from services.domain.states import cancel_job
+    from workers.leases import StageLeaseKeeper
+
+    job_id = workers.add_job(JobKind.nerf_train.value, {}, ("nerf_train",))
+    with workers.db.session() as session:
+        assert jobstate.mark_running(session, job_id, "nerf_train", utcnow(), "gpu1@host/7")
+    started = workers.job(job_id).stages[0].heartbeat_at
+    # A 0.4 s lease is renewed every 0.1 s: after 0.5 s the heartbeat is newer than the start and under 0.4 s old.
+    with StageLeaseKeeper(workers.db, job_id, "nerf_train", "gpu1@host/7", lease_s=0.4) as lease:
+        time.sleep(0.5)
+        renewed = workers.job(job_id).stages[0].heartbeat_at
+        assert renewed > started and (utcnow() - renewed).total_seconds() < 0.4 and not lease.lost.is_set()
+        with workers.db.session() as session:  # the API cancels the job: its stage ends, the lease is not renewed
+            assert cancel_job(session, job_id, utcnow())
+        deadline = time.monotonic() + 5
+        while not lease.lost.is_set() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert lease.lost.is_set()
+    assert workers.job(job_id).stages[0].state == "cancelled"
+
+
+def test_stage_wall_time_limits_come_from_the_settings_and_bad_values_fail_naming_the_field(monkeypatch):
+    import pytest
+    from pydantic import ValidationError
+
+    from workers.settings import load_worker_settings
+
+    monkeypatch.setenv("LENS_STAGE_WALL_TIME_S", "7200")
+    monkeypatch.setenv("LENS_STAGE_WALL_TIME_LIMITS", '{"nerf_train": 43200}')
+    settings = load_worker_settings()
+    # nerf_train has its own limit; every other stage gets the default of LENS_STAGE_WALL_TIME_S.
+    assert (settings.wall_time_s("nerf_train"), settings.wall_time_s("poses")) == (43200.0, 7200.0)
+    for name, value, field in [("LENS_STAGE_WALL_TIME_S", "0", "stage_wall_time_s"),
+                               ("LENS_STAGE_WALL_TIME_LIMITS", '{"nerf": 60}', "stage_wall_time_limits.nerf"),
+                               ("LENS_STAGE_WALL_TIME_LIMITS", '{"poses": -1}', "stage_wall_time_limits.poses"),
+                               ("LENS_STAGE_LEASE_S", "-5", "stage_lease_s"),
+                               ("LENS_NERF_CHECKPOINT_EVERY", "0", "nerf_checkpoint_every")]:
+        with monkeypatch.context() as patch:
+            patch.setenv(name, value)
+            with pytest.raises(ValidationError, match=field.replace(".", r"\.")):
+                load_worker_settings()
+
+
+def test_a_resume_checkpoint_is_read_from_the_last_complete_slot(tmp_path):
+    import json
+
+    from services.storage.local import LocalStore
+    from workers.resume import ResumeCheckpoint
+
+    store = LocalStore(tmp_path / "store")
+    saver = ResumeCheckpoint(store, "job-1", "nerf_train", "checkpoint.json")
+    assert not ResumeCheckpoint(store, "job-1", "nerf_train", "checkpoint.json").fetch(tmp_path / "none")
+    for step in (8, 16):
+        folder = tmp_path / f"step-{step}"
+        folder.mkdir()
+        (folder / "model.safetensors").write_bytes(bytes([step]) * 4)
+        (folder / "checkpoint.json").write_text(json.dumps({"step": step}))
+        saver.save(folder)
+    # Step 8 went to slot a, step 16 to slot b; latest.json names b.
+    assert json.loads(store.get_bytes("jobs/job-1/resume/nerf_train/latest.json")) == {"slot": "b"}
+    # A worker killed while it rewrites slot a (its metadata not written yet) leaves b named and whole.
+    store.delete("jobs/job-1/resume/nerf_train/a/checkpoint.json")
+    store.put_bytes("jobs/job-1/resume/nerf_train/a/model.safetensors", b"half")
+    resumed = tmp_path / "resumed"
+    assert ResumeCheckpoint(store, "job-1", "nerf_train", "checkpoint.json").fetch(resumed)
+    assert json.loads((resumed / "checkpoint.json").read_text()) == {"step": 16}
+    assert (resumed / "model.safetensors").read_bytes() == bytes([16]) * 4
+    saver.drop()
+    assert store.list("jobs/job-1/") == []
