@@ -120,7 +120,7 @@ def test_a_bomb_is_refused_and_the_worker_memory_stays_flat(farm, bomb, scene_fo
                                                             worker_reason):
     archive = bomb()
     assert len(archive) < 2 * MiB  # under the test API's LENS_MAX_UPLOAD_BYTES: the bomb itself is what is refused
-    response = farm.client.post("/v1/scenes", files={"archive": ("bomb.zip", archive, "application/zip")})
+    response = farm.http.post("/v1/scenes", files={"archive": ("bomb.zip", archive, "application/zip")})
     assert (response.status_code, response.json()["error"]["code"]) == api_answer, response.text
 
     farm.cpu.stop()  # a fresh cpu worker: its VmHWM is its start-up peak, then whatever the bomb adds
@@ -133,7 +133,7 @@ def test_a_bomb_is_refused_and_the_worker_memory_stays_flat(farm, bomb, scene_fo
     peak = vm_hwm_bytes(farm.cpu.pid)
     print(f"cpu worker VmHWM: {baseline / MiB:.0f} MiB before, {peak / MiB:.0f} MiB after the bomb")
     assert (job["state"], job["error"]["reason"]) == ("failed", "scene_invalid"), job
-    scene = wait_for(lambda: farm.client.get(f"/v1/scenes/{scene_id}").json(), 5, "scene", farm)
+    scene = wait_for(lambda: farm.http.get(f"/v1/scenes/{scene_id}").json(), 5, "scene", farm)
     assert scene["validation"]["status"] == "invalid"
     assert worker_reason in scene["validation"]["error"], scene["validation"]["error"]
     assert "cpu1-cache" not in scene["validation"]["error"]

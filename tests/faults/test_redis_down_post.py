@@ -18,27 +18,27 @@ pytestmark = pytest.mark.slow
 
 
 def test_a_post_while_redis_is_down_is_dispatched_once_it_is_back(farm, tmp_path):
-    response = farm.client.post("/v1/scenes", files={"archive": ("toy.zip", toy_scene_archive(tmp_path / "toy"),
+    response = farm.http.post("/v1/scenes", files={"archive": ("toy.zip", toy_scene_archive(tmp_path / "toy"),
                                                                  "application/zip")})
     assert response.status_code == 201, response.text
     scene_id = response.json()["id"]
-    wait_for(lambda: farm.client.get(f"/v1/scenes/{scene_id}").json()["validation"]["status"] == "valid", 60,
+    wait_for(lambda: farm.http.get(f"/v1/scenes/{scene_id}").json()["validation"]["status"] == "valid", 60,
              "scene validation", farm)
 
     farm.redis.kill()
     started = time.monotonic()
     # 2 NeRF-W steps of the fast preset on the 16 x 12 toy world: a few seconds on the gpu worker.
     body = {"kind": "nerf_train", "scene_id": scene_id, "preset": "fast", "steps": 2}
-    posted = farm.client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "redis-down"})
+    posted = farm.http.post("/v1/jobs", json=body, headers={"Idempotency-Key": "redis-down"})
     answered_s = time.monotonic() - started
     assert posted.status_code == 202, posted.text
     job = posted.json()
     # LENS_BROKER_TIMEOUT_S is 1 s in the fault farm, with one retry of the publish: well under 10 s.
     assert answered_s < 10, answered_s
     assert (job["state"], job["timings"]["dispatched_at"], job["error"]) == ("queued", None, None)
-    replay = farm.client.post("/v1/jobs", json=body, headers={"Idempotency-Key": "redis-down"})
+    replay = farm.http.post("/v1/jobs", json=body, headers={"Idempotency-Key": "redis-down"})
     assert (replay.status_code, replay.json()["id"]) == (202, job["id"])
-    assert farm.client.delete(f"/v1/scenes/{scene_id}").status_code == 409  # in use by the queued job
+    assert farm.http.delete(f"/v1/scenes/{scene_id}").status_code == 409  # in use by the queued job
     database = farm.database()
     try:
         with database.session() as session:
@@ -56,4 +56,4 @@ def test_a_post_while_redis_is_down_is_dispatched_once_it_is_back(farm, tmp_path
         database.dispose()
     log = farm.cpu.log.read_text(errors="replace")
     assert re.search(rf"outbox {job['id']} \(job {job['id']}\) sent after \d+ failed sends", log), log[-3000:]
-    assert farm.client.delete(f"/v1/scenes/{scene_id}").status_code == 204
+    assert farm.http.delete(f"/v1/scenes/{scene_id}").status_code == 204

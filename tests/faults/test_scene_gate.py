@@ -25,7 +25,7 @@ def test_a_job_waits_for_its_scene_and_never_runs_on_an_invalid_one(farm):
     with zipfile.ZipFile(buffer, "w") as archive:
         archive.writestr("lego.npz", tiny_npz(nan_pose=True))  # the API's header checks pass; the reader refuses
     farm.cpu.stop()  # nobody validates yet: the scene stays pending while the job is posted
-    response = farm.client.post("/v1/scenes", files={"archive": ("lego.zip", buffer.getvalue(), "application/zip")})
+    response = farm.http.post("/v1/scenes", files={"archive": ("lego.zip", buffer.getvalue(), "application/zip")})
     assert response.status_code == 201, response.text
     scene_id = response.json()["id"]
     assert response.json()["validation"]["status"] == "pending"
@@ -37,12 +37,12 @@ def test_a_job_waits_for_its_scene_and_never_runs_on_an_invalid_one(farm):
     job = farm.wait_job(job_id, 90)
     assert (job["state"], job["error"]["reason"]) == ("failed", "scene_invalid"), job
     assert job["timings"]["started_at"] is None and job["attempts"] == 0  # it never ran
-    scene = farm.client.get(f"/v1/scenes/{scene_id}").json()
+    scene = farm.http.get(f"/v1/scenes/{scene_id}").json()
     assert scene["validation"]["status"] == "invalid"
     assert scene["validation"]["error"] == "lego.npz: poses[0]: NaN or infinite value in pose", scene
     assert scene_id in job["error"]["message"] and "worker-cache" not in job["error"]["message"]
 
-    refused = farm.client.post("/v1/jobs", json=body)
+    refused = farm.http.post("/v1/jobs", json=body)
     assert refused.status_code == 409, refused.text
     assert refused.json()["error"]["code"] == "scene_invalid"
-    wait_for(lambda: farm.client.delete(f"/v1/scenes/{scene_id}").status_code == 204, 10, "scene deleted", farm)
+    wait_for(lambda: farm.http.delete(f"/v1/scenes/{scene_id}").status_code == 204, 10, "scene deleted", farm)
