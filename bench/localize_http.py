@@ -43,6 +43,7 @@ sys.path.insert(0, str(REPO_ROOT / "bench"))
 from api_latency import RawClient, percentile, start_line  # noqa: E402
 from farm_servers import ApiServer  # noqa: E402
 
+from services.settings import Settings  # noqa: E402
 from services.storage import LocalStore  # noqa: E402
 from services.storage.keys import regressor_key  # noqa: E402
 
@@ -50,11 +51,24 @@ RESULTS = REPO_ROOT / "bench" / "results" / "localize_latency.json"
 GOAL_P99_MS = 50.0
 CLIENT_COUNTS = (1, 8)
 API_WORKERS = (1, 2)
+PYTHON_SWITCH_MS = 5.0
+"""Python's own thread switch interval (sys.getswitchinterval() at start-up), milliseconds."""
+LENS_SWITCH_MS = Settings.model_fields["api_switch_interval_ms"].default
+"""The API's (LENS_API_SWITCH_INTERVAL_MS)."""
+
+
+def configurations(extra_switch_ms: list[float]) -> list[tuple[int, float]]:
+    """(uvicorn processes, switch interval ms) to time: `lens serve`'s default, the same process at Python's own
+    switch interval (when the two differ) and at `extra_switch_ms`, and one process per core."""
+    found = [(1, LENS_SWITCH_MS), (1, PYTHON_SWITCH_MS), *((1, ms) for ms in extra_switch_ms),
+             (API_WORKERS[-1], LENS_SWITCH_MS)]
+    return list(dict.fromkeys(found))
 
 
 @dataclass
 class Row:
     api_workers: int
+    switch_interval_ms: float
     image: str
     clients: int
     requests: int
@@ -123,14 +137,14 @@ async def drive(base_url: str, path: str, key: str, png: bytes, clients: int, re
     return latencies, errors, elapsed
 
 
-def serve_and_drive(work: Path, model: Path, png: bytes, size: tuple[int, int], workers: int,
+def serve_and_drive(work: Path, model: Path, png: bytes, size: tuple[int, int], workers: int, switch_ms: float,
                     args: argparse.Namespace) -> list[Row]:
-    """Start an API with `workers` uvicorn processes holding the model, and time both images with 1 and 8
-    clients."""
+    """Start an API with `workers` uvicorn processes holding the model and Python's switch interval at `switch_ms`,
+    and time both images with 1 and 8 clients."""
     rows: list[Row] = []
-    api_folder = work / f"api-{workers}"
+    api_folder = work / f"api-{workers}-{switch_ms:g}"
     api_folder.mkdir()
-    env = {"LENS_LOCALIZE_THREADS": "1"}
+    env = {"LENS_LOCALIZE_THREADS": "1", "LENS_API_SWITCH_INTERVAL_MS": str(switch_ms)}
     if workers > 1:  # as `lens serve --workers N` runs them: the processes share their metrics through files
         (api_folder / "prometheus").mkdir()
         env["PROMETHEUS_MULTIPROC_DIR"] = str(api_folder / "prometheus")
@@ -155,12 +169,14 @@ def serve_and_drive(work: Path, model: Path, png: bytes, size: tuple[int, int], 
             latencies, errors, seconds = asyncio.run(
                 drive(server.base_url, path, key, data, clients, args.requests, args.warmup))
             ordered = sorted(latencies)
-            row = Row(api_workers=workers, image=image, clients=clients, requests=len(ordered), errors=errors,
+            row = Row(api_workers=workers, switch_interval_ms=switch_ms, image=image, clients=clients,
+                      requests=len(ordered), errors=errors,
                       throughput_rps=round(len(ordered) / seconds, 1),
                       p50_ms=round(percentile(ordered, 50), 2), p90_ms=round(percentile(ordered, 90), 2),
                       p99_ms=round(percentile(ordered, 99), 2), max_ms=round(ordered[-1], 2))
             rows.append(row)
-            print(f"{row.api_workers:>7} {row.image:<20}{row.clients:>8}{row.requests:>6}{row.errors:>5}"
+            print(f"{row.api_workers:>7} {row.switch_interval_ms:>9g} {row.image:<20}{row.clients:>8}{row.requests:>6}"
+                  f"{row.errors:>5}"
                   f"{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}"
                   f"{row.max_ms:>9.2f}", flush=True)
     finally:
@@ -173,6 +189,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--requests", type=int, default=400, help="timed requests per client count")
     parser.add_argument("--warmup", type=int, default=5, help="untimed requests per client first")
+    parser.add_argument("--switch-ms", type=float, nargs="*", default=[],
+                        help="further switch intervals (ms) to time one process at")
     parser.add_argument("--out", type=Path, default=RESULTS)
     args = parser.parse_args()
     rows: list[Row] = []
@@ -180,22 +198,28 @@ def main() -> None:
         work = Path(workdir)
         model, png, size = cpu_preset_model(work)
         load_before = os.getloadavg()[0]
-        print(f"{'workers':>7} {'image':<20}{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}{'p50 ms':>9}{'p90 ms':>9}"
-              f"{'p99 ms':>9}{'max ms':>9}")
-        for workers in API_WORKERS:
-            rows += serve_and_drive(work, model, png, size, workers, args)
+        print(f"{'workers':>7} {'switch ms':>9} {'image':<20}{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}"
+              f"{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'max ms':>9}")
+        for workers, switch_ms in configurations(args.switch_ms):
+            rows += serve_and_drive(work, model, png, size, workers, switch_ms, args)
     from lens_core.regress import regress_preset
 
-    def headline(workers: int) -> dict[str, object]:
-        at_size = {row.clients: row for row in rows if row.api_workers == workers and row.image.startswith("input")}
-        full = {row.clients: row for row in rows if row.api_workers == workers and row.image.startswith("7-Scenes")}
-        return {"p99_ms_1_client": at_size[1].p99_ms, "p99_ms_8_clients": at_size[8].p99_ms,
+    def headline(workers: int, switch_ms: float) -> dict[str, object]:
+        mine = [row for row in rows if row.api_workers == workers and row.switch_interval_ms == switch_ms]
+        at_size = {row.clients: row for row in mine if row.image.startswith("input")}
+        full = {row.clients: row for row in mine if row.image.startswith("7-Scenes")}
+        return {"api_workers": workers, "switch_interval_ms": switch_ms,
+                "p99_ms_1_client": at_size[1].p99_ms, "p99_ms_8_clients": at_size[8].p99_ms,
                 "p99_ms_1_client_640x480": full[1].p99_ms, "p99_ms_8_clients_640x480": full[8].p99_ms,
+                "throughput_rps_8_clients": at_size[8].throughput_rps,
                 "goal_met": at_size[8].p99_ms < GOAL_P99_MS,
                 "ratio_p99_8_over_1": round(at_size[8].p99_ms / at_size[1].p99_ms, 2)}
 
-    by_workers = {str(workers): headline(workers) for workers in API_WORKERS}
-    default, per_core = by_workers["1"], by_workers[str(API_WORKERS[-1])]
+    by_configuration = {f"{workers} process(es), switch {switch_ms:g} ms": headline(workers, switch_ms)
+                        for workers, switch_ms in configurations(args.switch_ms)}
+    default = headline(1, LENS_SWITCH_MS)
+    python_default = headline(1, PYTHON_SWITCH_MS)
+    per_core = headline(API_WORKERS[-1], LENS_SWITCH_MS)
     section = {
         "machine": {
             "platform": platform.platform(), "python": platform.python_version(), "cpus": os.cpu_count(),
@@ -209,11 +233,13 @@ def main() -> None:
         "image": "one PNG per request as the raw body: a toy-world frame at the input size, and a 640x480 "
                  "7-Scenes test frame (seq-02/frame-000000) that the server decodes and resizes",
         "rows": [asdict(row) for row in rows],
-        "by_api_workers": by_workers,
-        "note": "api_workers 1 is `lens serve`'s default; 2 is one uvicorn process per core of this machine "
-                "(`lens serve --workers 2`), reported beside it",
+        "by_configuration": by_configuration,
+        "note": "`lens serve`'s default is one uvicorn process with LENS_API_SWITCH_INTERVAL_MS's default; the same "
+                "process at Python's own 5 ms switch interval, and one process per core of this machine "
+                "(`lens serve --workers 2`), are reported beside it",
         "p99_ms_1_client": default["p99_ms_1_client"],
         "p99_ms_8_clients": default["p99_ms_8_clients"],
+        "p99_ms_8_clients_python_switch_interval": python_default["p99_ms_8_clients"],
         "p99_ms_8_clients_one_process_per_core": per_core["p99_ms_8_clients"],
         "p99_goal_ms": GOAL_P99_MS,
         "goal_met": default["goal_met"],
@@ -231,9 +257,9 @@ def main() -> None:
         document["goals_met"]["http_p99_8_clients_one_process_per_core"] = section["goal_met_one_process_per_core"]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document, indent=2) + "\n")
-    for workers, figures in by_workers.items():
+    for name, figures in by_configuration.items():
         verdict = "met" if figures["goal_met"] else "MISSED"
-        print(f"{workers} uvicorn process(es): p99 with 8 clients {figures['p99_ms_8_clients']} ms at the input size, "
+        print(f"{name}: p99 with 8 clients {figures['p99_ms_8_clients']} ms at the input size, "
               f"{figures['p99_ms_8_clients_640x480']} ms for 640x480 frames (goal < {GOAL_P99_MS} ms at the input "
               f"size: {verdict})")
     print(f"wrote the http section of {args.out}")

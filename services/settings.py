@@ -59,6 +59,10 @@ class Settings(BaseSettings):
     `lens admin migrate` as a one-shot step first set false: the API then refuses to start on an older schema."""
     api_threads: int = Field(4, ge=1, le=256)
     """Threads running the API's blocking handlers (database and broker calls), per process."""
+    api_switch_interval_ms: float = Field(5.0, ge=0.05, le=100)
+    """Python's thread switch interval in the API process (`sys.setswitchinterval`), milliseconds: how long a
+    thread holding the GIL keeps it while another waits. A localize request's thread waits for the GIL after each
+    model run; a shorter interval bounds that wait. 5 is Python's own default."""
     api_key_cache_s: float = Field(2.0, ge=0, le=300)
     """Seconds an API process trusts a key the job store confirmed, without asking again (0: ask on every
     request). A revoked key stops working within this time."""

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import gc
+import sys
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from typing import Any
@@ -35,6 +36,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         # Few threads serve the blocking handlers: with the GIL, more only adds switching and unfair queueing.
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.api_threads
+        sys.setswitchinterval(settings.api_switch_interval_ms / 1000)
         if settings.migrate_on_start:
             await run_in_threadpool(services.db.migrate)
         else:

@@ -149,6 +149,29 @@ def test_building_the_app_does_not_import_torch(tmp_path):
     assert result.returncode == 0, result.stderr
 
 
+def test_the_app_sets_the_switch_interval_at_start_up(tmp_path):
+    # LENS_API_SWITCH_INTERVAL_MS=0.5 -> sys.getswitchinterval() = 0.0005 s once the lifespan ran (Python's own
+    # is 0.005 s); a process-wide setting, so checked in a fresh interpreter.
+    code = (
+        "import asyncio, sys\n"
+        "from services.api.main import create_app\n"
+        "app = create_app()\n"
+        "before = sys.getswitchinterval()\n"
+        "async def start():\n"
+        "    async with app.router.lifespan_context(app):\n"
+        "        print(before, sys.getswitchinterval())\n"
+        "asyncio.run(start())\n"
+    )
+    env = {"LENS_DATA_DIR": str(tmp_path), "PATH": "/usr/bin:/bin", "LENS_API_SWITCH_INTERVAL_MS": "0.5"}
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO_ROOT, env=env, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
+    before, after = (float(value) for value in result.stdout.split())
+    assert before == pytest.approx(0.005) and after == pytest.approx(0.0005)
+    with pytest.raises(ValidationError, match="api_switch_interval_ms"):
+        Settings(api_switch_interval_ms=0)
+
+
 @pytest.mark.parametrize("secret", ["", DEFAULT_SECRET, "short"])
 def test_production_refuses_a_default_or_weak_secret(secret):
     with pytest.raises(ValidationError, match="LENS_SECRET_KEY"):
