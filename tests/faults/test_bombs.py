@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from farm_harness import FARM_OWNER
 from test_cancel_stages import wait_for
 
 from services.contracts import JobKind, TaskName, ValidateScenePayload
@@ -89,12 +90,12 @@ def behind_the_api(farm, archive: bytes, scene_format: str, root: str) -> tuple[
     try:
         with database.session() as session:
             scene = Scene(name="bomb", format=scene_format, root=root, archive_key="", archive_kind="zip",
-                          archive_bytes=len(archive), archive_members=0)
+                          archive_bytes=len(archive), archive_members=0, owner=FARM_OWNER)
             session.add(scene)
             session.flush()
             scene.archive_key = f"scenes/{scene.id}/archive.zip"
             job = Job(kind=JobKind.validate_scene.value, scene_id=scene.id, request={"scene_id": scene.id},
-                      request_hash="", stages=[JobStage(position=0, name="validate_scene")])
+                      request_hash="", owner=FARM_OWNER, stages=[JobStage(position=0, name="validate_scene")])
             session.add(job)
             session.flush()
             scene.validation_job_id = job.id

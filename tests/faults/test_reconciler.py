@@ -250,17 +250,16 @@ def test_lost_entry_stage_and_finaliser_messages_are_sent_again(settings, db, re
 def test_a_version_1_job_store_gains_the_chunk_lease(tmp_path):
     url = f"sqlite:///{tmp_path / 'v1.db'}"
     engine = create_engine(url)
-    with engine.begin() as connection:  # the version-1 table, as that code created it (no heartbeat_at)
+    # A store of version 1 of the hand-written steps: revision 0001's tables but the chunks without heartbeat_at
+    # (version 2 added it), and their own bookkeeping table instead of Alembic's.
+    migrate(engine, "0001")
+    with engine.begin() as connection:
+        connection.execute(text("DROP TABLE alembic_version"))
+        connection.execute(text("ALTER TABLE render_chunks DROP COLUMN heartbeat_at"))
         connection.execute(text("CREATE TABLE lens_schema (version INTEGER PRIMARY KEY, description VARCHAR(200), "
                                 "applied_at DATETIME)"))
         connection.execute(text("INSERT INTO lens_schema VALUES (1, 'initial schema', '2026-01-01')"))
-        connection.execute(text('CREATE TABLE render_chunks (id INTEGER PRIMARY KEY, job_id VARCHAR(36), "index" '
-                                "INTEGER, first_pose INTEGER, pose_count INTEGER, state VARCHAR(16), attempts "
-                                "INTEGER, worker VARCHAR(255), started_at DATETIME, finished_at DATETIME, "
-                                "error_message TEXT)"))
-        connection.execute(text("CREATE TABLE job_stages (id INTEGER PRIMARY KEY, job_id VARCHAR(36), position "
-                                "INTEGER, name VARCHAR(64), state VARCHAR(16), progress_done BIGINT, progress_total "
-                                "BIGINT, started_at DATETIME, finished_at DATETIME, error_message TEXT)"))
+    assert "heartbeat_at" not in {column["name"] for column in inspect(engine).get_columns("render_chunks")}
     assert migrate(engine) == head_revision()  # stamped at the baseline 0001, then upgraded past it
     assert "heartbeat_at" in {column["name"] for column in inspect(engine).get_columns("render_chunks")}
     assert {"worker", "heartbeat_at"} <= {column["name"] for column in inspect(engine).get_columns("job_stages")}
