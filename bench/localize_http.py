@@ -1,21 +1,22 @@
 """Latency of POST /v1/regressors/{job_id}/localize through a real uvicorn, with 1 and 8 concurrent clients.
 
-The model is the CPU preset's CoordiNet (EfficientNet-B0, 60x80 input), trained for one epoch on 8 toy-world
-frames (the weights do not change the cost of a forward pass) and exported by lens_core.regress.export. The API
-(SQLite, local store) runs it with ONNX Runtime, LENS_LOCALIZE_THREADS=1 intra-op thread per run, first as one
-uvicorn process and then as two (`lens serve --workers 2`: one process per core, so that the Python half of each
-request, which holds the GIL, runs on both cores). Each client
-holds one keep-alive connection and sends one PNG at the model's input size as the raw body, as soon as its last
-answer came back (closed loop): with 8 clients on a 2-core machine the latency includes queueing behind the
-others. The first requests of each client (the model load and warm-up) are not timed. Two images: a toy-world
-frame at the model's input size (80x60 PNG: the route and the model), and a real 640x480 7-Scenes test frame
-(../shared/data; adds decoding and the antialiased resize to 80x60 on the server).
+The model is the CPU preset's CoordiNet (60x80 input), trained for one epoch on 8 toy-world frames (the weights do
+not change the cost of a forward pass) and exported by lens_core.regress.export. The API (SQLite, local store)
+runs it with ONNX Runtime, LENS_LOCALIZE_THREADS=1 intra-op thread per run, in three configurations, each run
+`--repeats` times (a fresh server each, the configurations interleaved): `lens serve`'s default (one uvicorn
+process, LENS_API_SWITCH_INTERVAL_MS's default), the same process at Python's own 5 ms switch interval (and at any
+`--switch-ms`), and two processes (`lens serve --workers 2`: one per core, so that the Python half of each
+request, which holds the GIL, runs on both cores). Each client holds one keep-alive connection and sends one PNG
+as the raw body, as soon as its last answer came back (closed loop): with 8 clients on a 2-core machine the
+latency includes queueing behind the others. The first requests of each client (the model load and warm-up) are
+not timed. Two images: a toy-world frame at the model's input size (80x60 PNG: the route and the model), and a
+real 640x480 7-Scenes test frame (../shared/data; adds decoding and the antialiased resize to 80x60 on the server).
 
 Prints a table and writes the `http` section of bench/results/localize_latency.json (the rest of that file is
-bench/localize_latency.py's): machine, command, rows, and the headline p99 with 1 and 8 clients against the
-50 ms goal.
+bench/localize_latency.py's): machine, command, rows, and per configuration the median over the repeats of the
+p99 with 1 and 8 clients, against the 50 ms goal.
 
-    .venv/bin/python bench/localize_http.py --requests 400
+    .venv/bin/python bench/localize_http.py --requests 1000 --repeats 3
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ import io
 import json
 import os
 import platform
+import statistics
 import sys
 import tempfile
 import time
@@ -67,6 +69,7 @@ def configurations(extra_switch_ms: list[float]) -> list[tuple[int, float]]:
 
 @dataclass
 class Row:
+    repeat: int
     api_workers: int
     switch_interval_ms: float
     image: str
@@ -138,11 +141,11 @@ async def drive(base_url: str, path: str, key: str, png: bytes, clients: int, re
 
 
 def serve_and_drive(work: Path, model: Path, png: bytes, size: tuple[int, int], workers: int, switch_ms: float,
-                    args: argparse.Namespace) -> list[Row]:
+                    repeat: int, args: argparse.Namespace) -> list[Row]:
     """Start an API with `workers` uvicorn processes holding the model and Python's switch interval at `switch_ms`,
     and time both images with 1 and 8 clients."""
     rows: list[Row] = []
-    api_folder = work / f"api-{workers}-{switch_ms:g}"
+    api_folder = work / f"api-{workers}-{switch_ms:g}-{repeat}"
     api_folder.mkdir()
     env = {"LENS_LOCALIZE_THREADS": "1", "LENS_API_SWITCH_INTERVAL_MS": str(switch_ms)}
     if workers > 1:  # as `lens serve --workers N` runs them: the processes share their metrics through files
@@ -169,14 +172,14 @@ def serve_and_drive(work: Path, model: Path, png: bytes, size: tuple[int, int], 
             latencies, errors, seconds = asyncio.run(
                 drive(server.base_url, path, key, data, clients, args.requests, args.warmup))
             ordered = sorted(latencies)
-            row = Row(api_workers=workers, switch_interval_ms=switch_ms, image=image, clients=clients,
+            row = Row(repeat=repeat, api_workers=workers, switch_interval_ms=switch_ms, image=image, clients=clients,
                       requests=len(ordered), errors=errors,
                       throughput_rps=round(len(ordered) / seconds, 1),
                       p50_ms=round(percentile(ordered, 50), 2), p90_ms=round(percentile(ordered, 90), 2),
                       p99_ms=round(percentile(ordered, 99), 2), max_ms=round(ordered[-1], 2))
             rows.append(row)
-            print(f"{row.api_workers:>7} {row.switch_interval_ms:>9g} {row.image:<20}{row.clients:>8}{row.requests:>6}"
-                  f"{row.errors:>5}"
+            print(f"{row.repeat:>6} {row.api_workers:>7} {row.switch_interval_ms:>9g} {row.image:<20}{row.clients:>8}"
+                  f"{row.requests:>6}{row.errors:>5}"
                   f"{row.throughput_rps:>8.1f}{row.p50_ms:>9.2f}{row.p90_ms:>9.2f}{row.p99_ms:>9.2f}"
                   f"{row.max_ms:>9.2f}", flush=True)
     finally:
@@ -189,6 +192,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--requests", type=int, default=400, help="timed requests per client count")
     parser.add_argument("--warmup", type=int, default=5, help="untimed requests per client first")
+    parser.add_argument("--repeats", type=int, default=3,
+                        help="runs of every configuration (a fresh server each); the headline is the median")
     parser.add_argument("--switch-ms", type=float, nargs="*", default=[],
                         help="further switch intervals (ms) to time one process at")
     parser.add_argument("--out", type=Path, default=RESULTS)
@@ -198,22 +203,31 @@ def main() -> None:
         work = Path(workdir)
         model, png, size = cpu_preset_model(work)
         load_before = os.getloadavg()[0]
-        print(f"{'workers':>7} {'switch ms':>9} {'image':<20}{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}"
+        print(f"{'repeat':>6} {'workers':>7} {'switch ms':>9} {'image':<20}{'clients':>8}{'n':>6}{'err':>5}{'img/s':>8}"
               f"{'p50 ms':>9}{'p90 ms':>9}{'p99 ms':>9}{'max ms':>9}")
-        for workers, switch_ms in configurations(args.switch_ms):
-            rows += serve_and_drive(work, model, png, size, workers, switch_ms, args)
+        for repeat in range(args.repeats):  # configurations interleaved: a change of load meets each of them
+            for workers, switch_ms in configurations(args.switch_ms):
+                rows += serve_and_drive(work, model, png, size, workers, switch_ms, repeat, args)
     from lens_core.regress import regress_preset
 
     def headline(workers: int, switch_ms: float) -> dict[str, object]:
+        """The median over the repeats of each row's p99 (and throughput), with every repeat's p99 beside it."""
         mine = [row for row in rows if row.api_workers == workers and row.switch_interval_ms == switch_ms]
-        at_size = {row.clients: row for row in mine if row.image.startswith("input")}
-        full = {row.clients: row for row in mine if row.image.startswith("7-Scenes")}
+
+        def p99s(image: str, clients: int) -> list[float]:
+            return [row.p99_ms for row in mine if row.image.startswith(image) and row.clients == clients]
+
+        at_size_8 = p99s("input", 8)
+        throughput = [row.throughput_rps for row in mine if row.image.startswith("input") and row.clients == 8]
         return {"api_workers": workers, "switch_interval_ms": switch_ms,
-                "p99_ms_1_client": at_size[1].p99_ms, "p99_ms_8_clients": at_size[8].p99_ms,
-                "p99_ms_1_client_640x480": full[1].p99_ms, "p99_ms_8_clients_640x480": full[8].p99_ms,
-                "throughput_rps_8_clients": at_size[8].throughput_rps,
-                "goal_met": at_size[8].p99_ms < GOAL_P99_MS,
-                "ratio_p99_8_over_1": round(at_size[8].p99_ms / at_size[1].p99_ms, 2)}
+                "p99_ms_1_client": statistics.median(p99s("input", 1)),
+                "p99_ms_8_clients": statistics.median(at_size_8), "p99_ms_8_clients_repeats": at_size_8,
+                "p99_ms_1_client_640x480": statistics.median(p99s("7-Scenes", 1)),
+                "p99_ms_8_clients_640x480": statistics.median(p99s("7-Scenes", 8)),
+                "throughput_rps_8_clients": statistics.median(throughput),
+                "goal_met": statistics.median(at_size_8) < GOAL_P99_MS,
+                "goal_met_every_repeat": max(at_size_8) < GOAL_P99_MS,
+                "ratio_p99_8_over_1": round(statistics.median(at_size_8) / statistics.median(p99s("input", 1)), 2)}
 
     by_configuration = {f"{workers} process(es), switch {switch_ms:g} ms": headline(workers, switch_ms)
                         for workers, switch_ms in configurations(args.switch_ms)}
@@ -243,6 +257,8 @@ def main() -> None:
         "p99_ms_8_clients_one_process_per_core": per_core["p99_ms_8_clients"],
         "p99_goal_ms": GOAL_P99_MS,
         "goal_met": default["goal_met"],
+        "goal_met_every_repeat": default["goal_met_every_repeat"],
+        "goal_met_python_switch_interval": python_default["goal_met"],
         "goal_met_one_process_per_core": per_core["goal_met"],
     }
     p99_8 = section["p99_ms_8_clients"]

@@ -59,10 +59,12 @@ class Settings(BaseSettings):
     `lens admin migrate` as a one-shot step first set false: the API then refuses to start on an older schema."""
     api_threads: int = Field(4, ge=1, le=256)
     """Threads running the API's blocking handlers (database and broker calls), per process."""
-    api_switch_interval_ms: float = Field(5.0, ge=0.05, le=100)
+    api_switch_interval_ms: float = Field(0.1, ge=0.05, le=100)
     """Python's thread switch interval in the API process (`sys.setswitchinterval`), milliseconds: how long a
     thread holding the GIL keeps it while another waits. A localize request's thread waits for the GIL after each
-    model run; a shorter interval bounds that wait. 5 is Python's own default."""
+    model run, behind the event loop and the other requests' threads; a shorter interval bounds that wait. Python's
+    own is 5; bench/localize_http.py times both (with 8 clients on 2 cores, 0.1 served 327 images/s at p99 39 ms
+    where 5 served 267 at p99 51)."""
     api_key_cache_s: float = Field(2.0, ge=0, le=300)
     """Seconds an API process trusts a key the job store confirmed, without asking again (0: ask on every
     request). A revoked key stops working within this time."""
