@@ -342,7 +342,10 @@ def main() -> None:
                  == headline["jobs_submitted"]}
     result = {"machine": info, "command": " ".join(["python", "bench/soak.py", *sys.argv[1:]]),
               "settings": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
-              "rows": [asdict(row) for row in rows], **headline, "goals_met": goals_met}
+              "rows": [asdict(row) for row in rows],
+              "statuses": {kind: {str(status): n for status, n in counts.items()}
+                           for kind, counts in tally.statuses.items()},
+              **headline, "goals_met": goals_met}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2) + "\n")
     print(f"\n{'request':<28} {'count':>7} {'5xx':>5} {'other':>6} {'p50 ms':>8} {'p90 ms':>8} {'p99 ms':>8} "
