@@ -34,6 +34,8 @@ class LeaseKeeper:
         self.index = index
         self.worker = worker
         self.interval_s = lease_s / RENEWALS_PER_LEASE
+        self.what = f"render chunk {index} of job {job_id}"
+        """What the lease is on, for the log and the renewing thread's name."""
         self.lost = threading.Event()
         """Set when a renewal found the chunk handed to another worker."""
         self._stop = threading.Event()
@@ -51,10 +53,10 @@ class LeaseKeeper:
                     self.lost.set()
                     return
             except Exception as exc:  # the job store is unreachable: the next renewal tries again
-                log.warning("lease of render chunk %d of job %s not renewed: %s", self.index, self.job_id, exc)
+                log.warning("lease of %s not renewed: %s", self.what, exc)
 
     def start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name=f"lens-lease-{self.index}", daemon=True)
+        self._thread = threading.Thread(target=self._loop, name=f"lens-lease {self.what}", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
@@ -78,20 +80,8 @@ class StageLeaseKeeper(LeaseKeeper):
     def __init__(self, db: Database, job_id: str, stage: str, worker: str, lease_s: float) -> None:
         super().__init__(db, job_id, -1, worker, lease_s)
         self.stage = stage
+        self.what = f"stage {stage} of job {job_id}"
 
     def renew(self) -> bool:
         with self.db.session() as session:
             return jobstate.touch_stage(session, self.job_id, self.stage, self.worker, utcnow())
-
-    def _loop(self) -> None:
-        while not self._stop.wait(self.interval_s):
-            try:
-                if not self.renew():
-                    self.lost.set()
-                    return
-            except Exception as exc:  # the job store is unreachable: the next renewal tries again
-                log.warning("lease of stage %s of job %s not renewed: %s", self.stage, self.job_id, exc)
-
-    def start(self) -> None:
-        self._thread = threading.Thread(target=self._loop, name=f"lens-lease-{self.stage}", daemon=True)
-        self._thread.start()

@@ -86,6 +86,20 @@ def test_cancelling_a_running_nerf_train_frees_the_worker(farm, toy_scene_id):
     assert farm.keys(f"jobs/{nerf_id}/checkpoint/") == []
 
 
+def cancel_frees_the_cpu_worker(farm, poses_id: str, render_id: str) -> None:
+    """Cancel the running poses job: the render queued behind it on the cpu queue is planned within
+    FREE_WITHIN_S and succeeds, and the poses job ends cancelled."""
+    cancelled_at = time.monotonic()
+    response = farm.http.post(f"/v1/jobs/{poses_id}/cancel")
+    assert response.status_code == 200, response.text
+    wait_for(lambda: farm.chunks(render_id), FREE_WITHIN_S, "the render planned after the cancel", farm)
+    freed_s = time.monotonic() - cancelled_at
+    print(f"worker free {freed_s:.2f} s after the cancel")
+    assert freed_s < FREE_WITHIN_S
+    assert farm.wait_job(render_id, 60)["state"] == "succeeded"
+    assert farm.job(poses_id)["state"] == "cancelled"
+
+
 def test_cancelling_a_running_poses_job_frees_the_worker(farm, toy_scene_id):
     worker = farm.cpu  # the one cpu worker: poses and plan_render share it
     nerf_id = farm.submit({"kind": "nerf_train", "scene_id": toy_scene_id, "preset": "fast", "steps": 2})
@@ -103,16 +117,7 @@ def test_cancelling_a_running_poses_job_frees_the_worker(farm, toy_scene_id):
     # The render's plan_render waits on the cpu queue behind the poses stage: no chunk is planned yet.
     assert farm.chunks(render_id) == [] and farm.job(poses_id)["state"] == "running", farm.logs()
 
-    cancelled_at = time.monotonic()
-    response = farm.http.post(f"/v1/jobs/{poses_id}/cancel")
-    assert response.status_code == 200, response.text
-    wait_for(lambda: farm.chunks(render_id), FREE_WITHIN_S, "the render planned after the cancel", farm)
-    freed_s = time.monotonic() - cancelled_at
-    print(f"worker free {freed_s:.2f} s after the cancel")
-    assert freed_s < FREE_WITHIN_S
-
-    assert farm.wait_job(render_id, 60)["state"] == "succeeded"
-    assert farm.job(poses_id)["state"] == "cancelled"
+    cancel_frees_the_cpu_worker(farm, poses_id, render_id)
     log = worker.log.read_text(errors="replace")[log_start:]
     assert f"job {poses_id} poses: stopped during the density volume (chunk" in log, log[-3000:]
     assert f"job {poses_id} poses: stopped: the job was cancelled" in log, log[-3000:]
@@ -138,16 +143,7 @@ def test_cancelling_a_poses_job_during_the_camera_placement_frees_the_worker(far
     time.sleep(4.0)  # the volume is done (milliseconds); the cameras are being placed (grid 60 or so here)
     assert farm.chunks(render_id) == [] and farm.job(poses_id)["state"] == "running", farm.logs()
 
-    cancelled_at = time.monotonic()
-    response = farm.http.post(f"/v1/jobs/{poses_id}/cancel")
-    assert response.status_code == 200, response.text
-    wait_for(lambda: farm.chunks(render_id), FREE_WITHIN_S, "the render planned after the cancel", farm)
-    freed_s = time.monotonic() - cancelled_at
-    print(f"worker free {freed_s:.2f} s after the cancel")
-    assert freed_s < FREE_WITHIN_S
-
-    assert farm.wait_job(render_id, 60)["state"] == "succeeded"
-    assert farm.job(poses_id)["state"] == "cancelled"
+    cancel_frees_the_cpu_worker(farm, poses_id, render_id)
     log = worker.log.read_text(errors="replace")[log_start:]
     assert f"job {poses_id} poses: stopped during the virtual camera placement (grid" in log, log[-3000:]
     assert f"job {poses_id} poses: stopped: the job was cancelled" in log, log[-3000:]
