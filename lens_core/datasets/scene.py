@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from lens_core.cameras import Intrinsics, camera_centres, check_poses
+from lens_core.datasets.depth import DepthFiles
 from lens_core.datasets.errors import SceneError
 from lens_core.datasets.images import (
     ImageFiles,
@@ -47,6 +48,8 @@ class Scene:
     """Metres per scene unit when known (1.0 for metric data), else None."""
     root: Path | None = None
     """Folder or file the scene was read from."""
+    depths: DepthFiles | None = None
+    """Per-frame depth maps (z in scene units, NaN where invalid) when the data has them, else None."""
 
     def __post_init__(self) -> None:
         try:
@@ -65,6 +68,8 @@ class Scene:
         for name in ("intrinsics", "split", "image_names", "appearance_ids"):
             if len(getattr(self, name)) != n:
                 raise SceneError(f"scene {self.name!r}: {name} has {len(getattr(self, name))} entries for {n} frames")
+        if self.depths is not None and len(self.depths) != n:
+            raise SceneError(f"scene {self.name!r}: depths has {len(self.depths)} entries for {n} frames")
         if len(self.images) != n:
             raise SceneError(f"scene {self.name!r}: images has {len(self.images)} entries for {n} frames")
         bad = sorted(set(self.split) - set(SPLITS))
@@ -79,6 +84,10 @@ class Scene:
     def image(self, index: int) -> np.ndarray:
         """Frame `index` as float32 (H, W, 3) in [0, 1]."""
         return self.images.load(index)
+
+    def depth(self, index: int) -> np.ndarray | None:
+        """Frame `index`'s (H, W) depth map in scene units (NaN where invalid), or None when the scene has none."""
+        return None if self.depths is None else self.depths.load(index)
 
     def indices(self, split: str) -> np.ndarray:
         """Frame indices of one split."""
@@ -100,6 +109,7 @@ class Scene:
             source_format=self.source_format,
             metric_scale=self.metric_scale,
             root=self.root,
+            depths=None if self.depths is None else self.depths.select(idx),
         )
 
     def split_scene(self, split: str) -> Scene:
@@ -113,7 +123,9 @@ class Scene:
         if factor == 1:
             return self
         intrinsics = tuple(k.resized(*downscaled_size(k.width, k.height, factor)) for k in self.intrinsics)
-        return dataclasses.replace(self, intrinsics=intrinsics, images=downscale_images(self.images, factor))
+        depths = None if self.depths is None else self.depths.downscaled(factor)
+        return dataclasses.replace(self, intrinsics=intrinsics, images=downscale_images(self.images, factor),
+                                   depths=depths)
 
     def check_images(self, on_image: Callable[[int], None] | None = None) -> list[SceneImageError]:
         """Decode every image (files fully, other sources by loading them) and return the failures, in order.

@@ -6,6 +6,7 @@ Layout of one scene folder:
     camera-intrinsics.txt           optional 3x3 K (upstream 7-Scenes lacks it)
     seq-XX/frame-XXXXXX.color.png   RGB frames
     seq-XX/frame-XXXXXX.pose.txt    4x4 camera-to-world in metres, OpenCV camera axes
+    seq-XX/frame-XXXXXX.depth.png   optional Kinect depth, uint16 millimetres, 0 and 65535 = no value
 
 Without `camera-intrinsics.txt` the camera is the dataset's nominal one, fx = fy = 585,
 cx = 320, cy = 240 at 640x480, rescaled when the images have another size. The image size
@@ -24,6 +25,7 @@ import numpy as np
 
 from lens_core.cameras import Intrinsics
 from lens_core.cameras.rotations import is_rotation
+from lens_core.datasets.depth import DepthFiles
 from lens_core.datasets.errors import SceneFormatError
 from lens_core.datasets.images import ImageFiles
 from lens_core.datasets.reading import checked_image_size, parse_number, read_lines
@@ -33,6 +35,10 @@ FORMAT = "7scenes"
 
 SPLIT_FILES = (("train", "TrainSplit.txt"), ("test", "TestSplit.txt"))
 INTRINSICS_FILE = "camera-intrinsics.txt"
+DEPTH_UNITS_PER_METRE = 1000.0
+"""7-Scenes depth PNGs hold millimetres."""
+DEPTH_INVALID = (0, 65535)
+"""Depth values that mean "no measurement"."""
 DEFAULT_INTRINSICS = Intrinsics(width=640, height=480, fx=585.0, fy=585.0, cx=320.0, cy=240.0)
 """The 7-Scenes Kinect colour camera at its native 640x480."""
 
@@ -68,6 +74,9 @@ def read(path: Path) -> Scene:
         raise SceneFormatError(root, "no frames: the split files list no sequences")
     image_paths = [root / name for name in names]
     intrinsics = read_intrinsics(root, image_paths[0])
+    depth_paths = [p.with_name(p.name.replace(".color.png", ".depth.png")) for p in image_paths]
+    depths = DepthFiles(depth_paths, DEPTH_UNITS_PER_METRE, DEPTH_INVALID) if all(
+        p.is_file() for p in depth_paths) else None
     return Scene(
         name=root.name,
         poses=np.stack(poses),  # (N, 4, 4)
@@ -78,6 +87,7 @@ def read(path: Path) -> Scene:
         source_format=FORMAT,
         metric_scale=1.0,
         root=root,
+        depths=depths,
     )
 
 

@@ -179,6 +179,13 @@ class TrainConfig:
     """Adam epsilon (Instant-NGP uses 1e-15 for its hash tables)."""
     lambda_u: float = 0.01
     """Weight of the transient density regulariser (NeRF-W eq. 13)."""
+    lambda_distortion: float = 0.0
+    """Weight of mip-NeRF 360's distortion loss (eq. 15) on distances normalised by `far`; 0 disables it (NeRF-W
+    has none)."""
+    lambda_depth: float = 0.0
+    """Weight of a depth term for scenes with depth maps (7-Scenes' Kinect frames): the mean over rays with a
+    measurement of |rendered depth - measured distance| / far. 0 disables it (NeRF-W has none); a scene without
+    depth maps and a positive weight is an error."""
     seed: int = 0
     """Seed of initialisation, ray batches and jitter."""
     near: float | None = None
@@ -204,7 +211,8 @@ class TrainConfig:
         if self.min_batch_rays > self.max_batch_rays:
             raise ValueError(f"train.min_batch_rays: {self.min_batch_rays} exceeds max_batch_rays = "
                              f"{self.max_batch_rays}")
-        require_non_negative(self, "lambda_u", "checkpoint_every", "eval_every", "eval_views")
+        require_non_negative(self, "lambda_u", "lambda_distortion", "lambda_depth", "checkpoint_every", "eval_every",
+                             "eval_views")
         if self.near is not None and self.far is not None and not 0 <= self.near < self.far:
             raise ValueError(f"train.near/far: need 0 <= near < far, got {self.near}, {self.far}")
         if self.max_seconds is not None and self.max_seconds <= 0:

@@ -49,6 +49,12 @@ class RenderOutput:
     """(M,) transient density at every evaluated fine sample, transient only (NeRF-W eq. 13)."""
     samples_evaluated: int = 0
     """Field evaluations spent on the batch (coarse + fine)."""
+    weights: Tensor | None = None
+    """(R, S) compositing weights of the fine samples (static + transient), for the distortion loss."""
+    t: Tensor | None = None
+    """(R, S) distances of the fine samples along their rays, NeRF units (0 weight where not evaluated)."""
+    deltas: Tensor | None = None
+    """(R, S) interval length of each fine sample, NeRF units."""
 
 
 @dataclass
@@ -243,7 +249,8 @@ class NerfW(nn.Module):
         if dense.transient is None:
             weights = render_weights(dense.density, samples.deltas)  # (R, S)
             return RenderOutput(
-                rgb=composite(weights, dense.rgb), depth=composite(weights, samples.t), accumulation=weights.sum(-1)
+                rgb=composite(weights, dense.rgb), depth=composite(weights, samples.t), accumulation=weights.sum(-1),
+                weights=weights, t=samples.t, deltas=samples.deltas,
             )
         w = nerfw_weights(dense.density, dense.transient.density, samples.deltas)  # NeRF-W eq. 8-9
         rgb = composite(w.static, dense.rgb) + composite(w.transient, dense.transient.rgb)
@@ -254,6 +261,9 @@ class NerfW(nn.Module):
             accumulation=w.combined.sum(-1),
             beta=beta,
             transient_density=dense.transient.evaluated_density,
+            weights=w.combined,
+            t=samples.t,
+            deltas=samples.deltas,
         )
 
     def _autocast(self, reference: Tensor) -> contextlib.AbstractContextManager:

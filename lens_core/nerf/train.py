@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from lens_core.cameras import Intrinsics, camera_rays
 from lens_core.datasets import Scene
+from lens_core.datasets.depth import shrink_depth
 from lens_core.nerf.bounds import SceneBounds, fit_scene_bounds
 from lens_core.nerf.checkpoint import (
     NerfCheckpointError,
@@ -55,6 +56,9 @@ class TrainingRays:
     """(F, 3) camera centre of each training frame."""
     rows: torch.Tensor
     """(F,) embedding row of each training frame."""
+    depth: torch.Tensor | None = None
+    """(P,) distance along each ray to the surface from the scene's depth maps, NeRF units (NaN where the map has
+    no value); None when not loaded."""
 
     def __len__(self) -> int:
         return self.directions.shape[0]
@@ -63,6 +67,7 @@ class TrainingRays:
         return TrainingRays(
             directions=self.directions.to(device), frame=self.frame.to(device), rgb=self.rgb.to(device),
             origins=self.origins.to(device), rows=self.rows.to(device),
+            depth=None if self.depth is None else self.depth.to(device),
         )
 
 
@@ -98,10 +103,15 @@ class TrainResult:
     """True when `should_stop` ended the run early (no final evaluation; the checkpoint holds the steps done)."""
 
 
-def load_training_rays(scene: Scene, model: NerfW, bounds: SceneBounds, downscale: int) -> TrainingRays:
-    """All pixels of the train split as rays (images shrunk by `downscale` with box averaging)."""
+def load_training_rays(scene: Scene, model: NerfW, bounds: SceneBounds, downscale: int,
+                       with_depth: bool = False) -> TrainingRays:
+    """All pixels of the train split as rays (images shrunk by `downscale` with box averaging); with_depth also
+    reads each ray's distance to the surface from the scene's depth maps (ValueError when the scene has none)."""
+    if with_depth and scene.depths is None:
+        raise ValueError(f"train.lambda_depth: scene {scene.name!r} has no depth maps (only 7-Scenes' reader "
+                         f"provides them); set lambda_depth to 0")
     frames = scene.indices("train")
-    directions, frame_of, colours, origins = [], [], [], []
+    directions, frame_of, colours, origins, depths = [], [], [], [], []
     for k, i in enumerate(frames):
         image, camera = _downscaled(scene.image(int(i)), scene.intrinsics[int(i)], downscale)
         rays = camera_rays(bounds.normalization.poses_to_nerf(scene.poses[int(i)]), camera)
@@ -109,13 +119,33 @@ def load_training_rays(scene: Scene, model: NerfW, bounds: SceneBounds, downscal
         colours.append(torch.as_tensor(image.reshape(-1, 3), dtype=torch.float32))
         frame_of.append(torch.full((len(rays),), k, dtype=torch.int32))
         origins.append(rays.origins[0])
+        if with_depth:
+            depths.append(torch.as_tensor(ray_distances(scene, int(i), downscale, rays.depth_scale, bounds),
+                                          dtype=torch.float32))
     return TrainingRays(
         directions=torch.cat(directions),
         frame=torch.cat(frame_of),
         rgb=torch.cat(colours),
         origins=torch.as_tensor(np.stack(origins), dtype=torch.float32),
         rows=model.rows_of(scene.appearance_ids[frames]).cpu(),
+        depth=torch.cat(depths) if with_depth else None,
     )
+
+
+def ray_distances(scene: Scene, frame: int, downscale: int, depth_scale: np.ndarray, bounds: SceneBounds) -> np.ndarray:
+    """(P,) distance along each pixel's unit ray to the surface, NeRF units, NaN where the depth map has none.
+
+    A depth map holds z along the optical axis; a unit ray whose camera-frame z component is `depth_scale`
+    reaches depth z after z / depth_scale.
+    """
+    depth = scene.depth(frame)
+    assert depth is not None
+    h, w = depth.shape[0] // downscale, depth.shape[1] // downscale
+    shrunk = shrink_depth(depth, downscale)[:h, :w].reshape(-1)  # (P,) scene units
+    if shrunk.shape[0] != depth_scale.shape[0]:
+        raise ValueError(f"frame {frame}: depth map is {depth.shape[1]}x{depth.shape[0]}, which does not match its "
+                         f"image at downscale {downscale}")
+    return shrunk / depth_scale * bounds.normalization.scale
 
 
 def _downscaled(image: np.ndarray, camera: Intrinsics, factor: int) -> tuple[np.ndarray, Intrinsics]:
@@ -149,7 +179,8 @@ class Trainer:
         self.bounds = fit_scene_bounds(scene, tc.near, tc.far)
         train_ids = sorted({int(a) for a in scene.appearance_ids[scene.indices("train")]})
         self.model = NerfW(config, train_ids, aabb=self.bounds.aabb).to(self.device)
-        self.rays = load_training_rays(scene, self.model, self.bounds, tc.downscale).to(self.device)
+        self.rays = load_training_rays(scene, self.model, self.bounds, tc.downscale,
+                                       with_depth=tc.lambda_depth > 0).to(self.device)
         self.optimizer = torch.optim.Adam(self.model.parameters(), lr=tc.lr, eps=tc.adam_eps)
         self.generator = torch.Generator(device=self.device).manual_seed(tc.seed)
         self.step = 0
@@ -157,6 +188,7 @@ class Trainer:
         self.samples_evaluated = 0
         self.rays_trained = 0
         self.batch_rays = tc.batch_rays
+        self.batch_depth: torch.Tensor | None = None
         self.history: list[dict[str, float]] = []
 
     @classmethod
@@ -182,12 +214,14 @@ class Trainer:
 
     # ---- one step -----------------------------------------------------------------------
     def sample_batch(self) -> tuple[RayBatch, torch.Tensor]:
-        """A random batch of training rays with their embeddings (gradients reach the embeddings)."""
+        """A random batch of training rays with their embeddings (gradients reach the embeddings); the batch's
+        depth targets (or None) are kept in `batch_depth` for the loss."""
         pick = torch.randint(0, len(self.rays), (self.batch_rays,), generator=self.generator, device=self.device)
         frame = self.rays.frame[pick].long()
         rows = self.rays.rows[frame]
         n = pick.shape[0]
         model = self.model
+        self.batch_depth = None if self.rays.depth is None else self.rays.depth[pick]
         rays = RayBatch(
             origins=self.rays.origins[frame],
             directions=self.rays.directions[pick],
@@ -206,7 +240,8 @@ class Trainer:
         self._set_learning_rate()
         rays, target = self.sample_batch()
         output = self.model(rays, perturb=self.config.sampling.perturb, generator=self.generator)
-        loss = nerfw_loss(output, target, tc.lambda_u)
+        loss = nerfw_loss(output, target, tc.lambda_u, tc.lambda_distortion, self.bounds.far,
+                          tc.lambda_depth, self.batch_depth)
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()
         self.optimizer.step()

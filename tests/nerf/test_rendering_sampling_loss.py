@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from lens_core.nerf.loss import nerfw_loss, psnr
+from lens_core.nerf.loss import distortion_loss, nerfw_loss, psnr
 from lens_core.nerf.model import RenderOutput
 from lens_core.nerf.rendering import composite, nerfw_weights, render_weights, transmittance
 from lens_core.nerf.sampling import hierarchical_samples, importance_positions, stratified_samples
@@ -90,3 +90,22 @@ def test_nerfw_loss_by_hand():
     static = RenderOutput(rgb=out.rgb, depth=out.depth, accumulation=out.accumulation, coarse_rgb=out.coarse_rgb)
     assert float(nerfw_loss(static, torch.zeros(1, 3), 0.01).total) == pytest.approx(0.025)
     assert psnr(0.01) == pytest.approx(20.0)
+
+
+def test_distortion_loss_by_hand():
+    # Ray 1: w = (0.5, 0.5) at s = (0.2, 0.4), delta 0.1: between = 2 * 0.5 * 0.5 * |0.4 - 0.2| = 0.1, within =
+    # (0.25 + 0.25) * 0.1 / 3 = 0.016667, so 0.116667. Ray 2: all weight on one sample, w = (0, 1, 0): between 0,
+    # within = 1 * 0.1 / 3 = 0.033333 (compact weight costs least). An unevaluated sample (w = 0) changes nothing.
+    weights = torch.tensor([[0.5, 0.5, 0.0], [0.0, 1.0, 0.0]])
+    s = torch.tensor([[0.2, 0.4, 0.9], [0.2, 0.4, 0.6]])
+    deltas = torch.full((2, 3), 0.1)
+    torch.testing.assert_close(distortion_loss(weights, s, deltas), torch.tensor([0.116667, 0.033333]),
+                               atol=1e-6, rtol=0)
+    # In the loss: distances are divided by far = 2, so t = 2 s gives the same s; lambda 0.01 times the mean
+    # (0.116667 + 0.033333) / 2 = 0.075 -> 0.00075 added to the total.
+    out = RenderOutput(rgb=torch.zeros(2, 3), depth=torch.zeros(2), accumulation=torch.ones(2), weights=weights,
+                       t=2 * s, deltas=2 * deltas)
+    loss = nerfw_loss(out, torch.zeros(2, 3), 0.01, lambda_distortion=0.01, far=2.0)
+    assert float(loss.distortion) == pytest.approx(0.00075, abs=1e-8)
+    assert float(loss.total) == pytest.approx(0.00075, abs=1e-8)
+    assert nerfw_loss(out, torch.zeros(2, 3), 0.01).distortion is None
