@@ -98,6 +98,14 @@ class TrainResult:
     """True when `should_stop` ended the run early (no final evaluation; the checkpoint holds the steps done)."""
 
 
+def wait_for_device(device: torch.device) -> None:
+    """Block until the work queued on `device` has run. CUDA queues kernels and returns at once, so without
+    this a step's wall time is only its kernel launches (the backward pass and Adam of the hierarchical path,
+    which never reads a value back, would run outside it); the CPU has nothing queued."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
 def load_training_rays(scene: Scene, model: NerfW, bounds: SceneBounds, downscale: int) -> TrainingRays:
     """All pixels of the train split as rays (images shrunk by `downscale` with box averaging)."""
     frames = scene.indices("train")
@@ -255,6 +263,7 @@ class Trainer:
                 break
             began = time.perf_counter()
             loss = self.train_step()
+            wait_for_device(self.device)
             spent = time.perf_counter() - began
             self.elapsed += spent
             session_time += spent
@@ -360,7 +369,14 @@ class Trainer:
     def _restore(self, state: TrainState) -> None:
         self.step, self.elapsed, self.history = state.step, state.elapsed_s, list(state.history)
         if "generator" in state.tensors:
-            self.generator.set_state(state.tensors["generator"])
+            saved = state.tensors["generator"]
+            if saved.numel() == self.generator.get_state().numel():
+                self.generator.set_state(saved)
+            else:  # another device kind's generator (CUDA's Philox state is 16 bytes, the CPU's Mersenne Twister 5056)
+                seed = int(np.random.SeedSequence([self.config.train.seed, self.step]).generate_state(1)[0])
+                self.generator.manual_seed(seed)
+                self.log(f"resume: the random generator was saved on another kind of device; batches and jitter "
+                         f"from step {self.step} on are drawn from seed {seed}, not the saved stream")
         if "batch_rays" in state.tensors:
             self.batch_rays = int(state.tensors["batch_rays"])
             self.rays_trained = int(state.tensors["rays_trained"])

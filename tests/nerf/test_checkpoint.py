@@ -7,6 +7,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 
 from lens_core.cameras import Intrinsics
 from lens_core.nerf.checkpoint import NerfCheckpointError, load_checkpoint, save_checkpoint
@@ -56,6 +57,26 @@ def test_resume_continues_exactly(tmp_path, sphere_scene, tiny_config):
         assert torch.equal(value, resumed.model.state_dict()[name]), name
     with pytest.raises(NerfCheckpointError, match="only the train section"):
         Trainer.resume(tmp_path / "run", sphere_scene, tiny_config("hierarchical"), progress=False)
+
+
+def test_resume_takes_a_generator_saved_on_another_device_kind(tmp_path, sphere_scene, tiny_config):
+    # A CUDA trainer saves its Philox generator state (16 bytes: seed and offset); a CPU one cannot set_state it
+    # (it expects 5056 bytes). The run must resume anyway, from a generator seeded by (seed, step), and say so.
+    first = Trainer(sphere_scene, tiny_config("marching", iterations=2), out=tmp_path / "run", device="cpu",
+                    progress=False)
+    first.fit()
+    state_file = tmp_path / "run" / "train_state.safetensors"
+    state = load_file(state_file)
+    state["generator"] = torch.zeros(16, dtype=torch.uint8)
+    save_file(state, state_file)
+    messages = []
+    resumed = Trainer.resume(tmp_path / "run", sphere_scene, tiny_config("marching", iterations=4), progress=False,
+                             log=messages.append)
+    assert resumed.step == 2
+    assert len(messages) == 1 and "saved on another kind of device" in messages[0]
+    again = Trainer.resume(tmp_path / "run", sphere_scene, tiny_config("marching", iterations=4), progress=False)
+    assert torch.equal(resumed.generator.get_state(), again.generator.get_state())  # the same seed each time
+    assert resumed.fit().steps == 4
 
 
 def test_not_a_checkpoint_is_a_clear_error(tmp_path):

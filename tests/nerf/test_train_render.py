@@ -5,9 +5,10 @@ import pytest
 import torch
 
 from lens_core.cameras import Intrinsics
+from lens_core.nerf import train as nerf_train
 from lens_core.nerf.checkpoint import load_checkpoint
 from lens_core.nerf.loss import nerfw_loss
-from lens_core.nerf.train import Trainer
+from lens_core.nerf.train import Trainer, wait_for_device
 from lens_core.nerf.view_renderer import (
     NerfRenderer,
     interpolated_appearance,
@@ -87,3 +88,23 @@ def test_scene_sigma_fn_converts_density_to_scene_units(sphere_scene, tiny_confi
     np.testing.assert_allclose(sigma, raw * trainer.bounds.normalization.scale, rtol=1e-5)
     with pytest.raises(ValueError, match=r"points: expected shape \(N, 3\)"):
         scene_sigma_fn(trainer.model, trainer.bounds)(np.zeros(3))
+
+
+def test_each_timed_step_waits_for_the_device(monkeypatch, sphere_scene, tiny_config):
+    # CUDA runs a step's kernels after train_step returns; fit must wait for them inside the step's timing. 3 steps
+    # -> 3 waits, each on the trainer's device, each before the clock is read again (the wait sees the step done).
+    waits = []
+    trainer = Trainer(sphere_scene, tiny_config("hierarchical", iterations=3), device="cpu", progress=False)
+    monkeypatch.setattr(nerf_train, "wait_for_device", lambda device: waits.append((device, trainer.step)))
+    result = trainer.fit(final_eval=False)
+    assert result.steps == 3
+    assert waits == [(torch.device("cpu"), 1), (torch.device("cpu"), 2), (torch.device("cpu"), 3)]
+
+
+def test_wait_for_device_synchronizes_cuda_only(monkeypatch):
+    synced = []
+    monkeypatch.setattr(torch.cuda, "synchronize", synced.append)
+    wait_for_device(torch.device("cpu"))
+    assert synced == []
+    wait_for_device(torch.device("cuda", 1))
+    assert synced == [torch.device("cuda", 1)]
