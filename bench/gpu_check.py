@@ -44,9 +44,10 @@ total 2-3 min with CUDA start-up, so a machine 3x slower than estimated still fi
 
 Time guard (`--budget-s`, default 540 s, under the machine's 10-minute limit): before each part the time left is
 read; a part whose reserve (PART_RESERVE_S, scaled for --quick) exceeds it is skipped with the reason recorded.
-NeRF training also gets Trainer's wall-time bound (`max_seconds`) of the time left less the reserves of the parts
-after it, so a slower than estimated device trains fewer steps (recorded: `steps` < `steps_requested`,
-`stopped_by_time_guard`) instead of overrunning.
+A part's main loop also gets a wall-time bound of the time left less the reserves of the parts after it: NeRF-W
+training through Trainer's `max_seconds` (fewer steps: `steps` < `steps_requested`), CoordiNet through
+train_regressor's (one epoch instead of two), the render chunk between groups of 8 views (fewer views), each
+recorded as `stopped_by_time_guard`, so a slower than estimated device measures less instead of overrunning.
 
 Exit status: 0 when every part measured, 1 when a part failed, 2 when none failed but the time guard cut a part.
 Writes bench/results/gpu_check.json (gpu_check_quick.json with --quick; --out elsewhere).
@@ -91,7 +92,10 @@ PART_RESERVE_S = {"nerf_fast": 60.0, "nerf_paper": 45.0, "coordinet_cpu": 20.0, 
 QUICK_RESERVE_SCALE = 0.1
 """--quick parts are about a tenth of the full ones' work."""
 EVAL_RESERVE_SHARE = 0.25
-"""Share of a NeRF part's reserve kept for its held-out evaluation (not given to training)."""
+"""Share of a part's reserve kept for what follows its main loop (a NeRF-W's held-out evaluation, CoordiNet's
+evaluation and inference), not given to the loop."""
+RENDER_GROUP_VIEWS = 8
+"""The render chunk's views go to render_views_stage in groups of this many, the time guard read between them."""
 
 
 @dataclass(frozen=True)
@@ -161,8 +165,9 @@ class TimeGuard:
         return (f"time guard: {max(left, 0.0):.1f} s left of the {self.budget_s:.0f} s budget, the part needs "
                 f"~{needs:.1f} s")
 
-    def training_bound(self, part: str, later: list[str]) -> float:
-        """Wall seconds a NeRF part may train: the time left less its evaluation's share and the later parts'."""
+    def bound(self, part: str, later: list[str]) -> float:
+        """Wall seconds `part` may spend on its main loop (training, rendering): the time left less a share of its
+        own reserve (its evaluation) and the later parts' reserves; at least 1 s."""
         keep = EVAL_RESERVE_SHARE * self.reserve(part) + sum(self.reserve(p) for p in later)
         return max(self.left() - keep, 1.0)
 
@@ -187,8 +192,8 @@ class Context:
     """Part name -> NeRF checkpoint it wrote."""
 
 
-def rate(count: float, seconds: float) -> float:
-    return round(count / seconds, 1) if seconds > 0 else 0.0
+def rate(count: float, seconds: float, digits: int = 1) -> float:
+    return round(count / seconds, digits) if seconds > 0 else 0.0
 
 
 # ---- 1. NeRF-W presets ---------------------------------------------------------------------------------------------
@@ -231,8 +236,9 @@ def nerf_part(ctx: Context, name: str, preset_name: str, steps: int, max_seconds
 # ---- 2. CoordiNet --------------------------------------------------------------------------------------------------
 
 
-def coordinet_part(ctx: Context, preset_name: str) -> dict:
-    """Two epochs of the real training loop (the second timed), then batched inference."""
+def coordinet_part(ctx: Context, preset_name: str, max_seconds: float | None) -> dict:
+    """Two epochs of the real training loop (the second timed), then batched inference. max_seconds: train_regressor
+    ends after the epoch that reaches it (then the only epoch's figure, warm-up included, is reported)."""
     b = ctx.budgets
     base = regress_preset(preset_name)
     model: dict = {"pretrained": False}
@@ -241,13 +247,13 @@ def coordinet_part(ctx: Context, preset_name: str) -> dict:
     batch = b.regress_batch or base.train.batch_size
     config = base.replace(model=model, train={
         "epochs": 2, "steps_per_epoch": b.regress_steps, "batch_size": batch, "checkpoint_every": 0, "eval_every": 0,
-        "batchnorm_images": batch, "max_seconds": None,
+        "batchnorm_images": batch, "max_seconds": max_seconds,
     })
     began = time.perf_counter()
     trained = train_regressor(ctx.scene, [], config, ctx.folder / f"coordinet_{preset_name}", device=ctx.device,
                               progress=ctx.args.progress)
     run_seconds = time.perf_counter() - began
-    warm, steady = trained.history
+    warm, steady = trained.history[0], trained.history[-1]
     regressor = trained.regressor
     height, width = config.model.image_size
     images = torch.rand((b.inference_batch, 3, height, width), generator=torch.Generator().manual_seed(0))
@@ -258,7 +264,8 @@ def coordinet_part(ctx: Context, preset_name: str) -> dict:
     inference_seconds = time.perf_counter() - began
     return {
         "preset": preset_name, "backbone": config.model.backbone, "image_size": f"{height}x{width}",
-        "batch_size": batch, "steps_per_epoch": b.regress_steps,
+        "batch_size": batch, "steps_per_epoch": b.regress_steps, "epochs": len(trained.history),
+        "stopped_by_time_guard": len(trained.history) < 2,
         "warmup_train_images_per_second": round(warm.images_per_s, 1),
         "train_images_per_second": round(steady.images_per_s, 1), "train_seconds": round(steady.seconds, 3),
         "run_seconds": round(run_seconds, 2), "final_loss": round(steady.loss, 4),
@@ -291,7 +298,9 @@ def pose_query(scene: Scene, appearance_ids: tuple[int, ...], views: int, size: 
                      appearance=tuple(AppearanceSpec(m.ids, m.weights) for m in mixes), metric_scale=None, seed=0)
 
 
-def render_chunk_part(ctx: Context) -> dict:
+def render_chunk_part(ctx: Context, max_seconds: float) -> dict:
+    """The render chunk's views in groups of RENDER_GROUP_VIEWS; after max_seconds no group but the first starts."""
+    started = time.perf_counter()
     checkpoint, source = fast_checkpoint(ctx)
     began = time.perf_counter()
     loaded = load_checkpoint(checkpoint, device=ctx.device)  # as workers.runtime loads a gpu worker's renderer
@@ -315,19 +324,25 @@ def render_chunk_part(ctx: Context) -> dict:
         encode_seconds += time.perf_counter() - timer
 
     indices = list(range(1, b.render_views + 1))
-    began = time.perf_counter()
-    result = render_views_stage(renderer, query, indices, write_view)
-    wall = time.perf_counter() - began
+    rendered, render_seconds, wall = 0, 0.0, 0.0
+    for start in range(0, len(indices), RENDER_GROUP_VIEWS):
+        if start and time.perf_counter() - started > max_seconds:
+            break
+        began = time.perf_counter()
+        result = render_views_stage(renderer, query, indices[start:start + RENDER_GROUP_VIEWS], write_view)
+        wall += time.perf_counter() - began
+        rendered += result.rendered
+        render_seconds += result.render_seconds
     camera = query.intrinsics[1]
     return {
         "checkpoint": source, "chunk_rays": chunk, "resolution": f"{camera.width}x{camera.height}",
         "views_requested": len(indices), "views_rendered": len(encoded), "views_valid": valid,
-        "stage_reported": result.rendered,
+        "stage_reported": rendered, "stopped_by_time_guard": rendered < len(indices),
         "mean_png_bytes": round(float(np.mean(encoded)), 1) if encoded else 0.0,
-        "load_seconds": round(load_seconds, 3), "render_seconds": round(result.render_seconds, 3),
-        "encode_seconds": round(encode_seconds, 3), "views_per_second": rate(result.rendered, result.render_seconds),
-        "views_per_second_with_png": rate(result.rendered, wall),
-        "rays_per_second": rate(result.rendered * camera.width * camera.height, result.render_seconds),
+        "load_seconds": round(load_seconds, 3), "render_seconds": round(render_seconds, 3),
+        "encode_seconds": round(encode_seconds, 3), "views_per_second": rate(rendered, render_seconds, 2),
+        "views_per_second_with_png": rate(rendered, wall, 2),
+        "rays_per_second": rate(rendered * camera.width * camera.height, render_seconds),
     }
 
 
@@ -496,12 +511,12 @@ def main() -> int:
     ctx = Context(args, budgets, device, load_scene(args.scene), folder, guard)
     bodies: dict[str, Callable[[str, list[str]], dict]] = {
         "nerf_fast": lambda name, later: nerf_part(ctx, name, "fast", budgets.fast_steps,
-                                                   guard.training_bound(name, later), keep_checkpoint=True),
+                                                   guard.bound(name, later), keep_checkpoint=True),
         "nerf_paper": lambda name, later: nerf_part(ctx, name, "paper", budgets.paper_steps,
-                                                    guard.training_bound(name, later), keep_checkpoint=False),
-        "coordinet_cpu": lambda name, later: coordinet_part(ctx, "cpu"),
-        "coordinet_paper": lambda name, later: coordinet_part(ctx, "paper"),
-        "render_chunk": lambda name, later: render_chunk_part(ctx),
+                                                    guard.bound(name, later), keep_checkpoint=False),
+        "coordinet_cpu": lambda name, later: coordinet_part(ctx, "cpu", guard.bound(name, later)),
+        "coordinet_paper": lambda name, later: coordinet_part(ctx, "paper", guard.bound(name, later)),
+        "render_chunk": lambda name, later: render_chunk_part(ctx, guard.bound(name, later)),
         "parity": lambda name, later: parity_part(ctx),
     }
     try:

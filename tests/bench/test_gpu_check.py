@@ -55,13 +55,14 @@ def test_quick_cpu_run_measures_every_part(tmp_path, shared_data):
         coordinet = parts[name]
         assert coordinet["backbone"] == backbone and coordinet["image_size"] == "60x80"
         assert coordinet["train_images_per_second"] > 0 and coordinet["inference_images_per_second"] > 0
-        assert math.isfinite(coordinet["final_loss"])
+        assert math.isfinite(coordinet["final_loss"]) and coordinet["epochs"] == 2
+        assert not coordinet["stopped_by_time_guard"]
     render = parts["render_chunk"]
     assert render["checkpoint"] == "nerf_fast" and render["chunk_rays"] == 1024  # the CPU's default_chunk_rays
     assert render["views_requested"] == render["views_rendered"] == render["views_valid"] == 3
-    assert render["stage_reported"] == 3 and render["mean_png_bytes"] > 0
+    assert render["stage_reported"] == 3 and render["mean_png_bytes"] > 0 and not render["stopped_by_time_guard"]
     assert render["resolution"] == "40x40" and render["views_per_second"] > 0
-    assert render["rays_per_second"] == pytest.approx(render["views_per_second"] * 1600, rel=0.05)  # 40 * 40 rays
+    assert render["rays_per_second"] == pytest.approx(render["views_per_second"] * 1600, rel=0.01)  # 40 * 40 rays
     assert result["render_chunk_views_per_second"] == render["views_per_second"]
     assert "not_applicable" in parts["parity"]
 
@@ -104,9 +105,9 @@ def test_time_guard_skips_a_part_that_does_not_fit():
         "time guard: 50.0 s left of the 100 s budget, the part needs ~60.0 s")
     # nerf_paper may train 50 - 0.25 * 45 (its evaluation) - (20 + 30) (the later parts) = -11.25 -> the 1 s floor;
     # with 200 s left: 200 - 11.25 - 50 = 138.75 s.
-    assert guard.training_bound("nerf_paper", ["coordinet_cpu", "render_chunk"]) == 1.0
+    assert guard.bound("nerf_paper", ["coordinet_cpu", "render_chunk"]) == 1.0
     guard.budget_s = 250.0
-    assert guard.training_bound("nerf_paper", ["coordinet_cpu", "render_chunk"]) == pytest.approx(138.75, abs=0.1)
+    assert guard.bound("nerf_paper", ["coordinet_cpu", "render_chunk"]) == pytest.approx(138.75, abs=0.1)
 
 
 def test_a_part_that_raises_is_recorded(tmp_path):
@@ -128,7 +129,7 @@ def test_a_part_that_raises_is_recorded(tmp_path):
 
 
 @pytest.mark.slow
-def test_parity_compares_two_renders_of_one_checkpoint(tmp_path, shared_data):
+def test_parity_and_the_render_chunk_time_guard(tmp_path, shared_data):
     # The CUDA-only part, run here with the CPU as both sides: it trains its fallback checkpoint (nerf_fast left
     # none; 1 step here), renders one 16 x 16 view twice, and two renders of one model on one device are equal.
     gpu_check = load_gpu_check()
@@ -137,10 +138,15 @@ def test_parity_compares_two_renders_of_one_checkpoint(tmp_path, shared_data):
         progress = False
 
     scene = gpu_check.load_scene(gpu_check.TINY_LEGO)
-    budgets = dataclasses.replace(gpu_check.QUICK, fallback_steps=1)
+    budgets = dataclasses.replace(gpu_check.QUICK, fallback_steps=1, render_views=10, render_size=(8, 6))
     ctx = gpu_check.Context(Args(), budgets, torch.device("cpu"), scene, tmp_path,
                             gpu_check.TimeGuard(60.0, gpu_check.QUICK_RESERVE_SCALE))
     outcome = gpu_check.parity_part(ctx)
     assert outcome["checkpoint"] == "fallback (1 fast steps)" and outcome["resolution"] == "16x16"
     assert outcome["max_abs_rgb"] == outcome["mean_abs_rgb"] == outcome["max_abs_accumulation"] == 0.0
     assert outcome["psnr_between_db"] is None  # identical: no finite PSNR
+    # No time left: the first group of RENDER_GROUP_VIEWS = 8 views runs, the next one (views 9 and 10) does not.
+    render = gpu_check.render_chunk_part(ctx, max_seconds=0.0)
+    assert render["checkpoint"] == "fallback (1 fast steps)" and render["resolution"] == "8x6"
+    assert render["views_requested"] == 10 and render["views_rendered"] == render["views_valid"] == 8
+    assert render["stopped_by_time_guard"]
