@@ -1,5 +1,7 @@
 """Training and rendering smoke tests on the analytic sphere scene (tiny networks, 2 iterations)."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -108,3 +110,10 @@ def test_wait_for_device_synchronizes_cuda_only(monkeypatch):
     assert synced == []
     wait_for_device(torch.device("cuda", 1))
     assert synced == [torch.device("cuda", 1)]
+
+
+def test_depth_weight_without_depth_maps_is_a_clear_error(sphere_scene, tiny_config):
+    config = tiny_config()
+    config = config.replace(train=dataclasses.replace(config.train, lambda_depth=0.1))
+    with pytest.raises(ValueError, match="train.lambda_depth: scene 'sphere' has no depth maps"):
+        Trainer(sphere_scene, config, progress=False)
