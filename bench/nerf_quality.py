@@ -9,9 +9,17 @@ so a loaded machine takes longer but trains as much.
 - tiny-lego: ../shared/data/tiny-lego (100 train / 6 test views, 100 x 100, near 2, far 6).
 - toy world: lens_core.datasets.toyworld outdoor preset, seed 0, 100 train / 10 test views
   of 80 x 60 (its exact ray-cast images), default bounds.
-`--variants nerf-w,nerf-a` adds the same model without the transient head (NeRF-A).
+- 7scenes: ../shared/data/7scenes-redkitchen-subset (144 train / 40 test frames of one redkitchen
+  trajectory, test blocks 20 frames from any training frame), trained and scored at quarter size
+  (160 x 120) for `--seven-steps`; every test frame is scored.
+`--variants nerf-w,nerf-a` adds the same model without the transient head (NeRF-A); `--variants
+nerf-w-depth` trains NeRF-W with the 7-Scenes Kinect depth term (train.lambda_depth = 1, scenes with
+depth maps only). Each row reports the grid's occupied fraction and the marched samples per ray.
 
-Full run (about 2 x 15 min on a quiet machine):
+Each row is written to bench/results/nerf_quality_rows/<scene>-<variant>.json as it finishes, and
+nerf_quality.json is assembled from every row file there, so rows can run in separate processes (one
+per core) and a later run replaces only its own rows; `--assemble` only rebuilds the JSON.
+Full run (about 2 x 15 min on a quiet machine, plus 7-Scenes):
     .venv/bin/python bench/nerf_quality.py --steps 1800
 Quick check (50 steps per scene):
     .venv/bin/python bench/nerf_quality.py --quick
@@ -22,13 +30,17 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import os
 
 import torch
 from nerf_common import (
     LEGO_FAR,
     LEGO_NEAR,
+    REPO,
+    RESULTS,
     command_line,
+    load_average,
     machine,
     print_table,
     timed_run,
@@ -37,26 +49,53 @@ from nerf_common import (
     write_result,
 )
 
+from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.toyworld import make_scene
 from lens_core.nerf.config import NerfConfig, preset
 
 GOAL_LEGO_DB = 22.0
+GOAL_SEVEN_DB = 20.0
+SCENES = ("tiny-lego", "toyworld-outdoor", "7scenes")
+VARIANTS = ("nerf-w", "nerf-a", "nerf-w-depth")
+SEVEN = REPO.parent / "shared" / "data" / "7scenes-redkitchen-subset"
+SEVEN_DOWNSCALE = 4
+"""7-Scenes is read, trained and scored at quarter size, 160 x 120 (as in bench/accuracy.py); its depth maps
+shrink with the images."""
 
 
 def scene_config(scene_name: str, variant: str) -> NerfConfig:
     config = preset("fast")
     if variant == "nerf-a":
         config = config.replace(field=dataclasses.replace(config.field, transient_dim=0))
+    if variant == "nerf-w-depth":
+        config = config.replace(train=dataclasses.replace(config.train, lambda_depth=1.0))
     if scene_name == "tiny-lego":
         config = config.replace(train=dataclasses.replace(config.train, near=LEGO_NEAR, far=LEGO_FAR))
     return config
 
 
+def load_bench_scene(name: str) -> Scene:
+    if name == "tiny-lego":
+        return tiny_lego()
+    if name == "toyworld-outdoor":
+        return make_scene("outdoor", n_train=100, n_test=10, width=80, height=60, seed=0)
+    if not SEVEN.is_dir():
+        raise SystemExit(f"{SEVEN}: missing; the benchmarks expect ../shared/data beside the repository")
+    return load_scene(SEVEN).downscaled(SEVEN_DOWNSCALE)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1800, help="Optimiser steps per scene (the budget).")
+    parser.add_argument("--seven-steps", type=int, default=1200, help="Optimiser steps on 7-Scenes (the budget).")
+    parser.add_argument("--eval-every", type=int, default=0,
+                        help="Also score the test views every this many steps (PSNR at fixed steps; 0: at the end).")
+    parser.add_argument("--seven-eval-views", type=int, default=40, help="7-Scenes test frames scored (all: 40).")
+    parser.add_argument("--assemble", action="store_true", help="Only rebuild nerf_quality.json from the row files.")
+    parser.add_argument("--scenes", default=",".join(SCENES), help=f"Comma list of {', '.join(SCENES)}.")
     parser.add_argument("--quick", action="store_true", help="50 steps per scene, one test view.")
-    parser.add_argument("--variants", default="nerf-w", help="Comma list of nerf-w (NeRF-W) and nerf-a (no transient).")
+    parser.add_argument("--variants", default="nerf-w",
+                        help="Comma list of nerf-w (NeRF-W), nerf-a (no transient), nerf-w-depth (7-Scenes only).")
     parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads.")
     parser.add_argument("--jemalloc", action="store_true",
                         help="Preload jemalloc (libjemalloc2); measured slower for these small-batch workloads.")
@@ -67,38 +106,58 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     steps = 50 if args.quick else args.steps
     variants = [v.strip() for v in args.variants.split(",") if v.strip()]
-    unknown = sorted(set(variants) - {"nerf-w", "nerf-a"})
+    unknown = sorted(set(variants) - set(VARIANTS))
     if unknown:
         parser.error(f"--variants: unknown {unknown}")
+    scene_names = [v.strip() for v in args.scenes.split(",") if v.strip()]
+    if sorted(set(scene_names) - set(SCENES)):
+        parser.error(f"--scenes: unknown {sorted(set(scene_names) - set(SCENES))}")
 
-    scenes = {
-        "tiny-lego": tiny_lego(),
-        "toyworld-outdoor": make_scene("outdoor", n_train=100, n_test=10, width=80, height=60, seed=0),
-    }
-    rows = []
-    for scene_name, scene in scenes.items():
+    rows_folder = RESULTS / ("nerf_quality_quick_rows" if args.quick else "nerf_quality_rows")
+    for scene_name in [] if args.assemble else scene_names:
+        scene = load_bench_scene(scene_name)
+        budget = (20 if args.quick else args.seven_steps) if scene_name == "7scenes" else steps
         for variant in variants:
-            print(f"training {variant} on {scene_name} for {steps} steps ...", flush=True)
+            if variant == "nerf-w-depth" and scene.depths is None:
+                continue
+            print(f"training {variant} on {scene_name} for {budget} steps ...", flush=True)
             views = 1 if args.quick else len(scene.indices("test"))
-            run = timed_run(f"{scene_name}/{variant}", scene, scene_config(scene_name, variant), steps, views,
-                            args.device, args.progress)
-            rows.append({"scene": scene_name, "variant": variant, **dataclasses.asdict(run)})
-    print_table(rows, ["scene", "variant", "steps", "train_rays_per_second", "samples_per_ray", "psnr_db"])
-    lego = next(r for r in rows if r["scene"] == "tiny-lego")
-    toy = next(r for r in rows if r["scene"] == "toyworld-outdoor")
+            if scene_name == "7scenes" and not args.quick:
+                views = min(views, args.seven_eval_views)
+            run = timed_run(f"{scene_name}/{variant}", scene, scene_config(scene_name, variant), budget, views,
+                            args.device, args.progress, eval_every=args.eval_every)
+            row = {"scene": scene_name, "variant": variant, **dataclasses.asdict(run),
+                   "machine": machine(args.threads, allocator), "command": command_line(),
+                   "load_average_after": load_average()}
+            rows_folder.mkdir(parents=True, exist_ok=True)
+            (rows_folder / f"{scene_name}-{variant}.json").write_text(json.dumps(row, indent=2) + "\n")
+    rows = [json.loads(p.read_text()) for p in sorted(rows_folder.glob("*.json"))] if rows_folder.is_dir() else []
+    if not rows:
+        raise SystemExit(f"{rows_folder}: no rows yet")
+    print_table(rows, ["scene", "variant", "steps", "train_rays_per_second", "samples_per_ray", "occupied_fraction",
+                       "psnr_db"])
+    lego = next((r for r in rows if r["scene"] == "tiny-lego"), None)
+    toy = next((r for r in rows if r["scene"] == "toyworld-outdoor"), None)
+    seven = next((r for r in rows if r["scene"] == "7scenes" and r["variant"] == "nerf-w"), None)
     payload = {
         "machine": machine(args.threads, allocator),
-        "command": command_line(),
+        "command": sorted({r["command"] for r in rows}),
         "steps_per_scene": steps,
-        "psnr_db": lego["psnr_db"],
-        "psnr_db_toyworld": toy["psnr_db"],
+        "seven_scenes_steps": None if seven is None else seven["steps"],
+        "psnr_db": None if lego is None else lego["psnr_db"],
+        "psnr_db_toyworld": None if toy is None else toy["psnr_db"],
+        "psnr_db_seven_scenes": None if seven is None else seven["psnr_db"],
         "goal_psnr_db": GOAL_LEGO_DB,
-        "meets_goal": bool(lego["psnr_db"] >= GOAL_LEGO_DB),
+        "goal_psnr_db_seven_scenes": GOAL_SEVEN_DB,
+        "meets_goal": None if lego is None else bool(lego["psnr_db"] >= GOAL_LEGO_DB),
+        "meets_goal_seven_scenes": None if seven is None else bool(seven["psnr_db"] >= GOAL_SEVEN_DB),
         "quick": args.quick,
         "rows": rows,
     }
     path = write_result("nerf_quality_quick" if args.quick else "nerf_quality", payload)
-    print(f"tiny-lego {lego['psnr_db']:.2f} dB (goal {GOAL_LEGO_DB} dB), toy world {toy['psnr_db']:.2f} dB -> {path}")
+    for row in rows:
+        print(f"{row['name']}: {row['psnr_db']:.2f} dB after {row['steps']} steps")
+    print(f"(goals: tiny-lego {GOAL_LEGO_DB} dB, 7-Scenes {GOAL_SEVEN_DB} dB) -> {path}")
 
 
 if __name__ == "__main__":

@@ -336,8 +336,11 @@ class Trainer:
     def _record(self, result: EvalResult | None) -> None:
         if result is None:
             return
-        self.history.append({"step": self.step, "seconds": self.elapsed, "psnr_db": result.psnr_db})
         grid = self.model.occupancy
+        entry = {"step": self.step, "seconds": self.elapsed, "psnr_db": result.psnr_db}
+        if grid is not None:
+            entry["occupied_fraction"] = grid.occupied_fraction
+        self.history.append(entry)
         occupied = f", grid {100 * grid.occupied_fraction:.1f}% occupied" if grid is not None else ""
         self.log(f"step {self.step}: held-out PSNR {result.psnr_db:.2f} dB after {self.elapsed:.0f} s{occupied}")
 

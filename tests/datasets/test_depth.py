@@ -11,7 +11,7 @@ from PIL import Image
 
 from lens_core.cameras import Intrinsics, SceneNormalization, camera_rays
 from lens_core.datasets import load_scene
-from lens_core.datasets.depth import DepthFiles, shrink_depth
+from lens_core.datasets.depth import DepthFiles, DepthRegistration, register_depth, shrink_depth
 from lens_core.datasets.images import ImageArray
 from lens_core.datasets.scene import Scene
 from lens_core.nerf.bounds import SceneBounds
@@ -56,20 +56,47 @@ def test_depth_files_downscale_as_they_load(tmp_path):
 
 
 @pytest.mark.skipif(not SEVEN.is_dir(), reason="needs ../shared/data")
-def test_seven_scenes_reader_gives_the_kinect_depth_of_each_frame():
+def test_seven_scenes_reader_gives_the_registered_kinect_depth_of_each_frame():
     scene = load_scene(SEVEN)
     assert scene.depths is not None and len(scene.depths) == len(scene)
     raw = np.asarray(Image.open(SEVEN / scene.image_names[0].replace(".color.png", ".depth.png"))).astype(float)
     depth = scene.depth(0)
     assert depth.shape == (480, 640)
-    # The reader's value is the PNG's millimetres / 1000 wherever the sensor measured something.
+    # Registration (585 px depth camera -> 525 px colour camera, 2.6 cm apart) moves pixels but keeps the depths
+    # within the transform's 2 mm z offset and its 0.5 degree tilt: the medians of the valid values agree to 2 cm.
     valid = (raw > 0) & (raw < 65535)
-    np.testing.assert_allclose(depth[valid], raw[valid] / 1000.0, rtol=1e-6)
-    assert np.isnan(depth[~valid]).all()
+    assert np.nanmedian(depth) == pytest.approx(np.median(raw[valid]) / 1000.0, abs=0.02)
+    # The colour camera sees a wider field (525 < 585 px), so its border has no depth: the depth camera's left
+    # edge lands at column 320 - 320 * 525 / 585 = 32.8, give or take 7 px for the 2.6 cm baseline at 2 m
+    # (0.0256 / 2 * 525), so the first 10 columns stay NaN.
+    assert np.isnan(depth[:, :10]).all() and np.isfinite(depth[200:280, 300:340]).mean() > 0.9
     # Selecting and downscaling carry the depth maps with the frames.
     small = scene.select([3, 0]).downscaled(4)
     assert small.depth(1).shape == (120, 160)
     np.testing.assert_allclose(small.depth(1), shrink_depth(depth, 4), rtol=1e-6)
+
+
+def test_registration_by_hand():
+    # A 4x4 depth camera (f = 4, c = 2) sees a wall at z = 2 m. The colour camera is 2x2 (f = 2, c = 1), half the
+    # focal over half the size, so the same field of view: each colour pixel receives four depth pixels, all 2 m.
+    # Moving the colour camera 0.5 m back along z (depth_to_colour translation +0.5 in z) makes every z 2.5 m.
+    depth_camera = Intrinsics(4, 4, fx=4.0, fy=4.0, cx=2.0, cy=2.0)
+    colour_camera = Intrinsics(2, 2, fx=2.0, fy=2.0, cx=1.0, cy=1.0)
+    wall = np.full((4, 4), 2.0, np.float32)
+    same = register_depth(wall, DepthRegistration(depth_camera, colour_camera, np.eye(4)))
+    np.testing.assert_allclose(same, np.full((2, 2), 2.0))
+    back = np.eye(4)
+    back[2, 3] = 0.5
+    # 0.5 m further away, the wall's 4x4 footprint shrinks by 2 / 2.5 = 0.8 in the image: pixel centres at
+    # x = 0.5 .. 3.5 in the depth camera land at 1 + (x - 2) / 4 * 2 * 0.8, from 0.4 to 1.6, still both columns.
+    np.testing.assert_allclose(register_depth(wall, DepthRegistration(depth_camera, colour_camera, back)),
+                               np.full((2, 2), 2.5))
+    # A pixel with no depth gives no point: the rest still fill the grid. Two surfaces on one pixel: nearest wins.
+    holes = wall.copy()
+    holes[0, 0] = np.nan
+    holes[3, 3] = 1.0
+    out = register_depth(holes, DepthRegistration(depth_camera, colour_camera, np.eye(4)))
+    assert out[1, 1] == pytest.approx(1.0) and out[0, 0] == pytest.approx(2.0)
 
 
 def test_ray_distance_is_depth_over_the_rays_z_component(tmp_path):

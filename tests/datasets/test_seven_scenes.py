@@ -61,19 +61,27 @@ def test_reads_frames_in_split_then_sequence_then_frame_order(scene_dir: Path) -
     assert scene.image(0).max() == 0.0
 
 
-def test_default_intrinsics_scale_to_image_size(scene_dir: Path) -> None:
-    # 585 px focal at 640x480, images are 4x3: fx = 585 * 4 / 640 = 3.65625, fy = 585 * 3 / 480 = 3.65625,
-    # cx = 320 * 4 / 640 = 2, cy = 240 * 3 / 480 = 1.5.
-    camera = seven_scenes.read(scene_dir).intrinsics[0]
+def test_colour_intrinsics_scale_to_image_size(scene_dir: Path) -> None:
+    # The Kinect RGB camera, 525 px focal at 640x480; images are 4x3: fx = 525 * 4 / 640 = 3.28125,
+    # fy = 525 * 3 / 480 = 3.28125, cx = 320 * 4 / 640 = 2, cy = 240 * 3 / 480 = 1.5.
+    scene = seven_scenes.read(scene_dir)
+    camera = scene.intrinsics[0]
     assert (camera.width, camera.height) == (4, 3)
-    assert camera.fx == pytest.approx(3.65625) and camera.fy == pytest.approx(3.65625)
+    assert camera.fx == pytest.approx(3.28125) and camera.fy == pytest.approx(3.28125)
     assert (camera.cx, camera.cy) == (pytest.approx(2.0), pytest.approx(1.5))
+    assert scene.depths is None  # only one of the four frames has a depth file
 
 
-def test_camera_intrinsics_file_is_used(scene_dir: Path) -> None:
+def test_camera_intrinsics_file_is_the_depth_cameras(scene_dir: Path) -> None:
+    # tsdf-fusion-python's folders carry camera-intrinsics.txt for their depth frames: it sets the depth
+    # camera that registration lifts depth pixels with, and leaves the colour camera at 525 px.
     (scene_dir / "camera-intrinsics.txt").write_text("5 0 2.1\n0 6 1.4\n0 0 1\n")
-    camera = seven_scenes.read(scene_dir).intrinsics[0]
-    assert (camera.fx, camera.fy, camera.cx, camera.cy) == (5.0, 6.0, 2.1, 1.4)
+    for seq, frame in (("seq-01", 0), ("seq-01", 1), ("seq-02", 0), ("seq-03", 0)):
+        Image.fromarray(np.full((3, 4), 1000, np.uint16)).save(scene_dir / seq / f"frame-{frame:06d}.depth.png")
+    scene = seven_scenes.read(scene_dir)
+    depth_camera = scene.depths.registration.depth_camera
+    assert (depth_camera.fx, depth_camera.fy, depth_camera.cx, depth_camera.cy) == (5.0, 6.0, 2.1, 1.4)
+    assert scene.intrinsics[0].fx == pytest.approx(3.28125)
 
 
 def test_detect_and_load_scene(scene_dir: Path, tmp_path: Path) -> None:
@@ -168,12 +176,15 @@ def test_real_redkitchen_subset(shared_data: Path) -> None:
     root = shared_data / "7scenes-redkitchen-subset"
     assert detect_format(root) == "7scenes"
     scene = load_scene(root)
-    # README: seq-01 = 144 train frames, seq-02 = 40 test frames, 640x480, fx = fy = 585.
+    # README: seq-01 = 144 train frames, seq-02 = 40 test frames, 640x480; fx = fy = 585 is its depth camera
+    # (camera-intrinsics.txt), the colour frames' RGB camera has fx = fy = 525.
     assert len(scene) == 184
     assert scene.split == ("train",) * 144 + ("test",) * 40
     assert scene.image_names[0] == "seq-01/frame-000000.color.png"
     assert scene.image_names[144] == "seq-02/frame-000000.color.png"
-    assert {(k.width, k.height, k.fx, k.fy, k.cx, k.cy) for k in scene.intrinsics} == {(640, 480, 585, 585, 320, 240)}
+    assert {(k.width, k.height, k.fx, k.fy, k.cx, k.cy) for k in scene.intrinsics} == {(640, 480, 525, 525, 320, 240)}
+    depth_camera = scene.depths.registration.depth_camera
+    assert (depth_camera.fx, depth_camera.fy, depth_camera.cx, depth_camera.cy) == (585, 585, 320, 240)
     np.testing.assert_array_equal(scene.poses[0], np.loadtxt(root / "seq-01" / "frame-000000.pose.txt"))
     np.testing.assert_array_equal(scene.poses[-1], np.loadtxt(root / "seq-02" / "frame-000039.pose.txt"))
     assert scene.image(0).shape == (480, 640, 3)
