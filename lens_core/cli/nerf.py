@@ -35,6 +35,10 @@ def nerf() -> None:
 @click.option("--seed", type=int, default=None, help="Random seed [default: 0].")
 @click.option("--checkpoint-every", type=int, default=None, help="Steps between checkpoints (0: only at the end).")
 @click.option("--eval-every", type=int, default=None, help="Steps between held-out PSNR evaluations.")
+@click.option("--lambda-depth", type=float, default=None,
+              help="Weight of the depth term, for scenes with depth maps (7-Scenes) [default: 0, off].")
+@click.option("--lambda-distortion", type=float, default=None,
+              help="Weight of mip-NeRF 360's distortion loss [default: 0, off].")
 @click.option("--bf16/--no-bf16", "bf16", default=None, help="bfloat16 autocast for the fields.")
 @click.option("--resume", is_flag=True, help="Continue the run whose checkpoint is at --out.")
 @click.option("--device", default=None, help="torch device [default: cuda when present, else cpu].")
@@ -42,7 +46,8 @@ def nerf() -> None:
 @click.option("--progress/--no-progress", default=None, help="Progress bar [default: on a terminal].")
 def train(scene_path: Path, out: Path, preset: str, iterations: int | None, minutes: float | None,
           batch_rays: int | None, near: float | None, far: float | None, downscale: int | None, seed: int | None,
-          checkpoint_every: int | None, eval_every: int | None, bf16: bool | None, resume: bool, device: str | None,
+          checkpoint_every: int | None, eval_every: int | None, lambda_depth: float | None,
+          lambda_distortion: float | None, bf16: bool | None, resume: bool, device: str | None,
           format_: str | None, progress: bool | None) -> None:
     """Train a NeRF-W on the scene at SCENE and write its checkpoint to --out; prints a JSON summary."""
     from lens_core.datasets import SceneError, load_scene
@@ -57,6 +62,7 @@ def train(scene_path: Path, out: Path, preset: str, iterations: int | None, minu
     config = preset_config(preset)
     overrides = {"iterations": iterations, "batch_rays": batch_rays, "near": near, "far": far,
                  "downscale": downscale, "seed": seed, "checkpoint_every": checkpoint_every, "eval_every": eval_every,
+                 "lambda_depth": lambda_depth, "lambda_distortion": lambda_distortion,
                  "max_seconds": None if minutes is None else 60.0 * minutes}
     try:
         train_config = dataclasses.replace(config.train, **{k: v for k, v in overrides.items() if v is not None})

@@ -54,3 +54,16 @@ def test_render_refuses_a_file_that_is_not_a_checkpoint(tmp_path):
                                        "--out", str(tmp_path / "out")])
     assert result.exit_code != 0
     assert "weights.bin: not a LENS NeRF checkpoint" in result.output
+
+
+def test_depth_weight_on_a_scene_without_depth_maps_is_a_clear_error(tmp_path, sphere_scene):
+    npz = tmp_path / "sphere.npz"
+    write_npz(npz, sphere_scene)
+    result = CliRunner().invoke(main, ["nerf", "train", str(npz), "--out", str(tmp_path / "ck"), "--iterations", "1",
+                                       "--lambda-depth", "1", "--no-progress"])
+    assert result.exit_code == 1
+    assert "train.lambda_depth: scene 'sphere' has no depth maps" in result.output
+    assert "Traceback" not in result.output
+    result = CliRunner().invoke(main, ["nerf", "train", str(npz), "--out", str(tmp_path / "ck"), "--iterations", "1",
+                                       "--lambda-distortion", "-1", "--no-progress"])
+    assert result.exit_code == 1 and "lambda_distortion" in result.output
