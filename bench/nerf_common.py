@@ -131,7 +131,8 @@ def timed_run(name: str, scene: Scene, config: NerfConfig, steps: int, eval_view
     history = [{"step": int(h["step"]), "seconds": round(h["seconds"], 2), "psnr_db": round(h["psnr_db"], 3),
                 **({"occupied_fraction": round(h["occupied_fraction"], 4)} if "occupied_fraction" in h else {})}
                for h in trainer.history]
-    history.append({"step": result.steps, "seconds": round(result.seconds, 2), "psnr_db": final_psnr})
+    history.append({"step": result.steps, "seconds": round(result.seconds, 2), "psnr_db": final_psnr,
+                    **({} if grid is None else {"occupied_fraction": round(grid.occupied_fraction, 4)})})
     reached = None if target_psnr_db is None else first_reaching(history, target_psnr_db)
     return TimedRun(
         name=name, preset=config.preset, seed=train.seed, steps=result.steps, train_seconds=round(result.seconds, 2),
