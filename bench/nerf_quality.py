@@ -140,8 +140,9 @@ def main() -> None:
     toy = next((r for r in rows if r["scene"] == "toyworld-outdoor"), None)
     seven = next((r for r in rows if r["scene"] == "7scenes" and r["variant"] == "nerf-w"), None)
     payload = {
-        "machine": machine(args.threads, allocator),
+        "machine": sorted({r.get("machine", machine(args.threads, allocator)) for r in rows}),
         "command": sorted({r["command"] for r in rows}),
+        "notes": {r["name"]: r["note"] for r in rows if "note" in r},
         "steps_per_scene": steps,
         "seven_scenes_steps": None if seven is None else seven["steps"],
         "psnr_db": None if lego is None else lego["psnr_db"],
