@@ -148,8 +148,7 @@ def ray_distances(scene: Scene, frame: int, downscale: int, depth_scale: np.ndar
     """
     depth = scene.depth(frame)
     assert depth is not None
-    h, w = depth.shape[0] // downscale, depth.shape[1] // downscale
-    shrunk = shrink_depth(depth, downscale)[:h, :w].reshape(-1)  # (P,) scene units
+    shrunk = shrink_depth(depth, downscale).reshape(-1)  # (P,) scene units
     if shrunk.shape[0] != depth_scale.shape[0]:
         raise ValueError(f"frame {frame}: depth map is {depth.shape[1]}x{depth.shape[0]}, which does not match its "
                          f"image at downscale {downscale}")
@@ -196,7 +195,6 @@ class Trainer:
         self.samples_evaluated = 0
         self.rays_trained = 0
         self.batch_rays = tc.batch_rays
-        self.batch_depth: torch.Tensor | None = None
         self.history: list[dict[str, float]] = []
 
     @classmethod
@@ -222,14 +220,17 @@ class Trainer:
 
     # ---- one step -----------------------------------------------------------------------
     def sample_batch(self) -> tuple[RayBatch, torch.Tensor]:
-        """A random batch of training rays with their embeddings (gradients reach the embeddings); the batch's
-        depth targets (or None) are kept in `batch_depth` for the loss."""
+        """A random batch of training rays with their embeddings (gradients reach the embeddings) and colours."""
+        rays, rgb, _ = self._draw_batch()
+        return rays, rgb
+
+    def _draw_batch(self) -> tuple[RayBatch, torch.Tensor, torch.Tensor | None]:
+        """`sample_batch` plus the batch's (R,) measured distances (None when no depth was loaded)."""
         pick = torch.randint(0, len(self.rays), (self.batch_rays,), generator=self.generator, device=self.device)
         frame = self.rays.frame[pick].long()
         rows = self.rays.rows[frame]
         n = pick.shape[0]
         model = self.model
-        self.batch_depth = None if self.rays.depth is None else self.rays.depth[pick]
         rays = RayBatch(
             origins=self.rays.origins[frame],
             directions=self.rays.directions[pick],
@@ -238,7 +239,7 @@ class Trainer:
             appearance=None if model.embedding_appearance is None else model.embedding_appearance(rows),
             transient=None if model.embedding_transient is None else model.embedding_transient(rows),
         )
-        return rays, self.rays.rgb[pick]
+        return rays, self.rays.rgb[pick], None if self.rays.depth is None else self.rays.depth[pick]
 
     def train_step(self) -> NerfWLoss:
         """Update the occupancy grid when due, then one optimiser step on one batch."""
@@ -246,10 +247,10 @@ class Trainer:
         if self.model.occupancy is not None and self.step % oc.update_every == 0:
             self.model.update_occupancy(self.generator)
         self._set_learning_rate()
-        rays, target = self.sample_batch()
+        rays, target, depth = self._draw_batch()
         output = self.model(rays, perturb=self.config.sampling.perturb, generator=self.generator)
         loss = nerfw_loss(output, target, tc.lambda_u, tc.lambda_distortion, self.bounds.far,
-                          tc.lambda_depth, self.batch_depth)
+                          tc.lambda_depth, depth)
         self.optimizer.zero_grad(set_to_none=True)
         loss.total.backward()
         self.optimizer.step()
