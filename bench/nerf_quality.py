@@ -14,7 +14,10 @@ so a loaded machine takes longer but trains as much.
   (160 x 120) for `--seven-steps`; every test frame is scored.
 `--variants nerf-w,nerf-a` adds the same model without the transient head (NeRF-A); `--variants
 nerf-w-depth` trains NeRF-W with the 7-Scenes Kinect depth term (train.lambda_depth = 1, scenes with
-depth maps only). Each row reports the grid's occupied fraction and the marched samples per ray.
+depth maps only); `nerf-depth` is a static NeRF (no appearance embedding, no transient head) with
+lambda_depth = 10, chosen after one-seed 300-step probes on 7-Scenes (bench/seven_scenes_probe.py),
+so it is reported beside the shipped preset, never instead of it.
+Each row reports the grid's occupied fraction and the marched samples per ray.
 
 Each row is written to bench/results/nerf_quality_rows/<scene>-<variant>.json as it finishes, and
 nerf_quality.json is assembled from every row file there, so rows can run in separate processes (one
@@ -56,7 +59,7 @@ from lens_core.nerf.config import NerfConfig, preset
 GOAL_LEGO_DB = 22.0
 GOAL_SEVEN_DB = 20.0
 SCENES = ("tiny-lego", "toyworld-outdoor", "7scenes")
-VARIANTS = ("nerf-w", "nerf-a", "nerf-w-depth")
+VARIANTS = ("nerf-w", "nerf-a", "nerf-w-depth", "nerf-depth")
 SEVEN = REPO.parent / "shared" / "data" / "7scenes-redkitchen-subset"
 SEVEN_DOWNSCALE = 4
 """7-Scenes is read, trained and scored at quarter size, 160 x 120 (as in bench/accuracy.py); its depth maps
@@ -69,6 +72,9 @@ def scene_config(scene_name: str, variant: str) -> NerfConfig:
         config = config.replace(field=dataclasses.replace(config.field, transient_dim=0))
     if variant == "nerf-w-depth":
         config = config.replace(train=dataclasses.replace(config.train, lambda_depth=1.0))
+    if variant == "nerf-depth":
+        config = config.replace(field=dataclasses.replace(config.field, appearance_dim=0, transient_dim=0),
+                                train=dataclasses.replace(config.train, lambda_depth=10.0))
     if scene_name == "tiny-lego":
         config = config.replace(train=dataclasses.replace(config.train, near=LEGO_NEAR, far=LEGO_FAR))
     return config
@@ -95,7 +101,8 @@ def main() -> None:
     parser.add_argument("--scenes", default=",".join(SCENES), help=f"Comma list of {', '.join(SCENES)}.")
     parser.add_argument("--quick", action="store_true", help="50 steps per scene, one test view.")
     parser.add_argument("--variants", default="nerf-w",
-                        help="Comma list of nerf-w (NeRF-W), nerf-a (no transient), nerf-w-depth (7-Scenes only).")
+                        help="Comma list of nerf-w (NeRF-W), nerf-a (no transient), nerf-w-depth and nerf-depth "
+                             "(7-Scenes only).")
     parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads.")
     parser.add_argument("--jemalloc", action="store_true",
                         help="Preload jemalloc (libjemalloc2); measured slower for these small-batch workloads.")
@@ -118,7 +125,7 @@ def main() -> None:
         scene = load_bench_scene(scene_name)
         budget = (20 if args.quick else args.seven_steps) if scene_name == "7scenes" else steps
         for variant in variants:
-            if variant == "nerf-w-depth" and scene.depths is None:
+            if variant in ("nerf-w-depth", "nerf-depth") and scene.depths is None:
                 continue
             print(f"training {variant} on {scene_name} for {budget} steps ...", flush=True)
             views = 1 if args.quick else len(scene.indices("test"))
@@ -148,6 +155,9 @@ def main() -> None:
         "psnr_db": None if lego is None else lego["psnr_db"],
         "psnr_db_toyworld": None if toy is None else toy["psnr_db"],
         "psnr_db_seven_scenes": None if seven is None else seven["psnr_db"],
+        "seven_scenes_variants": {r["variant"]: {k: r.get(k) for k in ("steps", "psnr_db", "samples_per_ray",
+                                                                       "occupied_fraction", "train_seconds")}
+                                  for r in rows if r["scene"] == "7scenes"},
         "goal_psnr_db": GOAL_LEGO_DB,
         "goal_psnr_db_seven_scenes": GOAL_SEVEN_DB,
         "meets_goal": None if lego is None else bool(lego["psnr_db"] >= GOAL_LEGO_DB),

@@ -36,8 +36,8 @@ meets_goal judges the means, meets_goal_every_repeat the worst repeat.
 
 Full run (3 repeats of 24 vanilla and 400 fast steps, 3 views):
     .venv/bin/python bench/nerf_speed.py --threads 1 --repeats 3
-The committed result (43 minutes on the 2-core development machine, one torch thread, load average
-about 3.5 to 4 from other work; vanilla's rays/s do not depend on its budget, so 8 steps stand in for 24):
+The committed result (29 minutes on the 2-core development machine, one torch thread, load average about 2:
+one other benchmark on the second core; vanilla's rays/s do not depend on its budget, so 8 steps stand in for 24):
     .venv/bin/python bench/nerf_speed.py --threads 1 --repeats 3 --vanilla-steps 8 --fast-steps 400 \
         --eval-every 25 --eval-views 2
 Quick check (a few steps, one view, one repeat):

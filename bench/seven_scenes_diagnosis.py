@@ -9,19 +9,40 @@ Measured on ../shared/data/7scenes-redkitchen-subset (train = seq-01, test = seq
   Laplacian per frame, low = motion blur);
 - reference PSNRs of trivial predictions on the test frames at quarter size: the test image blurred by a
   Gaussian of 1, 2 and 4 px (a model that has the geometry and colours right but is blurry), the nearest
-  training image unchanged (no geometry at all), and a flat image of the test frame's mean colour.
+  training image unchanged (no geometry at all), and a flat image of the test frame's mean colour;
+- photometric consistency by depth warping, at full size: every pixel of a target frame with a Kinect depth
+  is lifted to 3D, moved into a source frame by the two poses and its colour compared, bilinearly sampled,
+  with the source's colour there (occlusion ignored, so a wider baseline scores lower). For pairs of
+  neighbouring training frames (5 source frames apart) under four calibrations: the shipped one (colour camera
+  525 px, depth registered with the Kinect's depth-to-colour transform, poses taken as the colour camera's),
+  the same with the poses taken as the depth camera's, and unregistered depth read as colour-camera depth at
+  525 px and at 585 px; if the calibration were wrong, neighbours would disagree. Then, for every second test
+  frame, the best single training frame within 0.5 m and 30 degrees, with its viewing angle: what the
+  training set shows of that view.
     .venv/bin/python bench/seven_scenes_diagnosis.py
 Writes bench/results/seven_scenes_diagnosis.json.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from dataclasses import dataclass
+
 import numpy as np
 from nerf_common import REPO, command_line, machine, write_result
+from PIL import Image
 from scipy import ndimage
 
+from lens_core.cameras import Intrinsics
 from lens_core.datasets import load_scene
 from lens_core.datasets.depth import shrink_depth
+from lens_core.datasets.seven_scenes import (
+    COLOUR_INTRINSICS,
+    DEPTH_INTRINSICS,
+    DEPTH_INVALID,
+    DEPTH_TO_COLOUR,
+    DEPTH_UNITS_PER_METRE,
+)
 from lens_core.nerf.bounds import fit_scene_bounds, scene_size
 
 SEVEN = REPO.parent / "shared" / "data" / "7scenes-redkitchen-subset"
@@ -55,6 +76,125 @@ def coverage(scene, test: np.ndarray, train: np.ndarray) -> list[float]:
             seen |= (z > 0.1) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
         fractions.append(float(seen.mean()))
     return fractions
+
+
+@dataclass(frozen=True)
+class RawFrame:
+    """One 7-Scenes frame as stored: colour, the depth camera's own depth map, the pose file."""
+
+    colour: np.ndarray
+    """(480, 640, 3) float in [0, 1]."""
+    depth: np.ndarray
+    """(480, 640) metres along the depth camera's axis, NaN where invalid."""
+    pose: np.ndarray
+    """(4, 4) camera-to-world, OpenCV axes."""
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """How depth pixels become colour-camera points, and which camera the poses belong to."""
+
+    colour_focal: float
+    depth_camera: Intrinsics
+    depth_to_colour: np.ndarray
+    poses_of_depth_camera: bool
+
+
+CALIBRATIONS = {
+    "shipped: 525 px, registered, poses of the colour camera": Calibration(525.0, DEPTH_INTRINSICS, DEPTH_TO_COLOUR,
+                                                                           False),
+    "525 px, registered, poses of the depth camera": Calibration(525.0, DEPTH_INTRINSICS, DEPTH_TO_COLOUR, True),
+    "525 px, unregistered (depth read as colour-camera depth)": Calibration(525.0, COLOUR_INTRINSICS, np.eye(4),
+                                                                            False),
+    "585 px, unregistered": Calibration(585.0, DEPTH_INTRINSICS, np.eye(4), False),
+}
+
+
+def raw_frame(scene, index: int) -> RawFrame:
+    path = SEVEN / scene.image_names[index]
+    colour = np.asarray(Image.open(path), dtype=np.float32)[..., :3] / 255.0
+    stored = np.asarray(Image.open(str(path).replace(".color.png", ".depth.png"))).astype(np.float64)
+    depth = np.where(np.isin(stored, DEPTH_INVALID), np.nan, stored / DEPTH_UNITS_PER_METRE)
+    return RawFrame(colour, depth, scene.poses[index])
+
+
+def bilinear(image: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(H, W, 3) image at (N, 2) continuous pixel coordinates (pixel centres at +0.5) -> (N, 3)."""
+    x, y = xy[:, 0] - 0.5, xy[:, 1] - 0.5
+    x0 = np.clip(np.floor(x).astype(int), 0, image.shape[1] - 2)
+    y0 = np.clip(np.floor(y).astype(int), 0, image.shape[0] - 2)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    top = image[y0, x0] * (1 - fx) + image[y0, x0 + 1] * fx
+    bottom = image[y0 + 1, x0] * (1 - fx) + image[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def warp_mse(target: RawFrame, source: RawFrame, calibration: Calibration) -> float:
+    """Mean squared colour difference between the target's depth pixels and where they land in the source."""
+    colour_camera = dataclasses.replace(COLOUR_INTRINSICS, fx=calibration.colour_focal, fy=calibration.colour_focal)
+    z = target.depth.reshape(-1)
+    valid = np.isfinite(z)
+    in_depth = calibration.depth_camera.unproject(calibration.depth_camera.pixel_centres()[valid]) * z[valid, None]
+    transform = calibration.depth_to_colour
+    in_colour = in_depth @ transform[:3, :3].T + transform[:3, 3]  # (V, 3) target colour camera
+    if calibration.poses_of_depth_camera:
+        world = in_depth @ target.pose[:3, :3].T + target.pose[:3, 3]
+        in_source = (world - source.pose[:3, 3]) @ source.pose[:3, :3]
+        in_source = in_source @ transform[:3, :3].T + transform[:3, 3]
+    else:
+        world = in_colour @ target.pose[:3, :3].T + target.pose[:3, 3]
+        in_source = (world - source.pose[:3, 3]) @ source.pose[:3, :3]  # (V, 3) source colour camera
+    ahead = in_source[:, 2] > 0.1
+    at_target = colour_camera.project(in_colour[ahead])
+    at_source = colour_camera.project(in_source[ahead])
+
+    def inside(xy: np.ndarray) -> np.ndarray:
+        return (xy[:, 0] >= 0.5) & (xy[:, 0] < 639.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] < 479.5)
+
+    both = inside(at_target) & inside(at_source)
+    return float(np.mean((bilinear(target.colour, at_target[both]) - bilinear(source.colour, at_source[both])) ** 2))
+
+
+def to_db(mse: float) -> float:
+    return round(float(-10.0 * np.log10(mse)), 2)
+
+
+def warp_consistency(scene, train: np.ndarray, test: np.ndarray) -> dict:
+    """Neighbouring training frames under each calibration; the best training frame of every second test frame."""
+    frames: dict[int, RawFrame] = {}
+
+    def frame(i: int) -> RawFrame:
+        if i not in frames:
+            frames[i] = raw_frame(scene, i)
+        return frames[i]
+
+    pairs = [(int(train[k]), int(train[k + 1])) for k in range(0, len(train) - 1, 7)]
+    neighbours = {name: to_db(float(np.mean([warp_mse(frame(b), frame(a), c) for a, b in pairs])))
+                  for name, c in CALIBRATIONS.items()}
+    shipped = next(iter(CALIBRATIONS.values()))
+    per_test = []
+    for t in test[::2]:
+        target = frame(int(t))
+        best = None
+        for j in train:
+            pose = scene.poses[int(j)]
+            distance = float(np.linalg.norm(pose[:3, 3] - target.pose[:3, 3]))
+            angle = float(np.degrees(np.arccos(np.clip(pose[:3, 2] @ target.pose[:3, 2], -1.0, 1.0))))
+            if distance < 0.5 and angle < 30.0:
+                db = to_db(warp_mse(target, frame(int(j)), shipped))
+                if best is None or db > best["psnr_db"]:
+                    best = {"psnr_db": db, "distance_m": round(distance, 2), "angle_deg": round(angle, 1)}
+        per_test.append({"test_frame": scene.image_names[int(t)], "best_training_frame": best})
+        frames = {k: v for k, v in frames.items() if k in set(int(j) for j in train)}
+    scores = [r["best_training_frame"]["psnr_db"] for r in per_test if r["best_training_frame"]]
+    return {
+        "neighbouring_training_frames_psnr_db": neighbours,
+        "neighbouring_pairs": len(pairs),
+        "test_frames_best_training_frame_psnr_db": {"mean": round(float(np.mean(scores)), 2),
+                                                    "min": round(float(np.min(scores)), 2),
+                                                    "max": round(float(np.max(scores)), 2)},
+        "test_frames": per_test,
+    }
 
 
 def main() -> None:
@@ -96,6 +236,7 @@ def main() -> None:
             "nearest_training_image": psnr_of(nearest, targets),
             "flat_mean_colour": psnr_of([np.broadcast_to(t.mean(axis=(0, 1)), t.shape) for t in targets], targets),
         },
+        "warp_consistency_full_size": warp_consistency(scene, train, test),
     }
     path = write_result("seven_scenes_diagnosis", payload)
     for key, value in payload.items():

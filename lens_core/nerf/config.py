@@ -12,7 +12,12 @@ Presets:
   0.5), and each step evaluates about 2^15 samples (nerfacc's dynamic batch: few rays while
   the grid is still full, more once empty space is skipped). The field does not start
   transparent (density_bias 0): on the indoor toy world a transparent start (-3) halved the
-  marched samples but fell from 18.3 to 11.6 dB held-out PSNR at 150 steps.
+  marched samples but fell from 18.3 to 11.6 dB held-out PSNR at 150 steps. Its beta_min is 0.1,
+  not nerf_pl's 0.03: the NeRF-W loss e^2 / (2 beta^2) + log beta of a pixel with colour error e is
+  least at beta = e, so at 0.03 every pixel that the young field misses by more than 8 levels of
+  255 can be declared transient instead of fitted. At lr 1e-2 one tiny-lego seed in three did so
+  and collapsed (12.6 dB after 400 steps, grid 79 % occupied); with 0.1 the three seeds reach
+  24.7 / 22.6 / 24.1 dB, against 23.8 / 23.2 / 12.6 (bench/results/nerf_speed.json).
 """
 
 from __future__ import annotations
@@ -71,7 +76,8 @@ class FieldConfig:
     nerfacc start at an opacity of about 0.002 per marching step, so free space falls out of the
     occupancy grid within its first updates instead of being marched as fog."""
     beta_min: float = 0.03
-    """Minimum uncertainty, added to the composited beta (NeRF-W eq. 11, nerf_pl)."""
+    """Minimum uncertainty, added to the composited beta (NeRF-W eq. 11, nerf_pl). A pixel whose
+    colour error is below it gains nothing from being explained as transient."""
 
     def __post_init__(self) -> None:
         require_positive(self, "depth", "width", "colour_width", "transient_depth", "transient_width")
@@ -272,7 +278,7 @@ def preset(name: str) -> NerfConfig:
         return NerfConfig(
             field=FieldConfig(
                 depth=1, width=64, skips=(), colour_width=32, transient_depth=2, transient_width=32,
-                position_encoding="hash",
+                position_encoding="hash", beta_min=0.1,
             ),
             sampling=SamplingConfig(strategy="marching", march_steps=256, march_block=16),
             occupancy=OccupancyConfig(enabled=True, resolution=64, threshold=0.01, ema_decay=0.5, update_every=8,

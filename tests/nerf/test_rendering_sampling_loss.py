@@ -5,6 +5,7 @@ import math
 import pytest
 import torch
 
+from lens_core.nerf.config import preset
 from lens_core.nerf.loss import distortion_loss, nerfw_loss, psnr
 from lens_core.nerf.model import RenderOutput
 from lens_core.nerf.rendering import composite, nerfw_weights, render_weights, transmittance
@@ -109,3 +110,25 @@ def test_distortion_loss_by_hand():
     assert float(loss.distortion) == pytest.approx(0.00075, abs=1e-8)
     assert float(loss.total) == pytest.approx(0.00075, abs=1e-8)
     assert nerfw_loss(out, torch.zeros(2, 3), 0.01).distortion is None
+
+
+@pytest.mark.parametrize(("name", "beta_min", "raised", "at_min", "at_raised"), [
+    # One ray, colour error e = 0.05 per channel (13 of 255 levels), no transient density, lambda_u = 0:
+    # L(b) = e^2 / (2 b^2) + log b, least at b = e (dL/db = -e^2 / b^3 + 1 / b = 0).
+    # paper, beta_min 0.03: L(0.03) = 0.0025 / 0.0018 + ln 0.03 = 1.388889 - 3.506558 = -2.117669;
+    #   L(0.08) = 0.0025 / 0.0128 + ln 0.08 = 0.195313 - 2.525729 = -2.330417, lower: raising beta pays.
+    ("paper", 0.03, 0.08, -2.117669, -2.330417),
+    # fast, beta_min 0.1: L(0.1) = 0.0025 / 0.02 + ln 0.1 = 0.125 - 2.302585 = -2.177585;
+    #   L(0.15) = 0.0025 / 0.045 + ln 0.15 = 0.055556 - 1.897120 = -1.841564, higher: the pixel must be fitted.
+    ("fast", 0.1, 0.15, -2.177585, -1.841564),
+])
+def test_beta_min_decides_which_errors_may_be_called_transient(name, beta_min, raised, at_min, at_raised):
+    assert preset(name).field.beta_min == beta_min
+
+    def loss(beta: float) -> float:
+        out = RenderOutput(rgb=torch.full((1, 3), 0.05), depth=torch.zeros(1), accumulation=torch.ones(1),
+                           beta=torch.tensor([beta]), transient_density=torch.zeros(1))
+        return float(nerfw_loss(out, torch.zeros(1, 3), lambda_u=0.0).total)
+
+    assert loss(beta_min) == pytest.approx(at_min, abs=1e-5)
+    assert loss(raised) == pytest.approx(at_raised, abs=1e-5)
