@@ -46,6 +46,7 @@ from nerf_common import (
     load_average,
     machine,
     print_table,
+    spread,
     timed_run,
     tiny_lego,
     use_jemalloc,
@@ -90,6 +91,17 @@ def load_bench_scene(name: str) -> Scene:
     return load_scene(SEVEN).downscaled(SEVEN_DOWNSCALE)
 
 
+def over_seeds(rows: list[dict]) -> dict[str, dict]:
+    """Per scene/variant run with more than one seed: the seeds and the mean [min, max] of each figure."""
+    groups: dict[str, list[dict]] = {}
+    for row in rows:
+        groups.setdefault(row["name"], []).append(row)
+    return {name: {"seeds": sorted(r.get("seed", 0) for r in runs),
+                   **{k: spread([r[k] for r in runs], 4 if k == "occupied_fraction" else 2)
+                      for k in ("psnr_db", "samples_per_ray", "occupied_fraction", "train_seconds")}}
+            for name, runs in groups.items() if len(runs) > 1}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1800, help="Optimiser steps per scene (the budget).")
@@ -103,6 +115,9 @@ def main() -> None:
     parser.add_argument("--variants", default="nerf-w",
                         help="Comma list of nerf-w (NeRF-W), nerf-a (no transient), nerf-w-depth and nerf-depth "
                              "(7-Scenes only).")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="Training seed; rows of seeds other than 0 are written as <scene>-<variant>-seed<N>.json "
+                             "and summarised per variant, the headline figures stay seed 0's.")
     parser.add_argument("--threads", type=int, default=os.cpu_count(), help="torch threads.")
     parser.add_argument("--jemalloc", action="store_true",
                         help="Preload jemalloc (libjemalloc2); measured slower for these small-batch workloads.")
@@ -132,17 +147,20 @@ def main() -> None:
             if scene_name == "7scenes" and not args.quick:
                 views = min(views, args.seven_eval_views)
             run = timed_run(f"{scene_name}/{variant}", scene, scene_config(scene_name, variant), budget, views,
-                            args.device, args.progress, eval_every=args.eval_every)
+                            args.device, args.progress, seed=args.seed, eval_every=args.eval_every)
             row = {"scene": scene_name, "variant": variant, **dataclasses.asdict(run),
                    "machine": machine(args.threads, allocator), "command": command_line(),
                    "load_average_after": load_average()}
             rows_folder.mkdir(parents=True, exist_ok=True)
-            (rows_folder / f"{scene_name}-{variant}.json").write_text(json.dumps(row, indent=2) + "\n")
+            suffix = f"-seed{args.seed}" if args.seed else ""
+            (rows_folder / f"{scene_name}-{variant}{suffix}.json").write_text(json.dumps(row, indent=2) + "\n")
     rows = [json.loads(p.read_text()) for p in sorted(rows_folder.glob("*.json"))] if rows_folder.is_dir() else []
     if not rows:
         raise SystemExit(f"{rows_folder}: no rows yet")
-    print_table(rows, ["scene", "variant", "steps", "train_rays_per_second", "samples_per_ray", "occupied_fraction",
-                       "psnr_db"])
+    print_table([{"seed": 0, **r} for r in rows], ["scene", "variant", "seed", "steps", "train_rays_per_second",
+                                                    "samples_per_ray", "occupied_fraction", "psnr_db"])
+    seeded = [r for r in rows if r.get("seed", 0) != 0]
+    rows = [r for r in rows if r.get("seed", 0) == 0]
     lego = next((r for r in rows if r["scene"] == "tiny-lego"), None)
     toy = next((r for r in rows if r["scene"] == "toyworld-outdoor"), None)
     seven = next((r for r in rows if r["scene"] == "7scenes" and r["variant"] == "nerf-w"), None)
@@ -163,7 +181,9 @@ def main() -> None:
         "meets_goal": None if lego is None else bool(lego["psnr_db"] >= GOAL_LEGO_DB),
         "meets_goal_seven_scenes": None if seven is None else bool(seven["psnr_db"] >= GOAL_SEVEN_DB),
         "quick": args.quick,
+        "over_seeds": over_seeds(rows + seeded),
         "rows": rows,
+        "rows_other_seeds": seeded,
     }
     path = write_result("nerf_quality_quick" if args.quick else "nerf_quality", payload)
     for row in rows:
