@@ -44,6 +44,7 @@ from lens_core.datasets.seven_scenes import (
     DEPTH_UNITS_PER_METRE,
 )
 from lens_core.nerf.bounds import fit_scene_bounds, scene_size
+from lens_core.nerf.loss import psnr
 
 SEVEN = REPO.parent / "shared" / "data" / "7scenes-redkitchen-subset"
 COVERAGE_SUBSAMPLE = 8
@@ -52,7 +53,7 @@ COVERAGE_SUBSAMPLE = 8
 
 def psnr_of(predictions: list[np.ndarray], targets: list[np.ndarray]) -> float:
     mse = float(np.mean([np.mean((p - t) ** 2) for p, t in zip(predictions, targets, strict=True)]))
-    return round(float(-10.0 * np.log10(mse)), 2)
+    return to_db(mse)
 
 
 def coverage(scene, test: np.ndarray, train: np.ndarray) -> list[float]:
@@ -156,7 +157,7 @@ def warp_mse(target: RawFrame, source: RawFrame, calibration: Calibration) -> fl
 
 
 def to_db(mse: float) -> float:
-    return round(float(-10.0 * np.log10(mse)), 2)
+    return round(psnr(mse), 2)
 
 
 def warp_consistency(scene, train: np.ndarray, test: np.ndarray) -> dict:
@@ -174,7 +175,7 @@ def warp_consistency(scene, train: np.ndarray, test: np.ndarray) -> dict:
     shipped = next(iter(CALIBRATIONS.values()))
     per_test = []
     for t in test[::2]:
-        target = frame(int(t))
+        target = raw_frame(scene, int(t))  # not cached: each test frame is read once
         best = None
         for j in train:
             pose = scene.poses[int(j)]
@@ -185,7 +186,6 @@ def warp_consistency(scene, train: np.ndarray, test: np.ndarray) -> dict:
                 if best is None or db > best["psnr_db"]:
                     best = {"psnr_db": db, "distance_m": round(distance, 2), "angle_deg": round(angle, 1)}
         per_test.append({"test_frame": scene.image_names[int(t)], "best_training_frame": best})
-        frames = {k: v for k, v in frames.items() if k in set(int(j) for j in train)}
     scores = [r["best_training_frame"]["psnr_db"] for r in per_test if r["best_training_frame"]]
     return {
         "neighbouring_training_frames_psnr_db": neighbours,

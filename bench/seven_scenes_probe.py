@@ -31,6 +31,7 @@ from nerf_quality import load_bench_scene
 
 from lens_core.datasets import Scene
 from lens_core.nerf.config import NerfConfig, preset
+from lens_core.nerf.loss import psnr
 from lens_core.nerf.train import Trainer
 from lens_core.nerf.view_renderer import NerfRenderer
 
@@ -66,8 +67,8 @@ def score(scene: Scene, trainer: Trainer, renderer: NerfRenderer, frames: np.nda
         measured = scene.depth(int(i))
         known = np.isfinite(measured)
         depth_errors.append(round(float(np.median(np.abs(view.depth[known] - measured[known]))), 3))
-    return {"psnr_db": round(float(-10 * np.log10(np.mean(errors))), 2),
-            "view_psnr_db": [round(float(-10 * np.log10(e)), 2) for e in errors], "depth_error_m": depth_errors}
+    return {"psnr_db": round(psnr(float(np.mean(errors))), 2),
+            "view_psnr_db": [round(psnr(e), 2) for e in errors], "depth_error_m": depth_errors}
 
 
 def main() -> None:
