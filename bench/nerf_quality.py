@@ -17,7 +17,9 @@ nerf-w-depth` trains NeRF-W with the 7-Scenes Kinect depth term (train.lambda_de
 depth maps only); `nerf-depth` is a static NeRF (no appearance embedding, no transient head) with
 lambda_depth = 10, chosen after one-seed 300-step probes on 7-Scenes (bench/seven_scenes_probe.py),
 so it is reported beside the shipped preset, never instead of it.
-Each row reports the grid's occupied fraction and the marched samples per ray.
+Each row reports the grid's occupied fraction and the marched samples per ray. Beside the 7-Scenes goal the JSON
+carries the nearest-ray oracle of bench/seven_scenes_diagnosis.py on the same test frames (the test frame's own
+Kinect depth, the training frames' colours), the ceiling that the goal is measured against.
 
 Each row is written to bench/results/nerf_quality_rows/<scene>-<variant>.json as it finishes, and
 nerf_quality.json is assembled from every row file there, so rows can run in separate processes (one
@@ -102,6 +104,16 @@ def over_seeds(rows: list[dict]) -> dict[str, dict]:
             for name, runs in groups.items() if len(runs) > 1}
 
 
+def nearest_ray_oracle() -> dict | None:
+    """The 7-Scenes ceiling that bench/seven_scenes_diagnosis.py measured on the same 10 test frames (perfect
+    geometry, the training frames' colours), beside the goal; None until that bench has run."""
+    path = RESULTS / "seven_scenes_diagnosis.json"
+    if not path.is_file():
+        return None
+    oracle = json.loads(path.read_text()).get("nearest_ray_oracle_quarter_size")
+    return None if oracle is None else {k: v for k, v in oracle.items() if k != "test_frames"}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=1800, help="Optimiser steps per scene (the budget).")
@@ -180,6 +192,7 @@ def main() -> None:
         "goal_psnr_db_seven_scenes": GOAL_SEVEN_DB,
         "meets_goal": None if lego is None else bool(lego["psnr_db"] >= GOAL_LEGO_DB),
         "meets_goal_seven_scenes": None if seven is None else bool(seven["psnr_db"] >= GOAL_SEVEN_DB),
+        "seven_scenes_nearest_ray_oracle": nearest_ray_oracle(),
         "quick": args.quick,
         "over_seeds": over_seeds(rows + seeded),
         "rows": rows,

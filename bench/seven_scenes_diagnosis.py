@@ -18,7 +18,13 @@ Measured on ../shared/data/7scenes-redkitchen-subset (train = seq-01, test = seq
   the same with the poses taken as the depth camera's, and unregistered depth read as colour-camera depth at
   525 px and at 585 px; if the calibration were wrong, neighbours would disagree. Then, for every second test
   frame, the best single training frame within 0.5 m and 30 degrees, with its viewing angle: what the
-  training set shows of that view.
+  training set shows of that view;
+- a nearest-ray oracle at quarter size, on the 10 test frames that nerf_quality's 7-Scenes rows score: each test
+  pixel is lifted to 3D with the test frame's own Kinect depth and coloured from the training frame that sees the
+  point (not occluded by its own depth map) along the ray closest in angle to the test camera's. That is a renderer
+  with perfect geometry and the training images' colours, so its PSNR says how much of the gap to 20 dB is
+  geometry and how much is what the training images show of the test view (exposure, blur, view-dependent light);
+  and NeRF-W's own test protocol on it: a per-channel colour map fitted on the left half, scored on the right.
     .venv/bin/python bench/seven_scenes_diagnosis.py
 Writes bench/results/seven_scenes_diagnosis.json.
 """
@@ -49,6 +55,11 @@ from lens_core.nerf.loss import psnr
 SEVEN = REPO.parent / "shared" / "data" / "7scenes-redkitchen-subset"
 COVERAGE_SUBSAMPLE = 8
 """Test-frame pixels are checked on an 80 x 60 grid (every 8th pixel of 640 x 480)."""
+ORACLE_VIEWS = 10
+"""Test frames of the nearest-ray oracle: the 10 that nerf_quality's 7-Scenes rows score (--seven-eval-views 10)."""
+ORACLE_BLENDS = (1, 4)
+"""The oracle colours a pixel from the nearest ray alone, and from the mean of the 4 nearest (less sensor noise,
+more blur where the geometry or the poses are off)."""
 
 
 def psnr_of(predictions: list[np.ndarray], targets: list[np.ndarray]) -> float:
@@ -156,6 +167,107 @@ def warp_mse(target: RawFrame, source: RawFrame, calibration: Calibration) -> fl
     return float(np.mean((bilinear(target.colour, at_target[both]) - bilinear(source.colour, at_source[both])) ** 2))
 
 
+OCCLUSION_TOLERANCE_M = 0.05
+"""A source sees a target's 3D point when its own Kinect depth there is within this of the point's depth."""
+
+
+def nearest_ray_image(target: RawFrame, sources: list[RawFrame], camera: Intrinsics,
+                      blend: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The target's pixels coloured from the training frames, with the target's own (measured) geometry.
+
+    Every target pixel with a depth is lifted to its 3D point; each source that sees the point (in frame, in
+    front, and its own depth there within OCCLUSION_TOLERANCE_M of the point's, so not occluded) offers its
+    bilinearly sampled colour, and the `blend` sources whose rays to the point are closest in angle to the
+    target's ray give the mean of theirs (unstructured lumigraph's nearest rays; 1: the nearest ray alone).
+    Returns the image (H, W, 3) and the mask of pixels that some source saw (H, W): a renderer with perfect
+    geometry and the training images' colours.
+    """
+    height, width = target.depth.shape
+    z = target.depth.reshape(-1)
+    valid = np.isfinite(z)
+    local = camera.unproject(camera.pixel_centres()[valid]) * z[valid, None]  # (V, 3) target camera
+    world = local @ target.pose[:3, :3].T + target.pose[:3, 3]  # (V, 3)
+    to_target = target.pose[:3, 3] - world
+    to_target /= np.linalg.norm(to_target, axis=1, keepdims=True)
+    cosines = np.full((len(sources), world.shape[0]), -np.inf)  # (S, V), -inf where the source does not see
+    colours = np.zeros((len(sources), world.shape[0], 3))  # (S, V, 3)
+    for k, source in enumerate(sources):
+        in_source = (world - source.pose[:3, 3]) @ source.pose[:3, :3]  # (V, 3) source camera
+        ahead = in_source[:, 2] > 0.1
+        xy = np.full((world.shape[0], 2), -1.0)
+        xy[ahead] = camera.project(in_source[ahead])
+        inside = ahead & (xy[:, 0] >= 0.5) & (xy[:, 0] <= width - 0.5) & (xy[:, 1] >= 0.5) & (xy[:, 1] <= height - 0.5)
+        measured = np.full(world.shape[0], np.nan)
+        measured[inside] = source.depth[xy[inside, 1].astype(int), xy[inside, 0].astype(int)]
+        with np.errstate(invalid="ignore"):
+            sees = inside & (np.abs(measured - in_source[:, 2]) < OCCLUSION_TOLERANCE_M)
+        to_source = source.pose[:3, 3] - world[sees]
+        cosines[k, sees] = np.sum(to_target[sees] * to_source, axis=1) / np.linalg.norm(to_source, axis=1)
+        colours[k, sees] = bilinear(source.colour, xy[sees])
+    nearest = np.argsort(-cosines, axis=0)[:blend]  # (B, V) the closest rays first
+    seen = np.isfinite(np.take_along_axis(cosines, nearest, axis=0))  # (B, V)
+    picked = np.take_along_axis(colours, nearest[..., None], axis=0)  # (B, V, 3)
+    count = seen.sum(axis=0)  # (V,)
+    image = np.zeros((height * width, 3))
+    mask = np.zeros(height * width, dtype=bool)
+    image[valid] = (picked * seen[..., None]).sum(axis=0) / np.maximum(count, 1)[:, None]
+    mask[valid] = count > 0
+    return image.reshape(height, width, 3), mask.reshape(height, width)
+
+
+def left_half_colour_correction(image: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> tuple[float, float]:
+    """NeRF-W's test protocol (section 6.1: the appearance embedding is fitted on the left half of a test image and
+    scored on the right), with a per-channel gain and offset standing in for the embedding: the right half's MSE as
+    rendered, and after the least-squares colour map fitted on the left half's scored pixels."""
+    left, right = mask.copy(), mask.copy()
+    left[:, image.shape[1] // 2:] = False
+    right[:, : image.shape[1] // 2] = False
+    corrected = np.empty_like(image)
+    for c in range(3):
+        gain, offset = np.polyfit(image[left][:, c], truth[left][:, c], 1)
+        corrected[..., c] = gain * image[..., c] + offset
+    return (float(np.mean((image[right] - truth[right]) ** 2)),
+            float(np.mean((corrected[right] - truth[right]) ** 2)))
+
+
+def nearest_ray_oracle(scene, train: np.ndarray, test: np.ndarray, views: int) -> dict:
+    """The nearest-ray images of each test frame that nerf_quality scores, at its quarter size, against the truth,
+    for each of ORACLE_BLENDS; scored on the pixels that have a depth and that some training frame sees."""
+    small = scene.downscaled(4)
+    camera = small.intrinsics[0]
+
+    def frame(i: int) -> RawFrame:
+        return RawFrame(small.image(i), small.depth(i), small.poses[i])
+
+    sources = [frame(int(j)) for j in train]
+    scored = test[np.linspace(0, len(test) - 1, views).round().astype(int)]  # the frames NerfTrainer evaluates
+    errors: dict[int, list[float]] = {b: [] for b in ORACLE_BLENDS}
+    halves: dict[str, list[float]] = {"as_rendered": [], "colour_fitted_on_left_half": []}
+    rows = []
+    for t in scored:
+        target = frame(int(t))
+        row = {"test_frame": scene.image_names[int(t)],
+               "depth_fraction": round(float(np.isfinite(target.depth).mean()), 3)}
+        for blend in ORACLE_BLENDS:
+            image, mask = nearest_ray_image(target, sources, camera, blend)
+            errors[blend].append(float(np.mean((image[mask] - target.colour[mask]) ** 2)))
+            row["scored_fraction"] = round(float(mask.mean()), 3)
+            row[f"psnr_db_blend_{blend}"] = to_db(errors[blend][-1])
+        right_raw, right_corrected = left_half_colour_correction(image, target.colour, mask)
+        halves["as_rendered"].append(right_raw)
+        halves["colour_fitted_on_left_half"].append(right_corrected)
+        rows.append(row)
+    return {
+        "views": len(rows),
+        "size": f"{camera.width} x {camera.height}",
+        "occlusion_tolerance_m": OCCLUSION_TOLERANCE_M,
+        **{f"psnr_db_blend_{b}": to_db(float(np.mean(e))) for b, e in errors.items()},
+        "scored_fraction_mean": round(float(np.mean([r["scored_fraction"] for r in rows])), 3),
+        f"right_half_psnr_db_blend_{ORACLE_BLENDS[-1]}": {k: to_db(float(np.mean(v))) for k, v in halves.items()},
+        "test_frames": rows,
+    }
+
+
 def to_db(mse: float) -> float:
     return round(psnr(mse), 2)
 
@@ -237,6 +349,7 @@ def main() -> None:
             "flat_mean_colour": psnr_of([np.broadcast_to(t.mean(axis=(0, 1)), t.shape) for t in targets], targets),
         },
         "warp_consistency_full_size": warp_consistency(scene, train, test),
+        "nearest_ray_oracle_quarter_size": nearest_ray_oracle(scene, train, test, ORACLE_VIEWS),
     }
     path = write_result("seven_scenes_diagnosis", payload)
     for key, value in payload.items():

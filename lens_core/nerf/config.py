@@ -194,6 +194,9 @@ class TrainConfig:
     depth maps and a positive weight is an error."""
     seed: int = 0
     """Seed of initialisation, ray batches and jitter."""
+    deterministic: bool = True
+    """On a CPU, train with torch's deterministic algorithms, so that a seeded run ends with the same weights on a
+    loaded machine as on a quiet one (lens_core.nerf.train.deterministic_algorithms; no measurable cost there)."""
     near: float | None = None
     """Near bound in scene units; None: 1% of the scene size (largest camera-box edge, at least 1)."""
     far: float | None = None

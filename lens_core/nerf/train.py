@@ -14,7 +14,8 @@ import dataclasses
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -168,6 +169,26 @@ def _downscaled(image: np.ndarray, camera: Intrinsics, factor: int) -> tuple[np.
     return pooled.numpy(), cropped.resized(w // factor, h // factor)
 
 
+@contextmanager
+def deterministic_algorithms(enabled: bool) -> Iterator[None]:
+    """torch's deterministic algorithms while the block runs, then the caller's setting again.
+
+    On a CPU the backward of indexing a tensor with tensors (the hash tables' `table[index]`, the samples' packed
+    `[rows, cols]`) and `index_put_(accumulate=True)` add from several threads with atomics, so their sums round
+    in whatever order the threads ran: a loaded machine trains a different NeRF from the same seed (measured on
+    the demo's world: 80 steps at 2 threads beside 2 busy processes gave other weights than on the quiet machine,
+    and the same with deterministic algorithms, at the same speed; bench/results/nerf_determinism.json).
+    """
+    before = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    if enabled and not before:
+        torch.use_deterministic_algorithms(True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=warn_only)
+
+
 class Trainer:
     """Trains a NerfW on a scene; `fit()` runs until iterations or max_seconds are used up."""
 
@@ -289,6 +310,11 @@ class Trainer:
         a resume continues from the steps done). on_checkpoint(step, folder) after every periodic checkpoint
         (every `train.checkpoint_every` steps; not the final one), e.g. to copy it where a resume finds it.
         """
+        with deterministic_algorithms(self.config.train.deterministic and self.device.type == "cpu"):
+            return self._fit(final_eval, on_step, should_stop, on_checkpoint)
+
+    def _fit(self, final_eval: bool, on_step: Callable[[int, float], None] | None, should_stop: StopFn | None,
+             on_checkpoint: Callable[[int, Path], None] | None) -> TrainResult:
         tc = self.config.train
         start_rays, session_time, stopped = self.rays_trained, 0.0, False
         bar = tqdm(total=tc.iterations, initial=self.step, desc="nerf train", unit="it", disable=not self.progress)

@@ -117,3 +117,17 @@ def test_depth_weight_without_depth_maps_is_a_clear_error(sphere_scene, tiny_con
     config = config.replace(train=dataclasses.replace(config.train, lambda_depth=0.1))
     with pytest.raises(ValueError, match="train.lambda_depth: scene 'sphere' has no depth maps"):
         Trainer(sphere_scene, config, progress=False)
+
+
+@pytest.mark.parametrize("deterministic", [True, False])
+def test_cpu_training_runs_with_deterministic_algorithms_and_restores_the_setting(sphere_scene, tiny_config,
+                                                                                 deterministic):
+    # On a CPU, the backward of tensor indexing adds from several threads with atomics unless torch's deterministic
+    # algorithms are on (bench/results/nerf_determinism.json: other weights under load). fit() switches them on for
+    # its steps when train.deterministic is set, and leaves the caller's (here: off) setting as it found it.
+    trainer = Trainer(sphere_scene, tiny_config("marching", encoding="hash", deterministic=deterministic),
+                      device="cpu", progress=False)
+    seen = []
+    trainer.fit(final_eval=False, on_step=lambda *_: seen.append(torch.are_deterministic_algorithms_enabled()))
+    assert seen == [deterministic, deterministic]
+    assert not torch.are_deterministic_algorithms_enabled()
