@@ -22,10 +22,9 @@ import time
 from pathlib import Path
 
 import torch
-from nerf_common import command_line, load_average, machine, write_result
+from nerf_common import busy_processes, command_line, load_average, machine, write_result
 
 LENS = Path(sys.executable).parent / "lens"
-BUSY_LOOP = "while True: pass"
 
 
 def figures(report: list[dict]) -> dict[str, dict[str, float]]:
@@ -69,13 +68,8 @@ def main() -> None:
     args = parser.parse_args()
     quiet = run_demo(args.out / "quiet", args.nerf_steps)
     print(f"quiet:  {quiet['wall_seconds']:.0f} s, load {quiet['load_average_after']}", flush=True)
-    load = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(args.load_processes)]
-    try:
+    with busy_processes(args.load_processes):
         loaded = run_demo(args.out / "loaded", args.nerf_steps)
-    finally:
-        for process in load:
-            process.kill()
-            process.wait()
     print(f"loaded: {loaded['wall_seconds']:.0f} s, load {loaded['load_average_after']}", flush=True)
     same_figures = quiet["figures"] == loaded["figures"]
     same_checkpoints = bool(quiet["checkpoint_sha256"]) and quiet["checkpoint_sha256"] == loaded["checkpoint_sha256"]

@@ -7,8 +7,11 @@ import json
 import os
 import platform
 import shlex
+import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,6 +60,18 @@ def machine(threads: int, allocator: str | None) -> str:
 def load_average() -> list[float]:
     """The machine's 1, 5 and 15 minute load averages (other processes slow a run down)."""
     return [round(v, 2) for v in os.getloadavg()]
+
+
+@contextmanager
+def busy_processes(count: int) -> Iterator[None]:
+    """`count` processes that each spin a pure-Python loop (one core's worth of load) while the block runs."""
+    load = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(count)]
+    try:
+        yield
+    finally:
+        for process in load:
+            process.kill()
+            process.wait()
 
 
 def command_line() -> str:

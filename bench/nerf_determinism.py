@@ -14,17 +14,13 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import hashlib
-import subprocess
-import sys
 
 import torch
-from nerf_common import command_line, load_average, machine, write_result
+from nerf_common import busy_processes, command_line, load_average, machine, write_result
 
 from lens_core.datasets.toyworld.world import make_scene
 from lens_core.nerf.config import preset
 from lens_core.nerf.train import Trainer
-
-BUSY_LOOP = "while True: pass"
 
 
 def trained_weights(steps: int, deterministic: bool) -> dict:
@@ -50,13 +46,8 @@ def main() -> None:
     for deterministic in (True, False):
         name = "deterministic" if deterministic else "default_torch"
         runs[name] = {"quiet": trained_weights(args.steps, deterministic)}
-        load = [subprocess.Popen([sys.executable, "-c", BUSY_LOOP]) for _ in range(args.load_processes)]
-        try:
+        with busy_processes(args.load_processes):
             runs[name]["loaded"] = trained_weights(args.steps, deterministic)
-        finally:
-            for process in load:
-                process.kill()
-                process.wait()
         runs[name]["same_weights"] = runs[name]["quiet"]["sha256"] == runs[name]["loaded"]["sha256"]
         print(f"{name:<14} quiet {runs[name]['quiet']['sha256'][:16]} {runs[name]['quiet']['seconds']:>6} s   "
               f"loaded {runs[name]['loaded']['sha256'][:16]} {runs[name]['loaded']['seconds']:>6} s   "
