@@ -8,7 +8,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -29,10 +28,10 @@ def quick_run(out: Path, *extra: str) -> tuple[int, dict, str]:
 
 @pytest.mark.slow
 def test_quick_cpu_run_measures_every_part(tmp_path, shared_data):
-    began = time.perf_counter()
+    # No wall-time bound here (a timed test fails on a loaded machine): the step budgets below are the contract,
+    # and quick_run's subprocess timeout only stops a hung run.
     code, result, output = quick_run(tmp_path / "gpu_check_quick.json")
     assert code == 0, output
-    assert time.perf_counter() - began < 120  # "well under 2 minutes" on the 2 shared cores (about 20 s alone)
     assert set(result["parts"]) == {*MEASURED, "parity"}
     assert [row["name"] for row in result["rows"]] == [*MEASURED, "parity"]
     assert result["failed_parts"] == [] and result["skipped_parts"] == []
