@@ -33,7 +33,6 @@ from nerf_common import command_line, load_average, machine, print_table, write_
 from lens_core.datasets.toyworld import make_world
 from lens_core.lens.presets import lens_preset
 from lens_core.lens.volume import planned_grid, scene_density_threshold
-from lens_core.nerf.checkpoint import load_checkpoint
 from lens_core.nerf.config import preset as nerf_preset
 from lens_core.nerf.train import Trainer
 from lens_core.nerf.view_renderer import scene_sigma_fn
@@ -75,18 +74,17 @@ def run_arm(args: argparse.Namespace, distortion: float, work: Path) -> dict:
     train = dataclasses.replace(base.train, iterations=args.steps, max_seconds=None, seed=args.seed,
                                 lambda_distortion=distortion, checkpoint_every=0)
     folder = work / f"nerf-seed{args.seed}-distortion{distortion:g}"
-    result = Trainer(scene, base.replace(train=train), out=folder, progress=False).fit()
-    loaded = load_checkpoint(folder)
-    sigma_fn = scene_sigma_fn(loaded.model.eval(), loaded.bounds)
+    trainer = Trainer(scene, base.replace(train=train), out=folder, progress=False)  # folder: its checkpoint
+    result = trainer.fit()
+    sigma_fn = scene_sigma_fn(trainer.model.eval(), trainer.bounds)  # no_grad inside
     config = lens_preset("indoor", resolution=args.resolution).volume
     grid = planned_grid(scene.camera_centres[scene.indices("train")], config, scene.metric_scale)
-    threshold = scene_density_threshold(config, grid.spacing, scene.metric_scale, loaded.bounds.normalization)
+    threshold = scene_density_threshold(config, grid.spacing, scene.metric_scale, trainer.bounds.normalization)
     rng = np.random.default_rng(args.seed)
     flat = rng.choice(grid.size, size=min(args.cells, grid.size), replace=False)
     centres = grid.cell_centres(np.stack(np.unravel_index(flat, grid.shape), axis=1))  # (N, 3)
     started = time.perf_counter()
-    with torch.no_grad():
-        density = np.asarray(sigma_fn(centres), dtype=np.float64)  # (N,)
+    density = np.asarray(sigma_fn(centres), dtype=np.float64)  # (N,)
     classes = cell_classes(world.occupied, centres, grid.spacing)
     return {"distortion": distortion, "steps": result.steps, "train_seconds": round(result.seconds, 1),
             "test_psnr_db": None if result.eval is None else result.eval.psnr_db,
