@@ -16,7 +16,13 @@ order they run (the headline first, so a run cut short still answers the main qu
     no learned features); real + oracle 1000% (the LENS 1000% poses rendered exactly by the toy world,
     paper table 4); real + LENS 1000% without the volume and with the exact toy-world volume (table 3,
     with the share of virtual cameras inside matter or within d_sigma of it); real + LENS 100% and 500%
-    (table 2). seven: real only, real + LENS 100%, mean pose, retrieval.
+    (table 2); real + active LENS 1000% (issue #20: the same 600 views placed in 3 rounds, 300 on the
+    uniform grid, then 150 and 150 where CoordiNet's predicted translation covariance on cheap 20x15
+    renders of a 4x pool is largest; each round's scorer trains the row's 600 steps on real + the views
+    so far, the final regressor the same 600 steps as every row) and its "(ensemble)" variant (the spread
+    of 3 regressors of different seeds instead). Each active row also records, per round, Spearman's rho
+    between the covariance score (and the ensemble's spread) and the scorer's true error on the pool's
+    cheap renders. seven: real only, real + LENS 100%, mean pose, retrieval.
 Every regressor is `regress_preset("cpu")` (ImageNet MobileNetV2 at 60x80) with the same step budget
 (epochs x steps per epoch x batch 16), so a row with synthetic views sees no more images than the
 real-only one, only other ones. NeRF-W: the fast preset for a fixed number of steps.
@@ -65,10 +71,12 @@ import numpy as np
 import torch
 from nerf_common import RESULTS, command_line, machine
 
+from lens_core.active_lens import plan_active_views
 from lens_core.cameras import make_pose
 from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.images import ImageArray
 from lens_core.datasets.toyworld import ToyWorld, make_world
+from lens_core.lens.active import ActivePlacementConfig
 from lens_core.lens.coverage import nearest_camera_distances, nearest_camera_statistics
 from lens_core.lens.plan import LensPlan, plan_virtual_views
 from lens_core.lens.presets import lens_preset
@@ -97,6 +105,9 @@ GOALS = {
     "volume_ablation_differs": "toy world: LENS 1000% with the NeRF volume differs from LENS 1000% without it "
                                "(95% interval of the reduction excludes 0)",
     "seven_scenes_cut": "7-Scenes subset: real + LENS cuts the median translation error by >= 40% against real only",
+    "active_beats_uniform": "toy world (issue #20): real + active LENS 1000% cuts the median translation error by "
+                            ">= 10% against real + (uniform) LENS 1000% at equal views and steps, the 95% interval "
+                            "excluding 0",
 }
 
 
@@ -104,11 +115,17 @@ def lens_name(ratio: float, suffix: str = "") -> str:
     return f"real + LENS {ratio * 100:.0f}%{suffix}"
 
 
+def active_name(ratio: float, score: str = "covariance") -> str:
+    """Active LENS rows (issue #20): the shipped score (the regressor's covariance) unmarked, the ensemble's marked."""
+    return f"real + active LENS {ratio * 100:.0f}%" + ("" if score == "covariance" else f" ({score})")
+
+
 def toy_rows(top: float, ratios: list[float]) -> list[str]:
     """Toy-world rows in the order they run."""
     rest = [lens_name(r) for r in ratios if r != top]
     return [REAL, lens_name(top), MEAN_POSE, RETRIEVAL, f"real + oracle {top * 100:.0f}%",
-            lens_name(top, " no volume"), lens_name(top, " exact volume"), *rest]
+            lens_name(top, " no volume"), lens_name(top, " exact volume"), *rest, active_name(top),
+            active_name(top, "ensemble")]
 
 
 def seven_rows(ratio: float) -> list[str]:
@@ -192,6 +209,7 @@ class Settings:
     epochs: int
     steps_per_epoch: int
     work: Path
+    active: ActivePlacementConfig = ActivePlacementConfig()
 
 
 class SeedRun:
@@ -315,6 +333,31 @@ class SeedRun:
             np.savez(handle, images=images.astype(np.float32), poses=plan_.query.poses)
         return images
 
+    def active_views(self, scene: Scene, ratio: float, score: str) -> tuple[LensPlan, np.ndarray, dict]:
+        """Active LENS (issue #20): the NeRF volume's candidates, placed in rounds by the regressor's uncertainty,
+        rendered by the NeRF-W; the scorers' checkpoints and the views are cached in the work folder."""
+        config = lens_preset("indoor", views_per_image=ratio, resolution=self.s.volume_resolution)
+        model, bounds, _ = self.nerf(scene)
+        renderer = NerfRenderer(model, bounds, chunk=8192)
+
+        def render(query) -> np.ndarray:
+            with torch.no_grad():
+                return np.stack([view.rgb for _, view in iter_pose_query(renderer, query, progress=False)])
+
+        active = dataclasses.replace(self.s.active, score=score)
+        tag = f"active-{ratio * 100:.0f}-r{active.rounds}-{active.score}"
+        started = time.perf_counter()
+        result = plan_active_views(scene, self.volume(scene, "nerf"), config, active, self.regressor_config(), render,
+                                   self.render_size(), self.folder / f"{tag}-{self.train_key(scene)}", seed=self.seed,
+                                   log=self.log)
+        images = result.images()
+        self.log(f"  active LENS: {len(images)} views in {len(result.placement.rounds)} rounds "
+                 f"({time.perf_counter() - started:.0f} s)")
+        summary = result.summary()
+        record = {key: summary[key] for key in ("active_config", "round_sizes", "pool_size", "pool_neighbour_distance",
+                                                "score_rounds")}
+        return result.plan, images, record
+
     # -- rows -------------------------------------------------------------------------------------
     def regressor_config(self) -> RegressConfig:
         return regress_preset("cpu").replace(
@@ -344,7 +387,12 @@ class SeedRun:
                                                      f"{height}x{width}, L2")
         else:
             synthetic = ()
-            if name != REAL:
+            if name.startswith("real + active LENS"):
+                score = "ensemble" if name.endswith("(ensemble)") else "covariance"
+                plan_, images, active_record = self.active_views(scene, self.row_plan(name)[0], score)
+                synthetic = (rendered_scene(plan_, images, self.render_size(), "lens"),)
+                record["active"] = active_record
+            elif name != REAL:
                 ratio, volume_kind, oracle = self.row_plan(name)
                 plan_ = self.plan(scene, ratio, volume_kind)
                 key = f"{slug(name)}-{variant}" if oracle else slug(name.replace(" oracle", " LENS"))
@@ -538,6 +586,8 @@ def summary(rows: list[dict], worlds: list[dict], top: float, seven_ratio: float
                                         paired(rows, "toy", "same", lens_name(top, " no volume"), top_name),
                                         lambda i: i["low"] > 0 or i["high"] < 0),
         "seven_scenes_cut": goal("seven_scenes_cut", seven_cut, lambda i: i["reduction"] >= 0.40),
+        "active_beats_uniform": goal("active_beats_uniform", paired(rows, "toy", "same", top_name, active_name(top)),
+                                     lambda i: i["reduction"] >= 0.10 and i["low"] > 0),
     }
     other_heading = paired(rows, "toy", "different", REAL, top_name)
     far = paired(rows, "toy-far", "same", REAL, top_name)
@@ -612,6 +662,7 @@ def main() -> None:
     parser.add_argument("--epochs", type=int, default=12, help="regressor epochs of --steps-per-epoch steps "
                                                                 "(12 x 50 = 600 steps of 16 images)")
     parser.add_argument("--steps-per-epoch", type=int, default=50)
+    parser.add_argument("--active-rounds", type=int, default=3, help="active LENS rows: rounds (issue #20)")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true", help="tiny sizes, own result files: checks the script")
     parser.add_argument("--assemble", action="store_true", help="only assemble accuracy.json from stored rows")
@@ -632,7 +683,8 @@ def main() -> None:
                         nerf_steps=args.nerf_steps, seven_nerf_steps=args.seven_nerf_steps,
                         seven_downscale=args.seven_downscale, render_scale=args.render_scale, ratios=args.ratios,
                         seven_ratio=args.seven_ratio, volume_resolution=args.volume_resolution, epochs=args.epochs,
-                        steps_per_epoch=args.steps_per_epoch, work=args.work / name)
+                        steps_per_epoch=args.steps_per_epoch, work=args.work / name,
+                        active=ActivePlacementConfig(rounds=args.active_rounds))
     if not args.assemble:
         for part in PARTS if args.part == "all" else (args.part,):
             run_part(part, args.seeds, args.headings, args.rows, settings, rows_dir, args.threads)

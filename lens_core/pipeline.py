@@ -18,6 +18,7 @@ from contextlib import nullcontext
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from lens_core.config_checks import require_positive
@@ -26,22 +27,31 @@ from lens_core.datasets import Scene, load_scene
 from lens_core.datasets.nerfstudio import write_transforms_json
 from lens_core.datasets.toyworld import make_scene, write_scene
 from lens_core.events import EVENTS_FILE, EventLog, ProgressFn, output_items
+from lens_core.lens.active import ActivePlacementConfig, round_sizes
 from lens_core.lens.plan import LensPlan
 from lens_core.lens.presets import lens_preset
 from lens_core.lens.virtual_cameras import virtual_camera_count
 from lens_core.nerf.config import NerfConfig
 from lens_core.nerf.config import preset as nerf_preset
+from lens_core.nerf.density_grid import stored_density_grid
 from lens_core.nerf.train import Trainer
 from lens_core.nerf.view_renderer import NerfRenderer, default_chunk_rays
 from lens_core.regress.config import RegressConfig, backbone_overrides, regress_preset
 from lens_core.regress.evaluate import plot_error_cdf
 from lens_core.regress.weights import ensure_pretrained_weights
-from lens_core.stage_functions import poses_stage, render_views_stage, train_nerf_stage, train_regressor_stage
+from lens_core.stage_functions import (
+    active_poses_stage,
+    poses_stage,
+    render_views_stage,
+    train_nerf_stage,
+    train_regressor_stage,
+)
 from lens_core.stage_graph import PIPELINE, SCENE_STAGE
 from lens_pictures.png import save_png
 from lens_pictures.ratio_plot import RatioErrors, plot_error_vs_ratio
 
 SYNTHETIC_FOLDER = "lens_views"
+PLACEMENTS = ("uniform", "active")
 EVENT_STAGES = {stage.step: stage.name for stage in (SCENE_STAGE, *PIPELINE)}
 """Stage names in events.jsonl by embedded step: the pipeline's stages (lens_core.stage_graph), which the farm's
 pipeline job walks too, so one reader follows a farm job and an embedded run alike."""
@@ -80,6 +90,12 @@ class PipelineConfig:
     """CoordiNet epochs, the same for real only and real + LENS."""
     regress_steps_per_epoch: int = 30
     """Mini-batches per epoch (fixed, so both regressors take epochs x this many steps and see as many images)."""
+    placement: str = "uniform"
+    """Virtual camera placement: "uniform" (the paper's grid, LENS sec. 3.3) or "active" (in rounds, where the
+    regressor is least sure: lens_core.lens.active)."""
+    active: ActivePlacementConfig = field(default_factory=ActivePlacementConfig)
+    """Rounds, pool and score of the "active" placement (its scorers train regress_steps each unless
+    active.scorer_steps says otherwise)."""
     seed: int = 0
     """Seed for every random step."""
     progress: bool | None = None
@@ -99,6 +115,8 @@ class PipelineConfig:
                 raise ValueError("render_size and render_scale: give one of them, not both")
         if self.render_scale is not None and not self.render_scale > 0:
             raise ValueError(f"render_scale: must be positive or None, got {self.render_scale}")
+        if self.placement not in PLACEMENTS:
+            raise ValueError(f"placement: must be one of {', '.join(PLACEMENTS)}, got {self.placement!r}")
 
     @property
     def regress_steps(self) -> int:
@@ -174,6 +192,14 @@ class PipelinePlan:
     """Steps of each regressor; two are trained (real only, real + LENS)."""
     speeds: StageSpeeds
     """Throughputs the estimate assumes."""
+    placement: str = "uniform"
+    """"uniform" or "active"."""
+    scorer_regressors: int = 0
+    """Active placement: scoring regressors trained over its rounds (rounds - 1, times the ensemble size)."""
+    scorer_steps: int = 0
+    """Steps of each scoring regressor."""
+    score_rays: int = 0
+    """Active placement: rays of the cheap renders its rounds score (every free candidate, every round)."""
 
     @property
     def render_rays(self) -> int:
@@ -184,8 +210,9 @@ class PipelinePlan:
         """Per stage and in total; the scene writing and the LENS grid (seconds) are left out."""
         stages = {
             "nerf": self.nerf_steps * self.speeds.nerf_seconds_per_step,
-            "render": self.render_rays / self.speeds.render_rays_per_second,
-            "regress": 2 * self.regress_steps * self.regress_batch_size / self.speeds.regress_images_per_second,
+            "render": (self.render_rays + self.score_rays) / self.speeds.render_rays_per_second,
+            "regress": (2 * self.regress_steps + self.scorer_regressors * self.scorer_steps) * self.regress_batch_size
+            / self.speeds.regress_images_per_second,
         }
         if self.nerf_max_minutes is not None:
             stages["nerf"] = min(stages["nerf"], 60.0 * self.nerf_max_minutes)
@@ -205,6 +232,12 @@ class PipelinePlan:
             f"images{bound}: about {_minutes(estimate['nerf'])}",
             f"  LENS     {self.virtual_views} virtual views rendered at {_size(self.render_size)} "
             f"({self.render_rays:,} rays): about {_minutes(estimate['render'])}",
+        ]
+        if self.placement == "active":
+            lines.append(f"  active   placed in rounds: {self.scorer_regressors} scoring regressor(s) of "
+                         f"{self.scorer_steps} steps, {self.score_rays:,} rays of cheap candidate renders "
+                         "(in the estimates above)")
+        lines += [
             f"  CoordiNet 2 x {self.regress_steps} steps of {self.regress_batch_size} images, {self.regress_backbone} "
             f"({init} weights) at {_size(self.regress_input_size)}: about {_minutes(estimate['regress'])}",
             f"  total    about {_minutes(estimate['total'])} on 2 quiet CPU cores (a loaded machine takes longer "
@@ -233,13 +266,23 @@ def plan_pipeline(scene: Scene, config: PipelineConfig, speeds: StageSpeeds | No
     if speeds is None:
         speeds = reference_speeds(config.nerf_preset, regress.model.backbone,
                                   regress.model.image_height * regress.model.image_width)
+    active = {}
+    if config.placement == "active":
+        sizes = round_sizes(views, config.active)
+        pool = max(views, int(np.ceil(config.active.pool_factor * views)))
+        score_pixels = (max(1, round(render_size[0] * config.active.score_scale))
+                        * max(1, round(render_size[1] * config.active.score_scale)))
+        members = config.active.ensemble_size if config.active.score == "ensemble" else 1
+        active = {"placement": "active", "scorer_regressors": (len(sizes) - 1) * members,
+                  "scorer_steps": config.active.scorer_steps or config.regress_steps,
+                  "score_rays": sum(pool - sum(sizes[:r]) for r in range(1, len(sizes))) * score_pixels}
     return PipelinePlan(
         scene=scene.name, train_frames=len(train), test_frames=len(scene.indices("test")),
         nerf_preset=config.nerf_preset, nerf_steps=config.nerf_steps, nerf_image_size=nerf_size,
         nerf_max_minutes=config.nerf_max_minutes, virtual_views=views, render_size=tuple(render_size),
         regress_backbone=regress.model.backbone, regress_pretrained=regress.model.pretrained,
         regress_input_size=regress.model.image_size, regress_batch_size=regress.train.batch_size,
-        regress_steps=config.regress_steps, speeds=speeds,
+        regress_steps=config.regress_steps, speeds=speeds, **active,
     )
 
 
@@ -249,6 +292,14 @@ def _size(size: tuple[int, int]) -> str:
 
 def _minutes(seconds: float) -> str:
     return f"{seconds / 60:.1f} min" if seconds >= 60 else f"{seconds:.0f} s"
+
+
+@dataclass(frozen=True, eq=False)
+class RenderedImage:
+    """A view rendered before the render stage (only its colour is written)."""
+
+    rgb: np.ndarray
+    """(H, W, 3) float32 in [0, 1]."""
 
 
 @dataclass(frozen=True)
@@ -323,31 +374,58 @@ def nerf_stage(scene: Scene, out: Path, config: PipelineConfig,
     return _timed("nerf", run)
 
 
-def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig) -> tuple[LensPlan, StageRecord]:
+@dataclass(frozen=True, eq=False)
+class PlacedViews:
+    """What the lens stage leaves: the plan, and the views already rendered (active placement) or None."""
+
+    plan: LensPlan
+    images: np.ndarray | None = None
+    """(n, H, W, 3) at the plan's render size, in the query's order; None: the render stage renders them."""
+
+
+def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig,
+               render_size: tuple[int, int] | None = None) -> tuple[PlacedViews, StageRecord]:
     """Density volume from the NeRF's own density, then the virtual cameras (LENS sec. 3.2-3.4): the stage
-    function `poses_stage`, which the farm's poses task runs too."""
+    function `poses_stage`, which the farm's poses task runs too; with placement "active", `active_poses_stage`,
+    which renders the views at render_size (height, width) as it chooses them."""
 
     def run():
         lens_config = lens_preset(_lens_preset_name(scene, config), **config.lens_overrides)
-        staged = poses_stage(scene, trainer.model, trainer.bounds, lens_config, out / "poses", seed=config.seed,
-                             progress=config.progress)
-        plan, files = staged.plan, staged.files
+        grid = stored_density_grid(out / "nerf", trainer.step)  # the nerf stage's, as a farm poses task reads it
+        images = None
+        numbers: dict[str, float] = {}
+        if config.placement == "active":
+            if render_size is None:
+                raise ValueError("placement active: needs one render size for every view (not render_scale)")
+            staged = active_poses_stage(scene, trainer.model, trainer.bounds, lens_config, config.active,
+                                        config.regress_config(), (render_size[1], render_size[0]), out / "poses",
+                                        seed=config.seed, chunk=config.render_chunk, device=config.device,
+                                        progress=config.progress, density_grid=grid)
+            plan, images, files = staged.active.plan, staged.images, staged.files
+            numbers = {"rounds": len(staged.active.placement.rounds), "pool": len(staged.active.placement.pool)}
+        else:
+            staged = poses_stage(scene, trainer.model, trainer.bounds, lens_config, out / "poses", seed=config.seed,
+                                 progress=config.progress, density_grid=grid)
+            plan, files = staged.plan, staged.files
         outputs = {"pose_query": str(files.pose_query), "top_down": str(files.top_down_png)}
-        numbers = {"virtual_cameras": len(plan.cameras), "dense_points": 0 if plan.volume is None else len(plan.volume)}
-        return plan, outputs, numbers
+        numbers = {"virtual_cameras": len(plan.cameras), "dense_points": 0 if plan.volume is None else len(plan.volume),
+                   "volume_from_density_grid": int(grid is not None), **numbers}
+        return PlacedViews(plan, images), outputs, numbers
 
     return _timed("lens", run)
 
 
-def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineConfig,
+def render_stage(placed: PlacedViews, trainer: Trainer, out: Path, config: PipelineConfig,
                  on_progress: ProgressFn | None = None,
                  render_size: tuple[int, int] | None = None) -> tuple[Path, StageRecord]:
     """Render every virtual view with the NeRF into a loadable synthetic dataset (transforms.json): the stage
     function `render_views_stage` over all the views (the farm's render_chunk runs it over one chunk's).
 
     render_size: (height, width) of every view (the plan's); None: config.render_scale of each view's own
-    intrinsics, or the intrinsics as they are.
+    intrinsics, or the intrinsics as they are. Views the lens stage rendered already (active placement) are
+    written as they are.
     """
+    plan = placed.plan
 
     def run():
         folder = out / SYNTHETIC_FOLDER
@@ -373,7 +451,11 @@ def render_stage(plan: LensPlan, trainer: Trainer, out: Path, config: PipelineCo
                 on_progress(index + 1, len(query))
 
         every_view = tqdm(range(len(query)), desc="render", unit="view", disable=not config.progress)
-        render_views_stage(renderer, query, every_view, write_view)
+        if placed.images is None:
+            render_views_stage(renderer, query, every_view, write_view)
+        else:
+            for index in every_view:
+                write_view(index, RenderedImage(placed.images[index]))
         manifest = write_transforms_json(folder / "transforms.json", query.names, query.poses, query.intrinsics,
                                          metric_scale=query.metric_scale)
         sheet = save_png(contact_sheet(thumbnails, columns=4), out / "lens_views_preview.png")
@@ -458,10 +540,11 @@ def _pipeline_stages(scene: Scene, out: Path, config: PipelineConfig, log: Event
     """Walk the stage graph (lens_core.stage_graph.PIPELINE), each stage between its events; a stage reads the
     results of the stages before it (`done`, by step)."""
     inner = dataclasses.replace(config, progress=False)  # the stage bars replace the steps' own
-    fixed_size = None if config.render_scale is not None else run_plan.render_size  # a scale applies per view
+    # A scale applies per view, except to active placement, which renders every view at the plan's size.
+    fixed_size = None if config.render_scale is not None and config.placement != "active" else run_plan.render_size
     runs: dict[str, Callable[[ProgressFn, dict], tuple[object, StageRecord]]] = {
         "nerf": lambda on, done: nerf_stage(scene, out, inner, on),
-        "lens": lambda on, done: lens_stage(scene, done["nerf"], out, inner),
+        "lens": lambda on, done: lens_stage(scene, done["nerf"], out, inner, run_plan.render_size),
         "render": lambda on, done: render_stage(done["lens"], done["nerf"], out, inner, on, fixed_size),
         "regress": lambda on, done: regress_stage(scene, done["render"].parent, out, inner, on),
     }

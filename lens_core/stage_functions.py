@@ -18,12 +18,17 @@ from types import MappingProxyType
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    import numpy as np
+
+    from lens_core.active_lens import ActivePlan
     from lens_core.datasets import Scene
     from lens_core.events import ProgressFn
+    from lens_core.lens.active import ActivePlacementConfig
     from lens_core.lens.plan import LensPlan, PlanFiles
     from lens_core.lens.pose_query import PoseQuery
     from lens_core.lens.presets import LensConfig
     from lens_core.nerf.config import NerfConfig
+    from lens_core.nerf.density_grid import DensityGrid
     from lens_core.nerf.train import Trainer, TrainResult
     from lens_core.nerf.view_renderer import NerfRenderer, RenderedView
     from lens_core.regress.config import RegressConfig
@@ -39,6 +44,14 @@ class NerfStageResult:
     """The trainer: its `model`, `bounds` and `device` are the NeRF-W the next stages read."""
     result: TrainResult
     """Steps, wall time, throughput, held-out evaluation and the checkpoint written under the folder."""
+    density_grid_seconds: float = 0.0
+    """Wall seconds spent querying the density grid stored with the checkpoint (0: none, no occupancy grid)."""
+
+
+DENSITY_GRID_FACTOR = 2
+"""The density grid stored with a checkpoint has this many cells per occupancy-grid cell along each axis (128^3
+for the fast preset's 64^3 grid): the renderer's cells each take the largest of 8 samples, and LENS reads cells
+of (box edge / 128)."""
 
 
 def train_nerf_stage(scene: Scene, config: NerfConfig, folder: Path, device: str | None = None,
@@ -70,9 +83,29 @@ def train_nerf_stage(scene: Scene, config: NerfConfig, folder: Path, device: str
         trainer = Trainer(scene, config, out=folder, device=device, progress=progress, log=log)
     result = trainer.fit(on_step=None if on_progress is None else nerf_budget_progress(config.train, on_progress),
                          should_stop=should_stop, on_checkpoint=on_checkpoint)
+    grid_seconds = 0.0
+    if trainer.model.occupancy is not None and not result.stopped:
+        grid_seconds = store_density_grid(trainer.model, result.steps, config.train.seed, result.checkpoint)
     if on_progress is not None:
         on_progress(result.steps, result.steps)
-    return NerfStageResult(trainer=trainer, result=result)
+    return NerfStageResult(trainer=trainer, result=result, density_grid_seconds=grid_seconds)
+
+
+def store_density_grid(model, step: int, seed: int, folder: Path) -> float:
+    """Query the static density once on DENSITY_GRID_FACTOR x the occupancy resolution, store it in the checkpoint
+    folder and install it as the model's occupancy (what load_checkpoint does for the render workers); returns the
+    seconds it took (lens_core.nerf.density_grid)."""
+    import time
+
+    from lens_core.nerf.density_grid import install_occupancy, query_density_grid
+
+    began = time.perf_counter()
+    was_training = model.training
+    grid = query_density_grid(model.eval(), DENSITY_GRID_FACTOR * model.occupancy.resolution, step=step, seed=seed)
+    model.train(was_training)
+    grid.save(folder)
+    install_occupancy(model, grid)
+    return time.perf_counter() - began
 
 
 @dataclass(frozen=True)
@@ -86,17 +119,83 @@ class PosesStageResult:
 
 
 def poses_stage(scene: Scene, model, bounds, config: LensConfig, folder: Path, seed: int,
-                progress: bool | None = False, should_stop: StopFn | None = None) -> PosesStageResult:
+                progress: bool | None = False, should_stop: StopFn | None = None,
+                density_grid: DensityGrid | None = None) -> PosesStageResult:
     """Stage `poses`: the density volume from the NeRF-W's own static density, then the virtual cameras (LENS
     sec. 3.2-3.4), saved under `folder`. model, bounds: a NerfW and its SceneBounds (a trainer's or a loaded
-    checkpoint's). should_stop: asked before every density chunk and camera grid; raises lens_core.stopping.Stopped.
+    checkpoint's). density_grid: the density stored with the checkpoint (lens_core.nerf.density_grid), read by
+    lookup instead of querying the network; None queries it. should_stop: asked before every density chunk and camera
+    grid; raises lens_core.stopping.Stopped.
     """
     from lens_core.lens.plan import plan_virtual_views, save_plan
+
+    plan = plan_virtual_views(scene, volume_sigma_fn(model, bounds, density_grid), config, seed=seed,
+                              progress=progress, should_stop=should_stop)
+    source = {"density_source": "network" if density_grid is None else "density_grid"}
+    return PosesStageResult(plan=plan, files=save_plan(plan, folder, extra_summary=source))
+
+
+def volume_sigma_fn(model, bounds, density_grid: DensityGrid | None):
+    """The density LENS's volume reads, per scene unit: the stored grid's by lookup, or the network's."""
     from lens_core.nerf.view_renderer import scene_sigma_fn
 
-    plan = plan_virtual_views(scene, scene_sigma_fn(model.eval(), bounds), config, seed=seed, progress=progress,
-                              should_stop=should_stop)
-    return PosesStageResult(plan=plan, files=save_plan(plan, folder))
+    if density_grid is not None:
+        return density_grid.scene_sigma_fn(bounds.normalization)
+    return scene_sigma_fn(model.eval(), bounds)
+
+
+@dataclass(frozen=True)
+class ActivePosesStageResult:
+    """What `active_poses_stage` leaves: the active plan, its files and the views it has already rendered."""
+
+    active: ActivePlan
+    """The plan (active.plan), the pool and rounds (active.placement), the scorer's records."""
+    files: PlanFiles
+    """The files save_plan wrote; summary.json also holds the rounds and their score measurements."""
+    images: np.ndarray
+    """(n, H, W, 3) every view rendered at the views' size, in the plan's order (no render stage needed)."""
+
+
+def active_poses_stage(scene: Scene, model, bounds, config: LensConfig, active: ActivePlacementConfig,
+                       regress_config: RegressConfig, view_size: tuple[int, int], folder: Path, seed: int,
+                       chunk: int | None = None, device: str | None = None, progress: bool | None = False,
+                       log: Callable[[str], None] | None = None, should_stop: StopFn | None = None,
+                       density_grid: DensityGrid | None = None) -> ActivePosesStageResult:
+    """Stage `poses` with placement "active" (issue #20): the density volume as `poses_stage` builds it, then the
+    views placed in rounds where CoordiNet is least sure (lens_core.active_lens), rendered by the NeRF-W as they
+    are chosen. view_size: (width, height) of the views; regress_config: the final regressor's (each round's
+    scorer trains `active.scorer_steps` of it); the scorers' checkpoints go under folder/scorers; density_grid as in
+    `poses_stage`."""
+    import numpy as np
+    import torch
+
+    from lens_core.active_lens import plan_active_views
+    from lens_core.lens.plan import save_plan
+    from lens_core.lens.volume import build_density_volume
+    from lens_core.nerf.view_renderer import NerfRenderer, default_chunk_rays, iter_pose_query
+
+    model = model.eval()
+    train = scene.indices("train")
+    volume = None
+    if config.cameras.density_pruning:
+        volume = build_density_volume(volume_sigma_fn(model, bounds, density_grid), scene.camera_centres[train],
+                                      config.volume, scene.metric_scale, progress, None, should_stop)
+    renderer = NerfRenderer(model, bounds, chunk=chunk or default_chunk_rays(next(model.parameters()).device),
+                            device=device)
+
+    def render(query) -> np.ndarray:
+        with torch.no_grad():
+            return np.stack([view.rgb for _, view in iter_pose_query(renderer, query)])
+
+    result = plan_active_views(scene, volume, config, active, regress_config, render, view_size,
+                               Path(folder) / "scorers", seed=seed, device=device, log=log, should_stop=should_stop)
+    images = result.images()
+    summary = result.summary()
+    files = save_plan(result.plan, folder, extra_summary={
+        "density_source": "network" if density_grid is None else "density_grid",
+        **{key: summary[key] for key in ("placement", "active_config", "rounds", "round_sizes", "pool_size",
+                                         "pool_neighbour_distance", "score_rounds")}})
+    return ActivePosesStageResult(active=result, files=files, images=images)
 
 
 @dataclass(frozen=True)

@@ -175,3 +175,42 @@ def test_a_loaded_machine_trains_the_same_steps_to_the_same_figures(micro_demo, 
     assert comparable(loaded) == comparable(quiet)
     assert comparable(quiet)["nerf"]["steps"] == 4
     assert (comparable(quiet)["regress"]["real_steps"], comparable(quiet)["regress"]["lens_steps"]) == (2, 2)
+
+
+def test_active_plan_numbers_by_hand():
+    scene = make_scene("indoor", n_train=8, n_test=4, width=32, height=24, seed=3)
+    config = PipelineConfig(nerf_steps=50, nerf_downscale=2, lens_preset="indoor", placement="active",
+                            lens_overrides={"views_per_image": 2.0}, regress_epochs=3, regress_steps_per_epoch=4)
+    speeds = StageSpeeds(nerf_seconds_per_step=0.5, render_rays_per_second=1000.0, regress_images_per_second=64.0)
+    plan = plan_pipeline(scene, config, speeds)
+    # 16 views in 3 rounds of 8, 4, 4 from a pool of 4 x 16 = 64: rounds 1 and 2 score 64 - 8 = 56 and 64 - 12 = 52
+    # candidates at half the 60x80 view size, 30 x 40 = 1,200 rays each: 108 x 1,200 = 129,600 rays.
+    assert (plan.placement, plan.scorer_regressors, plan.scorer_steps, plan.score_rays) == ("active", 2, 12, 129_600)
+    # render: (76,800 views + 129,600 cheap) / 1000 = 206.4 s; regress: (2 x 12 + 2 scorers x 12) x 16 / 64 = 12 s.
+    assert plan.estimate_seconds == pytest.approx({"nerf": 25.0, "render": 206.4, "regress": 12.0, "total": 243.4})
+    assert ("  active   placed in rounds: 2 scoring regressor(s) of 12 steps, 129,600 rays of cheap candidate "
+            "renders (in the estimates above)") in plan.to_text().splitlines()
+    with pytest.raises(ValueError, match="placement: must be one of uniform, active, got 'greedy'"):
+        PipelineConfig(placement="greedy")
+
+
+def test_micro_pipeline_with_active_placement(tmp_path):
+    torch.set_num_threads(1)
+    scene = make_scene("indoor", n_train=8, n_test=4, width=32, height=24, seed=0)
+    config = dataclasses.replace(MICRO, placement="active",
+                                 active=dataclasses.replace(MICRO.active, rounds=2, pool_factor=2.0))
+    from lens_core.pipeline import run_pipeline
+
+    report = run_pipeline(scene, tmp_path, config)
+    numbers = {s.name: s.numbers for s in report.stages}
+    # 2 views x 8 frames = 16 from a pool of 32, in 2 rounds; all 16 written by the render stage.
+    assert (numbers["lens"]["virtual_cameras"], numbers["lens"]["rounds"], numbers["lens"]["pool"]) == (16, 2, 32)
+    assert numbers["render"]["views"] == 16
+    views = load_scene(tmp_path / "lens_views")
+    assert len(views) == 16 and views.image(0).shape == (12, 16, 3)
+    summary = json.loads((tmp_path / "poses" / "summary.json").read_text())
+    assert summary["placement"] == "active" and summary["round_sizes"] == [8, 8]
+    assert [r["candidates"] for r in summary["score_rounds"]] == [32 - 8]
+    # The round's scorer trained 2 steps (the regressors' budget) and left its checkpoint.
+    assert summary["score_rounds"][0]["steps"] == 2 and (tmp_path / "poses" / "scorers" / "round1-0").is_dir()
+    assert numbers["regress"]["lens_steps"] == 2

@@ -53,7 +53,7 @@ def train(scene_path: Path, out: Path, preset: str, iterations: int | None, minu
     from lens_core.datasets import SceneError, load_scene
     from lens_core.nerf.checkpoint import NerfCheckpointError
     from lens_core.nerf.config import preset as preset_config
-    from lens_core.nerf.train import train_nerf
+    from lens_core.stage_functions import train_nerf_stage
 
     try:
         scene = load_scene(scene_path, format=format_)
@@ -67,7 +67,8 @@ def train(scene_path: Path, out: Path, preset: str, iterations: int | None, minu
     try:
         train_config = dataclasses.replace(config.train, **{k: v for k, v in overrides.items() if v is not None})
         config = config.replace(train=train_config, autocast_bf16=config.autocast_bf16 if bf16 is None else bf16)
-        result = train_nerf(scene, config, out, device=device, progress=progress, resume=resume, log=click.echo)
+        staged = train_nerf_stage(scene, config, out, device=device, progress=progress, log=click.echo, resume=resume)
+        result = staged.result
     except (ValueError, NerfCheckpointError) as exc:
         raise click.ClickException(str(exc)) from None
     summary = {
@@ -75,6 +76,7 @@ def train(scene_path: Path, out: Path, preset: str, iterations: int | None, minu
         "train_rays_per_second": round(result.rays_per_second, 1),
         "samples_per_ray": round(result.samples_per_ray, 2),
         "psnr_db": None if result.eval is None else round(result.eval.psnr_db, 3),
+        "density_grid_seconds": round(staged.density_grid_seconds, 2),
     }
     click.echo(json.dumps(summary, indent=2))
 

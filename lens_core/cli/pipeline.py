@@ -33,6 +33,13 @@ from lens_core.heap import keep_buffers_in_heap
               help="CoordiNet epochs for each of the two regressors.")
 @click.option("--regress-steps-per-epoch", type=click.IntRange(min=1), default=30, show_default=True,
               help="Mini-batches per epoch (each regressor trains epochs x this many steps).")
+@click.option("--placement", type=click.Choice(["uniform", "active"]), default="uniform", show_default=True,
+              help="Virtual cameras on the paper's uniform grid, or in rounds where the regressor is least sure.")
+@click.option("--rounds", type=click.IntRange(min=1), default=3, show_default=True,
+              help="Active placement: rounds (the first uniform, each later one where CoordiNet is least sure).")
+@click.option("--active-score", type=click.Choice(["covariance", "ensemble"]), default="covariance",
+              show_default=True, help="Active placement: the regressor's predicted covariance, or the spread of "
+                                      "an ensemble of 3.")
 @click.option("--seed", type=int, default=0, show_default=True, help="Seed for every random step.")
 @click.option("--downscale", type=click.IntRange(min=1), default=1, show_default=True,
               help="Read the scene's images shrunk by this integer factor (its images_N copy when it has one).")
@@ -40,14 +47,15 @@ from lens_core.heap import keep_buffers_in_heap
               help="A progress bar per stage with ETA on stderr [default: when stderr is a terminal].")
 def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_steps: int, nerf_max_minutes: float | None,
              lens_preset: str | None, ratio: float | None, resolution: int | None, render_size: str | None,
-             regress_epochs: int, regress_steps_per_epoch: int, seed: int, downscale: int,
-             progress: bool | None) -> None:
+             regress_epochs: int, regress_steps_per_epoch: int, placement: str, rounds: int, active_score: str,
+             seed: int, downscale: int, progress: bool | None) -> None:
     """Train NeRF-W on SCENE, place and render LENS views, then CoordiNet on real vs real + LENS.
 
     Budgets are in steps. Prints the plan (views, sizes, steps, a time estimate) first; writes plan.json,
     report.md (a table of every stage) and the error CDF plot under --out, and every event (state, stage,
     progress, artifacts; the farm's event shape) to --out/events.jsonl as it happens.
     """
+    from lens_core.lens.active import ActivePlacementConfig
     from lens_core.pipeline import PipelineConfig, run_pipeline  # torch is imported only when this runs
     from lens_core.regress import RegressError, parse_image_size
 
@@ -68,6 +76,7 @@ def pipeline(scene_path: Path, out: Path, nerf_preset: str, nerf_steps: int, ner
     config = PipelineConfig(nerf_preset=nerf_preset, nerf_steps=nerf_steps, nerf_max_minutes=nerf_max_minutes,
                             lens_preset=lens_preset, lens_overrides=overrides, render_size=size,
                             regress_epochs=regress_epochs, regress_steps_per_epoch=regress_steps_per_epoch,
+                            placement=placement, active=ActivePlacementConfig(rounds=rounds, score=active_score),
                             seed=seed, progress=progress)
     try:
         report = run_pipeline(scene, out, config, say=click.echo)

@@ -320,6 +320,8 @@ class PlacedCameras:
     """(n, 3) chosen centres."""
     nearest_train: np.ndarray
     """(n,) nearest training camera of each."""
+    cells: np.ndarray
+    """(n, D) the grid cells of the chosen centres."""
     grid: CandidateGrid
     """The final candidate grid."""
     candidate_count: int
@@ -386,6 +388,7 @@ def place_virtual_cameras(
     return PlacedCameras(
         positions=grid.points[chosen],
         nearest_train=pruned.nearest_train[chosen],
+        cells=grid.cells[chosen],
         grid=grid,
         candidate_count=len(survivors),
         iterations=iterations,

@@ -24,6 +24,7 @@ from lens_core import checkpoint_files
 from lens_core.checkpoint_files import read_metadata_json, write_atomic
 from lens_core.nerf.bounds import SceneBounds
 from lens_core.nerf.config import NerfConfig
+from lens_core.nerf.density_grid import DensityGrid, install_occupancy, stored_density_grid
 from lens_core.nerf.model import NerfW
 
 FORMAT = "lens-nerfw-checkpoint"
@@ -72,6 +73,9 @@ class LoadedCheckpoint:
     """"lens" for native checkpoints, "nerf_pl" for imported ones."""
     path: Path
     """Where it was read from."""
+    density_grid: DensityGrid | None = None
+    """The density queried once after training (lens_core.nerf.density_grid), installed as the model's
+    occupancy; None when the folder has none or one from another step (then the trained occupancy stays)."""
 
 
 def save_checkpoint(
@@ -127,9 +131,14 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Loa
     except (KeyError, TypeError, ValueError) as exc:
         raise NerfCheckpointError(meta_path, f"invalid metadata: {exc}") from None
     load_weights(model, folder / WEIGHTS_FILE)
+    step = int(metadata.get("step", 0))
+    model = model.to(device).eval()
+    grid = stored_density_grid(folder, step) if model.occupancy is not None else None
+    if grid is not None:
+        install_occupancy(model, grid)
     return LoadedCheckpoint(
-        model=model.to(device).eval(), bounds=bounds, step=int(metadata.get("step", 0)),
-        scene_name=str(metadata.get("scene_name", "")), source=str(metadata.get("source", "lens")), path=folder,
+        model=model, bounds=bounds, step=step, scene_name=str(metadata.get("scene_name", "")),
+        source=str(metadata.get("source", "lens")), path=folder, density_grid=grid,
     )
 
 

@@ -154,6 +154,27 @@ class PoseParameters(StrictModel):
         }
 
 
+class ActiveSpec(StrictModel):
+    """Uncertainty-guided placement ("active LENS", lens_core.lens.active): the view budget in rounds."""
+
+    rounds: StrictInt = Field(3, ge=1, le=20, description="Rounds: the first on the paper's uniform grid, each "
+                                                           "later one where CoordiNet is least sure.")
+    score: Literal["covariance", "ensemble"] = Field(
+        "covariance", description="The regressor's predicted covariance, or the spread of an ensemble of 3.")
+    first_round_share: FiniteFloat = Field(0.5, gt=0, le=1, description="Share of the views placed uniformly first.")
+    pool_factor: FiniteFloat = Field(4.0, ge=1, le=16, description="Candidates per view in the pool.")
+    scorer_steps: StrictInt | None = Field(None, ge=1, le=1_000_000,
+                                           description="Steps of each round's scoring regressor (default: the "
+                                                       "regressor's budget).")
+
+    def to_core(self):
+        """The lens_core ActivePlacementConfig."""
+        from lens_core.lens.active import ActivePlacementConfig
+
+        return ActivePlacementConfig(rounds=self.rounds, score=self.score, first_round_share=self.first_round_share,
+                                     pool_factor=self.pool_factor, scorer_steps=self.scorer_steps)
+
+
 class PosesSpec(StrictModel):
     """Virtual cameras (the `poses` stage): a paper preset or explicit parameters, and a count or a ratio."""
 
@@ -162,6 +183,10 @@ class PosesSpec(StrictModel):
     n: StrictInt | None = Field(None, ge=1, description="Number of virtual cameras.")
     ratio: FiniteFloat | None = Field(None, gt=0, le=1000, validate_default=True, description="n = ratio x real.")
     seed: StrictInt = Field(0, ge=0)
+    placement: Literal["uniform", "active"] = Field(
+        "uniform", description="uniform: the paper's grid (sec. 3.3); active: in rounds where the regressor is least "
+                               "sure (a pipeline job only: its rounds train CoordiNet on renders).")
+    active: ActiveSpec = Field(default_factory=ActiveSpec, description="Rounds and score of the active placement.")
 
     @field_validator("parameters")
     @classmethod
@@ -384,6 +409,14 @@ class PosesJob(PosesSpec):
     kind: Literal["poses"]
     checkpoint: JobRef = Field(description="A nerf_train (or pipeline) job, or a checkpoint URI.")
     priority: Priority = 5
+
+    @field_validator("placement")
+    @classmethod
+    def _uniform_only(cls, value: str) -> str:
+        if value != "uniform":
+            raise ValueError("active placement needs a pipeline job: its rounds train CoordiNet on views rendered at "
+                             "the pipeline's render.resolution")
+        return value
 
 
 class RenderJob(RenderSpec):

@@ -237,6 +237,16 @@ def _render(poses, **extra) -> dict:
         ({"kind": "nerf_train", "scene_id": "s", "colour": "red"}, ["body", "colour"], "extra_forbidden"),
         ({"kind": "paint", "scene_id": "s"}, ["body"], "union_tag_invalid"),
         ({"kind": "train_regressor", "scene_id": "s"}, ["body", "epochs"], "missing"),
+        # Active placement trains CoordiNet on renders: only a pipeline job has the render size and regressor.
+        ({"kind": "poses", "checkpoint": {"uri": "s3://x/y"}, "preset": "indoor", "n": 5, "placement": "active"},
+         ["body", "placement"], "value_error"),
+        ({"kind": "pipeline", "scene_id": "s", "poses": {"preset": "indoor", "n": 5, "placement": "active",
+                                                         "active": {"rounds": 0}},
+          "render": {"resolution": RESOLUTION}, "regressor": {"epochs": 1}},
+         ["body", "poses", "active", "rounds"], "greater_than_equal"),
+        ({"kind": "pipeline", "scene_id": "s", "poses": {"preset": "indoor", "n": 5, "placement": "greedy"},
+          "render": {"resolution": RESOLUTION}, "regressor": {"epochs": 1}},
+         ["body", "poses", "placement"], "literal_error"),
     ],
 )
 def test_bad_bodies_are_422_naming_the_field(sqlite_api, body, loc, error_type):

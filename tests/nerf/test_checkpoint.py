@@ -146,8 +146,9 @@ def test_a_stage_resumes_from_its_last_periodic_checkpoint(tmp_path, sphere_scen
     re-sent stage starts from that copy and ends where an uninterrupted run ends."""
     from lens_core.stage_functions import train_nerf_stage
 
-    straight = Trainer(sphere_scene, tiny_config("marching", iterations=6), device="cpu", progress=False)
-    straight.fit()
+    # The uninterrupted stage (its end installs the density grid it stores, as the resumed one's does).
+    straight = train_nerf_stage(sphere_scene, tiny_config("marching", iterations=6), tmp_path / "straight",
+                                device="cpu").trainer
     saved = tmp_path / "stored"
     seen = []
 

@@ -129,6 +129,10 @@ def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_jo
     assert exported.scene_id == pipeline_job["scene_id"] and exported.metrics["frames"] == TEST_FRAMES
     assert exported.metrics["median_translation_m"] == pytest.approx(metrics["median_translation_m"])
     assert artifacts["checkpoint/model.safetensors"] == "checkpoint" and artifacts["manifest.json"] == "manifest"
+    # One density query per checkpoint (issue #20): nerf_train stored the grid beside the weights, and the poses stage
+    # built the LENS volume from it (the render workers install it as their occupancy when they load the checkpoint).
+    assert artifacts["checkpoint/density_grid.safetensors"] == "checkpoint"
+    assert json.loads(store.get_bytes(f"jobs/{job_id}/lens/summary.json"))["density_source"] == "density_grid"
 
     # Both gpu workers (compose services gpu-worker-0 and gpu-worker-1, named by their --name) rendered: 16 views in
     # 4 chunks, each finished on its first attempt.
@@ -143,6 +147,24 @@ def test_pipeline_renders_every_view_once_and_trains_coordinet(farm, pipeline_jo
     assert {(state, attempts) for state, attempts, _ in rows} == {("succeeded", 1)}
     assert {worker for _, _, worker in rows} == {"gpu-worker-0", "gpu-worker-1"}, rows
     print(f"pipeline wall time {pipeline_job['wall_s']:.1f} s; chunks by worker {sorted(w for *_, w in rows)}")
+
+
+def test_active_placement_pipeline_places_in_rounds_and_renders_what_it_chose(farm, scene_id):
+    # The same micro pipeline with placement "active" (issue #20): 2 rounds of 8 views from a pool of 2 x 16 = 32;
+    # round 1's scorer, 2 steps of the job's MobileNet CoordiNet, scores the 32 - 8 = 24 free candidates.
+    body = pipeline_body(scene_id)
+    body["poses"] |= {"placement": "active", "active": {"rounds": 2, "pool_factor": 2.0, "scorer_steps": 2}}
+    job = farm.wait_job(farm.submit(body), PIPELINE_TIMEOUT_S)
+    assert job["state"] == "succeeded", f"{job}\n{farm.logs()}"
+    store = farm.store()
+    summary = json.loads(store.get_bytes(f"jobs/{job['id']}/lens/summary.json"))
+    assert (summary["placement"], summary["round_sizes"], summary["pool_size"]) == ("active", [8, 8], 32)
+    assert [(r["candidates"], r["steps"]) for r in summary["score_rounds"]] == [(24, 2)]
+    planned = json.loads(store.get_bytes(f"jobs/{job['id']}/poses.json"))["frames"]
+    assert len(planned) == VIRTUAL_VIEWS
+    assert sorted(farm.keys(f"jobs/{job['id']}/views/")) == [view_key(job["id"], i) for i in range(VIRTUAL_VIEWS)]
+    metrics = json.loads(store.get_bytes(f"jobs/{job['id']}/metrics.json"))
+    assert metrics["synthetic_frames"] == VIRTUAL_VIEWS
 
 
 def test_cancelled_render_stops_within_one_view_and_keeps_its_views(farm, pipeline_job):

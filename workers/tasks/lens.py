@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from celery import shared_task
 
-from lens_core.stage_functions import poses_stage
+from lens_core.stage_functions import active_poses_stage, poses_stage
 from services.domain.specs import PipelineJob, PosesJob
 from services.domain.stages import TaskName
 from services.domain.vocabulary import Stage
@@ -31,6 +31,21 @@ def _plan_keys(job_id: str, files) -> dict:
     return keys
 
 
+def _active_poses(ctx: JobContext, request: PipelineJob, scene, loaded, config, work, views: int):
+    """Active placement for a pipeline job: the scorers train the pipeline's CoordiNet on views at its
+    render.resolution (the render stage then renders the chosen views on the farm, as for uniform ones)."""
+    import torch
+
+    from lens_core.nerf.view_renderer import default_device
+
+    resolution = request.render.resolution
+    regress = request.regressor.to_core(views, cuda=torch.cuda.is_available())
+    return active_poses_stage(scene, loaded.model, loaded.bounds, config, request.poses.active.to_core(), regress,
+                              (resolution.width, resolution.height), work, seed=request.poses.seed,
+                              device=str(default_device()), log=ctx.info, should_stop=ctx.cancel_requested,
+                              density_grid=loaded.density_grid)
+
+
 @shared_task(base=JobTask, name=TaskName.poses.value, stage=Stage.poses)
 def poses(ctx: JobContext) -> Outcome:
     """Progress: 0 of 1 while planning, 1 of 1 once the plan is stored. The stage function is the embedded
@@ -45,14 +60,20 @@ def poses(ctx: JobContext) -> Outcome:
     scene = ctx.load_scene(ctx.job.scene_id)
     ctx.progress(0, 1)
     loaded = load_checkpoint(folder, device=default_device())
-    config = selection.to_core(len(scene.indices("train")))
+    train_count = len(scene.indices("train"))
+    config = selection.to_core(train_count)
     with ctx.workdir() as work:
         try:
-            staged = poses_stage(scene, loaded.model, loaded.bounds, config, work, seed=selection.seed,
-                                 progress=False, should_stop=ctx.cancel_requested)
+            if selection.placement == "active":  # a pipeline job (PosesJob refuses it): its render and regressor
+                staged = _active_poses(ctx, request, scene, loaded, config, work, selection.view_count(train_count))
+                plan, files = staged.active.plan, staged.files
+            else:
+                staged = poses_stage(scene, loaded.model, loaded.bounds, config, work, seed=selection.seed,
+                                     progress=False, should_stop=ctx.cancel_requested,
+                                     density_grid=loaded.density_grid)
+                plan, files = staged.plan, staged.files
         except Stopped as stopped:
             ctx.stop(str(stopped))
-        plan, files = staged.plan, staged.files
         ctx.check_cancelled()
         pose_query_last = sorted(_plan_keys(ctx.job_id, files).items(), key=lambda item: item[0] == files.pose_query)
         for path, key in pose_query_last:
