@@ -11,7 +11,8 @@ preset for --steps on one scene and measures, in the same run:
              exact occupancy (precision, recall), and the same for the exact world's density put through a
              grid of the same resolution (what the lookup's cells alone cost, without the NeRF's fog);
   render     the trainer's held-out views with the trained occupancy and with the installed grid:
-             rays/s, PSNR, occupied fraction;
+             rays/s, PSNR, occupied fraction (the grid max-pooled, the default, and mean-pooled, reported
+             beside it: chosen after the first run had shown max pooling slower);
   per job    seconds saved by a job that plans and renders --job-views views at --job-size (the accuracy
              bench's 600 views at 40x30): volume seconds saved + render seconds saved; and the grid's cost.
     .venv/bin/python bench/density_grid.py --scene toy --seed 2 --threads 1
@@ -49,6 +50,19 @@ def jaccard(a, b) -> float:
     return 1.0 if not (a or b) else len(a & b) / len(a | b)
 
 
+def per_job(views: int, size: tuple[int, int], volume_s: float, lookup_s: float, trained_rays_per_s: float,
+            grid_rays_per_s: float, grid_s: float) -> dict:
+    """Seconds a job of `views` views of `size` (width, height) saves with the stored grid: the volume's
+    (network queries - lookups) plus its renders' (rays / trained rays/s - rays / grid rays/s); the grid's own
+    seconds are paid once per checkpoint, whatever the number of jobs."""
+    rays = views * size[0] * size[1]
+    render_saved = rays / trained_rays_per_s - rays / grid_rays_per_s
+    return {"views": views, "size": list(size), "volume_seconds_saved": round(volume_s - lookup_s, 1),
+            "render_seconds_saved": round(render_saved, 1),
+            "seconds_saved": round(volume_s - lookup_s + render_saved, 1),
+            "grid_seconds_once_per_checkpoint": round(grid_s, 1)}
+
+
 def timed_volume(sigma_fn, scene, config, normalization) -> tuple[object, float]:
     began = time.perf_counter()
     train = scene.indices("train")
@@ -71,6 +85,12 @@ def render_held_out(trainer: Trainer) -> dict:
             "occupied_fraction": round(trainer.model.occupancy.occupied_fraction, 4)}
 
 
+def render_held_out_with(trainer: Trainer, grid, pooling: str) -> dict:
+    """render_held_out with the grid installed by `pooling`."""
+    install_occupancy(trainer.model, grid, pooling)
+    return render_held_out(trainer)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--scene", choices=("toy", "seven"), default="toy")
@@ -79,6 +99,9 @@ def main() -> None:
     parser.add_argument("--resolution", type=int, default=64, help="r_v of the LENS volume (the accuracy bench's)")
     parser.add_argument("--job-views", type=int, default=600)
     parser.add_argument("--job-size", type=int, nargs=2, default=[40, 30], metavar=("W", "H"))
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="a checkpoint of this scene's NeRF-W (e.g. the accuracy bench's in --work) instead of "
+                             "training one; its steps are read from it")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--quick", action="store_true")
     args = parser.parse_args()
@@ -99,14 +122,18 @@ def main() -> None:
     train = dataclasses.replace(base.train, iterations=args.steps, max_seconds=None, seed=args.seed,
                                 downscale=downscale, checkpoint_every=0)
     with tempfile.TemporaryDirectory() as work:
-        trainer = Trainer(scene, base.replace(train=train), out=Path(work) / "nerf", progress=False)
-        result = trainer.fit()
+        if args.checkpoint is None:
+            trainer = Trainer(scene, base.replace(train=train), out=Path(work) / "nerf", progress=False)
+            trainer.fit()
+        else:
+            trainer = Trainer.resume(args.checkpoint, scene, base.replace(train=train), out=Path(work) / "nerf",
+                                     progress=False)
+    steps = trainer.step
     model, bounds = trainer.model.eval(), trainer.bounds
     trained_occupancy = (model.occupancy.density.clone(), model.occupancy.occupancy.clone())
 
     began = time.perf_counter()
-    grid = query_density_grid(model, DENSITY_GRID_FACTOR * model.occupancy.resolution, step=result.steps,
-                              seed=args.seed)
+    grid = query_density_grid(model, DENSITY_GRID_FACTOR * model.occupancy.resolution, step=steps, seed=args.seed)
     grid_seconds = time.perf_counter() - began
 
     config = lens_preset("indoor", resolution=args.resolution).volume
@@ -138,17 +165,14 @@ def main() -> None:
             "jaccard_direct_vs_lookup": round(jaccard(exact_direct, exact_lookup), 4)}
 
     render_trained = render_held_out(trainer)
+    render_mean = {**render_held_out_with(trainer, grid, "mean"), "pooling": "mean (reported beside the default)"}
     installed_fraction = install_occupancy(model, grid)
     render_grid = render_held_out(trainer)
     model.occupancy.density.copy_(trained_occupancy[0])
     model.occupancy.occupancy.copy_(trained_occupancy[1])
 
-    job_rays = args.job_views * args.job_size[0] * args.job_size[1]
-    render_saved = job_rays / render_trained["rays_per_s"] - job_rays / render_grid["rays_per_s"]
-    per_job = {"views": args.job_views, "size": args.job_size, "volume_seconds_saved": round(direct_s - lookup_s, 1),
-               "render_seconds_saved": round(render_saved, 1),
-               "seconds_saved": round(direct_s - lookup_s + render_saved, 1),
-               "grid_seconds_once_per_checkpoint": round(grid_seconds, 1)}
+    job = per_job(args.job_views, tuple(args.job_size), direct_s, lookup_s, render_trained["rays_per_s"],
+                  render_grid["rays_per_s"], grid_seconds)
     rows = [
         {"what": "grid query (once per checkpoint)", "seconds": f"{grid_seconds:.1f}",
          "figure": f"{grid.resolution}^3 cells"},
@@ -161,17 +185,21 @@ def main() -> None:
         {"what": "render, installed grid", "seconds": f"{render_grid['seconds']:.1f}",
          "figure": f"{render_grid['rays_per_s']:.0f} rays/s, {render_grid['psnr_db']} dB, "
                    f"{100 * installed_fraction:.1f}% occupied"},
+        {"what": "render, installed grid mean-pooled", "seconds": f"{render_mean['seconds']:.1f}",
+         "figure": f"{render_mean['rays_per_s']:.0f} rays/s, {render_mean['psnr_db']} dB, "
+                   f"{100 * render_mean['occupied_fraction']:.1f}% occupied"},
         {"what": f"per job ({args.job_views} views at {args.job_size[0]}x{args.job_size[1]})",
-         "seconds": f"{per_job['seconds_saved']:.1f}", "figure": "saved (volume + render)"},
+         "seconds": f"{job['seconds_saved']:.1f}", "figure": "saved (volume + render)"},
     ]
     print_table(rows, ["what", "seconds", "figure"])
-    payload = {"scene": scene.name, "seed": args.seed, "nerf_steps": result.steps,
-               "held_out_psnr_db": None if result.eval is None else result.eval.psnr_db,
+    payload = {"scene": scene.name, "seed": args.seed, "nerf_steps": steps,
+               "checkpoint": None if args.checkpoint is None else "the accuracy bench's (--checkpoint)",
                "grid": {"resolution": grid.resolution, "seconds": round(grid_seconds, 1),
                         "factor_over_occupancy": DENSITY_GRID_FACTOR},
                "volume": volume, "render": {"trained_occupancy": render_trained,
-                                            "installed_grid": render_grid},
-               "per_job": per_job, "ratio_render_rays_per_s_grid_over_trained": round(
+                                            "installed_grid": render_grid,
+                                            "installed_grid_mean_pooled": render_mean},
+               "per_job": job, "ratio_render_rays_per_s_grid_over_trained": round(
                    render_grid["rays_per_s"] / render_trained["rays_per_s"], 3),
                "machine": machine(args.threads, None), "load_average": load_average(), "command": command_line()}
     print(f"wrote {write_result(name, payload)}")

@@ -409,7 +409,7 @@ def lens_stage(scene: Scene, trainer: Trainer, out: Path, config: PipelineConfig
             plan, files = staged.plan, staged.files
         outputs = {"pose_query": str(files.pose_query), "top_down": str(files.top_down_png)}
         numbers = {"virtual_cameras": len(plan.cameras), "dense_points": 0 if plan.volume is None else len(plan.volume),
-                   "volume_from_density_grid": int(grid is not None), **numbers}
+                   **numbers}
         return PlacedViews(plan, images), outputs, numbers
 
     return _timed("lens", run)

@@ -92,19 +92,18 @@ def train_nerf_stage(scene: Scene, config: NerfConfig, folder: Path, device: str
 
 
 def store_density_grid(model, step: int, seed: int, folder: Path) -> float:
-    """Query the static density once on DENSITY_GRID_FACTOR x the occupancy resolution, store it in the checkpoint
-    folder and install it as the model's occupancy (what load_checkpoint does for the render workers); returns the
-    seconds it took (lens_core.nerf.density_grid)."""
+    """Query the static density once on DENSITY_GRID_FACTOR x the occupancy resolution and store it in the checkpoint
+    folder (lens_core.nerf.density_grid); returns the seconds it took. The model keeps its trained occupancy, as
+    load_checkpoint's default does."""
     import time
 
-    from lens_core.nerf.density_grid import install_occupancy, query_density_grid
+    from lens_core.nerf.density_grid import query_density_grid
 
     began = time.perf_counter()
     was_training = model.training
     grid = query_density_grid(model.eval(), DENSITY_GRID_FACTOR * model.occupancy.resolution, step=step, seed=seed)
     model.train(was_training)
     grid.save(folder)
-    install_occupancy(model, grid)
     return time.perf_counter() - began
 
 
@@ -124,24 +123,32 @@ def poses_stage(scene: Scene, model, bounds, config: LensConfig, folder: Path, s
     """Stage `poses`: the density volume from the NeRF-W's own static density, then the virtual cameras (LENS
     sec. 3.2-3.4), saved under `folder`. model, bounds: a NerfW and its SceneBounds (a trainer's or a loaded
     checkpoint's). density_grid: the density stored with the checkpoint (lens_core.nerf.density_grid), read by
-    lookup instead of querying the network; None queries it. should_stop: asked before every density chunk and camera
-    grid; raises lens_core.stopping.Stopped.
+    lookup instead of querying the network when its cells are fine enough (`volume_density`); None queries it.
+    should_stop: asked before every density chunk and camera grid; raises lens_core.stopping.Stopped.
     """
     from lens_core.lens.plan import plan_virtual_views, save_plan
 
-    plan = plan_virtual_views(scene, volume_sigma_fn(model, bounds, density_grid), config, seed=seed,
-                              progress=progress, should_stop=should_stop)
-    source = {"density_source": "network" if density_grid is None else "density_grid"}
-    return PosesStageResult(plan=plan, files=save_plan(plan, folder, extra_summary=source))
+    sigma_fn, source = volume_density(model, bounds, density_grid, scene, config)
+    plan = plan_virtual_views(scene, sigma_fn, config, seed=seed, progress=progress, should_stop=should_stop)
+    return PosesStageResult(plan=plan, files=save_plan(plan, folder, extra_summary={"density_source": source}))
 
 
-def volume_sigma_fn(model, bounds, density_grid: DensityGrid | None):
-    """The density LENS's volume reads, per scene unit: the stored grid's by lookup, or the network's."""
+def volume_density(model, bounds, density_grid: DensityGrid | None, scene: Scene, config: LensConfig):
+    """(sigma_fn per scene unit, source) of LENS's volume: the checkpoint's density grid by lookup when its cells are
+    no coarser than the volume's (the lookup then loses nothing the volume could resolve), else the network's
+    density; `source` says which, and why (summary.json's density_source)."""
+    from lens_core.lens.volume import planned_grid
     from lens_core.nerf.view_renderer import scene_sigma_fn
 
-    if density_grid is not None:
-        return density_grid.scene_sigma_fn(bounds.normalization)
-    return scene_sigma_fn(model.eval(), bounds)
+    if density_grid is None:
+        return scene_sigma_fn(model.eval(), bounds), "network"
+    cell = density_grid.cell_edge_scene(bounds.normalization)
+    spacing = planned_grid(scene.camera_centres[scene.indices("train")], config.volume, scene.metric_scale).spacing
+    if cell <= spacing * (1 + 1e-9):
+        return density_grid.scene_sigma_fn(bounds.normalization), "density_grid"
+    return scene_sigma_fn(model.eval(), bounds), (
+        f"network (the checkpoint's density grid has cells of {cell:.3g} scene units, coarser than the volume's "
+        f"{spacing:.3g})")
 
 
 @dataclass(frozen=True)
@@ -176,10 +183,11 @@ def active_poses_stage(scene: Scene, model, bounds, config: LensConfig, active: 
 
     model = model.eval()
     train = scene.indices("train")
-    volume = None
+    volume, source = None, "none (no density pruning)"
     if config.cameras.density_pruning:
-        volume = build_density_volume(volume_sigma_fn(model, bounds, density_grid), scene.camera_centres[train],
-                                      config.volume, scene.metric_scale, progress, None, should_stop)
+        sigma_fn, source = volume_density(model, bounds, density_grid, scene, config)
+        volume = build_density_volume(sigma_fn, scene.camera_centres[train], config.volume, scene.metric_scale,
+                                      progress, None, should_stop)
     renderer = NerfRenderer(model, bounds, chunk=chunk or default_chunk_rays(next(model.parameters()).device),
                             device=device)
 
@@ -192,7 +200,7 @@ def active_poses_stage(scene: Scene, model, bounds, config: LensConfig, active: 
     images = result.images()
     summary = result.summary()
     files = save_plan(result.plan, folder, extra_summary={
-        "density_source": "network" if density_grid is None else "density_grid",
+        "density_source": source,
         **{key: summary[key] for key in ("placement", "active_config", "rounds", "round_sizes", "pool_size",
                                          "pool_neighbour_distance", "score_rounds")}})
     return ActivePosesStageResult(active=result, files=files, images=images)

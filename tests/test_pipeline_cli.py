@@ -43,3 +43,17 @@ def test_the_options_are_steps_and_the_backbones_match_the_library():
     assert "--nerf-steps" in demo and "--nerf-max-minutes" in demo and "--nerf-seconds" not in demo
     train = lens("regress", "train", "--help").stdout
     assert "--pretrained / --random-init" in train and "mobilenet_v2" in train
+
+
+def test_active_placement_prints_its_rounds_in_the_plan(shared_data, tmp_path):
+    # Missing weights stop the run after the plan, so this checks the plan alone: 1,440 views in 3 rounds of 720,
+    # 360, 360 from a pool of 5,760; rounds 1 and 2 score 5,040 + 4,680 = 9,720 candidates at 40x30 = 1,200 rays
+    # each, 11,664,000 rays; 2 scoring regressors of the run's 600 steps.
+    result = lens("pipeline", str(shared_data / "7scenes-redkitchen-subset"), "--out", str(tmp_path / "run"),
+                  "--placement", "active", "--rounds", "3", env={"TORCH_HOME": str(tmp_path / "empty-torch-home")})
+    assert result.returncode == 1, result.stderr
+    assert ("active   placed in rounds: 2 scoring regressor(s) of 600 steps, 11,664,000 rays of cheap candidate "
+            "renders") in result.stdout
+    bad = lens("pipeline", str(shared_data / "7scenes-redkitchen-subset"), "--out", str(tmp_path / "bad"),
+               "--rounds", "0")
+    assert bad.returncode == 2 and "--rounds" in bad.stderr and "Traceback" not in bad.stderr

@@ -100,7 +100,7 @@ class WorkerServices:
 
         folder = self.files.fetch_prefix(checkpoint_prefix)
         device = default_device()
-        loaded = load_checkpoint(folder, device=device)
+        loaded = load_checkpoint(folder, device=device, occupancy=self.settings.render_occupancy)
         chunk = self.settings.render_chunk_rays or default_chunk_rays(device)
         return NerfRenderer(loaded.model, loaded.bounds, chunk=chunk, device=device)
 

@@ -7,6 +7,7 @@ variables the API reads (`LENS_DATABASE_URL`, `LENS_STORAGE_URL`, `LENS_BROKER_U
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, PositiveFloat, model_validator
 
@@ -50,6 +51,10 @@ class WorkerSettings(Settings):
     render_chunk_rays: int | None = Field(None, ge=64)
     """Rays per forward pass when rendering (bounds GPU memory); None: 1024 on the CPU, 8192 on CUDA
     (`lens_core.nerf.view_renderer.default_chunk_rays`)."""
+    render_occupancy: Literal["trained", "density_grid"] = "trained"
+    """Empty-space skipping of the render workers: the occupancy grid the NeRF-W was trained with, or the density
+    grid its nerf_train stage stored with the checkpoint (lens_core.nerf.checkpoint.load_checkpoint;
+    bench/density_grid.py: 8-31 % slower for +0.1-0.2 dB)."""
     keep_buffers_in_heap: bool = True
     """Raise glibc's mmap and trim thresholds in each worker process (`lens_core.heap`): torch's render buffers
     stay in the heap instead of being page-faulted in again on every forward pass."""

@@ -42,19 +42,17 @@ def is_checkpoint(path: Path) -> bool:
 
 
 def checkpoint_sigma_fn(path: Path) -> SigmaFn:
-    """The static density of a NeRF-W checkpoint, in scene coordinates: its stored density grid by lookup, or its
-    network (lens_core.nerf.density_grid)."""
+    """The static density of a NeRF-W checkpoint, in scene coordinates (lens_core.nerf)."""
     try:
         from lens_core.nerf.checkpoint import NerfCheckpointError, load_checkpoint
-        from lens_core.nerf.view_renderer import default_device
-        from lens_core.stage_functions import volume_sigma_fn
+        from lens_core.nerf.view_renderer import default_device, scene_sigma_fn
     except ImportError as exc:
         raise click.ClickException(f"{path}: NeRF checkpoint support not installed ({exc})") from None
     try:
         loaded = load_checkpoint(path, device=default_device())
     except NerfCheckpointError as exc:
         raise click.ClickException(str(exc)) from None
-    return volume_sigma_fn(loaded.model, loaded.bounds, loaded.density_grid)  # the stored grid when it has one
+    return scene_sigma_fn(loaded.model, loaded.bounds)
 
 
 def toy_world(preset: str, seed: int):

@@ -74,8 +74,8 @@ class LoadedCheckpoint:
     path: Path
     """Where it was read from."""
     density_grid: DensityGrid | None = None
-    """The density queried once after training (lens_core.nerf.density_grid), installed as the model's
-    occupancy; None when the folder has none or one from another step (then the trained occupancy stays)."""
+    """The density queried once after training (lens_core.nerf.density_grid); None when the folder has none or
+    one from another step."""
 
 
 def save_checkpoint(
@@ -119,8 +119,19 @@ def read_metadata(path: str | Path) -> dict[str, Any]:
                               NerfCheckpointError)
 
 
-def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> LoadedCheckpoint:
-    """Rebuild the model saved at `path`; NerfCheckpointError when it is not a valid checkpoint."""
+OCCUPANCIES = ("trained", "density_grid")
+
+
+def load_checkpoint(path: str | Path, device: torch.device | str = "cpu", occupancy: str = "trained"
+                    ) -> LoadedCheckpoint:
+    """Rebuild the model saved at `path`; NerfCheckpointError when it is not a valid checkpoint.
+
+    occupancy: "trained" renders with the occupancy grid the weights were trained with; "density_grid" installs
+    the checkpoint's stored density grid instead (max-pooled: it skips no cell in which any sample was dense), when
+    it has one. bench/density_grid.py measured the second 8-31 % slower to render for +0.1-0.2 dB, hence the
+    default."""
+    if occupancy not in OCCUPANCIES:
+        raise ValueError(f"occupancy: must be one of {', '.join(OCCUPANCIES)}, got {occupancy!r}")
     folder = checkpoint_folder(path)
     metadata = read_metadata(folder)
     meta_path = folder / METADATA_FILE
@@ -134,7 +145,7 @@ def load_checkpoint(path: str | Path, device: torch.device | str = "cpu") -> Loa
     step = int(metadata.get("step", 0))
     model = model.to(device).eval()
     grid = stored_density_grid(folder, step) if model.occupancy is not None else None
-    if grid is not None:
+    if grid is not None and occupancy == "density_grid":
         install_occupancy(model, grid)
     return LoadedCheckpoint(
         model=model, bounds=bounds, step=step, scene_name=str(metadata.get("scene_name", "")),

@@ -32,6 +32,7 @@ GRID_FILE = "density_grid.safetensors"
 GRID_METADATA = "density_grid.json"
 GRID_FORMAT = "lens-density-grid"
 GRID_VERSION = 1
+POOLINGS = ("max", "mean")
 
 
 class DensityGridError(ValueError):
@@ -67,6 +68,10 @@ class DensityGrid:
         cells, inside = self.cell_of(points_nerf)
         return np.where(inside, self.density[cells[:, 0], cells[:, 1], cells[:, 2]], 0.0)
 
+    def cell_edge_scene(self, normalization: SceneNormalization) -> float:
+        """The longest edge of a cell, scene units."""
+        return float(np.max((self.aabb[3:] - self.aabb[:3]) / self.resolution) / normalization.scale)
+
     def scene_sigma_fn(self, normalization: SceneNormalization) -> Callable[[np.ndarray], np.ndarray]:
         """A LENS `sigma_fn`: (N, 3) scene points -> (N,) density per scene unit (density_from_nerf)."""
 
@@ -78,14 +83,17 @@ class DensityGrid:
 
         return sigma
 
-    def pooled(self, resolution: int) -> np.ndarray:
-        """(resolution^3,) flat, x-major: the largest density of the cells that fall in each coarser cell."""
+    def pooled(self, resolution: int, pooling: str = "max") -> np.ndarray:
+        """(resolution^3,) flat, x-major: the largest ("max") or the mean ("mean") density of the cells that fall in
+        each coarser cell."""
         if self.resolution % resolution:
             raise DensityGridError(f"{GRID_METADATA}: resolution {self.resolution} is not a multiple of the "
                                    f"occupancy grid's {resolution}")
+        if pooling not in POOLINGS:
+            raise DensityGridError(f"pooling: must be one of {', '.join(POOLINGS)}, got {pooling!r}")
         k = self.resolution // resolution
         blocks = self.density.reshape(resolution, k, resolution, k, resolution, k)
-        return blocks.max(axis=(1, 3, 5)).reshape(-1)
+        return getattr(blocks, pooling)(axis=(1, 3, 5)).reshape(-1)
 
     def save(self, folder: str | Path) -> Path:
         """Write the grid into a checkpoint folder (safetensors + JSON); returns the tensor file."""
@@ -162,16 +170,17 @@ def query_density_grid(model, resolution: int, step: int = 0, seed: int = 0, chu
 
 
 @torch.no_grad()
-def install_occupancy(model, grid: DensityGrid) -> float:
-    """Make `grid` the model's occupancy: max-pooled onto the occupancy resolution, then occupied where the
-    opacity over one marching step exceeds min(threshold, mean opacity), as OccupancyGrid.update decides.
+def install_occupancy(model, grid: DensityGrid, pooling: str = "max") -> float:
+    """Make `grid` the model's occupancy: pooled onto the occupancy resolution ("max", the default, skips no cell
+    in which any sample was dense; "mean" estimates the cell's opacity from its mean density), then occupied where
+    the opacity over one marching step exceeds min(threshold, mean opacity), as OccupancyGrid.update decides.
     Returns the occupied fraction."""
     if model.occupancy is None:
         raise DensityGridError("model: has no occupancy grid to install the density into")
     occupancy = model.occupancy
     if not np.allclose(grid.aabb, occupancy.aabb.detach().cpu().numpy(), rtol=1e-6, atol=1e-6):
         raise DensityGridError(f"{GRID_METADATA}: aabb: {grid.aabb.tolist()} is not the model's box")
-    density = torch.from_numpy(grid.pooled(occupancy.resolution)).to(occupancy.density.device)
+    density = torch.from_numpy(grid.pooled(occupancy.resolution, pooling)).to(occupancy.density.device)
     alpha = 1.0 - torch.exp(-density.clamp(min=0) * model.step_size)
     cut = min(model.config.occupancy.threshold, float(alpha.mean()))
     occupancy.density.copy_(density)

@@ -157,3 +157,32 @@ def test_a_chunk_whose_checkpoint_is_gone_fails_the_job_naming_the_chunk(workers
     assert (job.state, job.error_reason) == ("failed", "invalid_input")
     assert job.error_message.startswith("render chunk 0 (poses 0..2) attempt 1: NerfCheckpointError")
     assert chunks(workers, job_id)[0][3:] == ("failed", 1)
+
+
+@pytest.mark.parametrize("setting", ["trained", "density_grid"])
+def test_render_workers_skip_with_the_occupancy_their_setting_names(workers, tmp_path, setting):
+    # A checkpoint from the nerf_train stage holds the density grid; LENS_RENDER_OCCUPANCY decides whether a render
+    # worker keeps the trained occupancy (the default) or installs the grid.
+    from lens_core.datasets.toyworld import make_scene
+    from lens_core.nerf.checkpoint import load_checkpoint
+    from lens_core.nerf.config import OccupancyConfig, SamplingConfig
+    from lens_core.nerf.density_grid import DensityGrid, install_occupancy
+    from lens_core.stage_functions import train_nerf_stage
+    from workers.runtime import WorkerServices
+
+    scene = make_scene("outdoor", n_train=4, n_test=1, width=WIDTH, height=HEIGHT)
+    marching = tiny_nerf_config().replace(sampling=SamplingConfig(strategy="marching", march_steps=32, march_block=8),
+                                          occupancy=OccupancyConfig(enabled=True, resolution=8, update_every=1,
+                                                                    warmup_updates=1))
+    folder = train_nerf_stage(scene, marching, tmp_path / "checkpoint", device="cpu").result.checkpoint
+    upload_folder(workers.store, folder, checkpoint_prefix("nerf-job"), last=("checkpoint.json",))
+    services = WorkerServices(workers.settings.model_copy(update={"render_occupancy": setting}))
+    try:
+        renderer = services.renderers.get(checkpoint_prefix("nerf-job"))
+    finally:
+        services.close()
+    expected = load_checkpoint(folder).model
+    if setting == "density_grid":
+        install_occupancy(expected, DensityGrid.load(folder))
+    assert np.array_equal(renderer.model.occupancy.occupancy.numpy(), expected.occupancy.occupancy.numpy())
+    assert np.array_equal(renderer.model.occupancy.density.numpy(), expected.occupancy.density.numpy())
