@@ -285,14 +285,14 @@ class SeedRun:
         path = self.folder / f"volume-{kind}-r{self.s.volume_resolution}-{self.train_key(scene)}.npz"
         if path.is_file():
             return DensityVolume.load(path)
-        started = time.perf_counter()
         if kind == "nerf":
-            model, bounds, _ = self.nerf(scene)
+            model, bounds, _ = self.nerf(scene)  # trained first if need be: not part of the volume's time
             sigma_fn, normalization = scene_sigma_fn(model, bounds), bounds.normalization
         else:
             sigma_fn, normalization = self.world("same").sigma_fn, None
         config = lens_preset("indoor", resolution=self.s.volume_resolution).volume
         train = scene.indices("train")
+        started = time.perf_counter()
         volume = build_density_volume(sigma_fn, scene.camera_centres[train], config, scene.metric_scale,
                                       progress=False, nerf_normalization=normalization)
         volume.save(path)
