@@ -26,8 +26,8 @@ from scipy.stats import spearmanr
 from lens_core.datasets import Scene
 from lens_core.datasets.images import ImageArray
 from lens_core.lens.active import ActivePlacement, ActivePlacementConfig, CandidatePool, generate_active_cameras
-from lens_core.lens.plan import VIRTUAL_NAME, LensPlan
-from lens_core.lens.pose_query import PoseQuery, appearance_plan
+from lens_core.lens.plan import VIRTUAL_NAME, LensPlan, virtual_query
+from lens_core.lens.pose_query import PoseQuery
 from lens_core.lens.presets import LensConfig
 from lens_core.lens.virtual_cameras import VirtualCameraError, virtual_camera_count
 from lens_core.lens.volume import DensityVolume
@@ -153,14 +153,8 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def pool_query(pool: CandidatePool, real: Scene, seed: int) -> PoseQuery:
-    """One view per pool candidate: its pose, its nearest training camera's intrinsics and an appearance
-    interpolated between two training ones (LENS sec. 3.4), as plan_virtual_views gives the uniform views."""
-    train = real.indices("train")
-    rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
-    return PoseQuery(scene_name=real.name, names=tuple(VIRTUAL_NAME.format(index=i) for i in range(len(pool))),
-                     poses=pool.poses, intrinsics=tuple(real.intrinsics[train[k]] for k in pool.nearest_train),
-                     appearance=appearance_plan(real.appearance_ids[train], len(pool), rng),
-                     metric_scale=real.metric_scale, seed=seed)
+    """One view per pool candidate, built as plan_virtual_views builds the uniform views' query."""
+    return virtual_query(real, pool.poses, pool.nearest_train, seed)
 
 
 @dataclass(frozen=True, eq=False)

@@ -22,6 +22,7 @@ from scipy.spatial import cKDTree
 
 from lens_core.cameras import camera_centres, check_poses
 from lens_core.lens.virtual_cameras import (
+    CameraPlane,
     VirtualCameraConfig,
     VirtualCameraError,
     VirtualCameras,
@@ -33,7 +34,7 @@ from lens_core.lens.virtual_cameras import (
     virtual_camera_count,
 )
 from lens_core.lens.volume import DensityVolume, camera_box, grow_box
-from lens_core.stopping import StopFn
+from lens_core.stopping import StopFn, stop_if_asked
 
 SCORES = ("covariance", "ensemble")
 
@@ -108,6 +109,12 @@ class CandidatePool:
     candidate_count: int
     """Survivors of pruning on the pool's grid (>= M)."""
     iterations: int
+    box: np.ndarray
+    """(2, 3) B+."""
+    plane: CameraPlane | None
+    """The candidate plane (2D layout) or None (3D layout)."""
+    density_pruned: bool
+    """Whether the density volume pruned the candidates."""
 
     def __len__(self) -> int:
         return self.positions.shape[0]
@@ -186,7 +193,9 @@ def candidate_pool(train_poses: np.ndarray, density_volume: DensityVolume | None
     return CandidatePool(positions=placed.positions, poses=poses, nearest_train=placed.nearest_train,
                          perturbation_rad=angles, cells=placed.cells, neighbour_distance=neighbour,
                          grid_ratio=placed.grid.ratio, spacing=placed.grid.spacing,
-                         candidate_count=placed.candidate_count, iterations=placed.iterations)
+                         candidate_count=placed.candidate_count, iterations=placed.iterations,
+                         box=grow_box(camera_box(centres), config.scene_distances(metric_scale).margin), plane=plane,
+                         density_pruned=use_density)
 
 
 def select_uncertain(positions: np.ndarray, scores: np.ndarray, count: int, radius: float) -> np.ndarray:
@@ -226,8 +235,6 @@ def place_active_cameras(pool: CandidatePool, count: int, active: ActivePlacemen
     Round 0 draws its share uniformly over the pool (`select_uniform` on the pool's grid cells, its own stream
     spawned from `seed`); round r >= 1 scores every free candidate with score_fn(r, chosen, remaining) and takes
     `select_uncertain` of them. `should_stop()` is asked before every round (lens_core.stopping.Stopped)."""
-    from lens_core.stopping import stop_if_asked
-
     if count > len(pool):
         raise VirtualCameraError(f"active placement: n={count} is more than the pool's {len(pool)} candidates")
     sizes = round_sizes(count, active)
@@ -265,12 +272,9 @@ def generate_active_cameras(train_poses: np.ndarray, density_volume: DensityVolu
     count = virtual_camera_count(len(train_poses), config.views_per_image) if n is None else n
     pool = candidate_pool(train_poses, density_volume, config, count, active, seed, metric_scale, should_stop)
     chosen, rounds = place_active_cameras(pool, count, active, score_fn_for_pool(pool), seed, should_stop)
-    centres = camera_centres(np.asarray(train_poses, dtype=np.float64))
-    plane = fit_camera_plane(centres, estimate_up(train_poses)) if config.grid_dimensions == 2 else None
     cameras = VirtualCameras(
         positions=pool.positions[chosen], poses=pool.poses[chosen], nearest_train=pool.nearest_train[chosen],
         perturbation_rad=pool.perturbation_rad[chosen], grid_ratio=pool.grid_ratio, spacing=pool.spacing,
-        candidate_count=pool.candidate_count, iterations=pool.iterations,
-        box=grow_box(camera_box(centres), config.scene_distances(metric_scale).margin), plane=plane,
-        density_pruned=density_volume is not None and config.density_pruning, seed=seed)
+        candidate_count=pool.candidate_count, iterations=pool.iterations, box=pool.box, plane=pool.plane,
+        density_pruned=pool.density_pruned, seed=seed)
     return ActivePlacement(cameras=cameras, pool=pool, pool_indices=chosen, rounds=rounds)

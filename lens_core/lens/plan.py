@@ -114,6 +114,24 @@ def unit_label(metric_scale: float | None) -> str:
     return "m" if metric_scale == 1.0 else f"scene units of {metric_scale:g} m"
 
 
+def virtual_query(scene: Scene, poses: np.ndarray, nearest_train: np.ndarray, seed: int,
+                  appearance_id: int | None = None) -> PoseQuery:
+    """The pose query of virtual cameras: each view named virtual/NNNNNN.png, with the intrinsics of the training
+    camera whose rotation it copied (`nearest_train` indexes the training frames) and an appearance interpolated
+    between two training ones (LENS sec. 3.4; its own stream spawned from `seed`), or `appearance_id` for all."""
+    train = scene.indices("train")
+    appearance_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
+    return PoseQuery(
+        scene_name=scene.name,
+        names=tuple(VIRTUAL_NAME.format(index=i) for i in range(len(poses))),
+        poses=poses,
+        intrinsics=tuple(scene.intrinsics[train[k]] for k in nearest_train),
+        appearance=appearance_plan(scene.appearance_ids[train], len(poses), appearance_rng, appearance_id),
+        metric_scale=scene.metric_scale,
+        seed=seed,
+    )
+
+
 def plan_virtual_views(
     scene: Scene,
     sigma_fn: SigmaFn | None,
@@ -152,16 +170,7 @@ def plan_virtual_views(
     cameras = generate_virtual_cameras(train_poses, volume, config.cameras, count, seed, scene.metric_scale,
                                        should_stop)
     camera_seconds = time.perf_counter() - started
-    appearance_rng = np.random.default_rng(np.random.SeedSequence(seed).spawn(3)[2])
-    query = PoseQuery(
-        scene_name=scene.name,
-        names=tuple(VIRTUAL_NAME.format(index=i) for i in range(len(cameras))),
-        poses=cameras.poses,
-        intrinsics=tuple(scene.intrinsics[train[k]] for k in cameras.nearest_train),
-        appearance=appearance_plan(scene.appearance_ids[train], len(cameras), appearance_rng, appearance_id),
-        metric_scale=scene.metric_scale,
-        seed=seed,
-    )
+    query = virtual_query(scene, cameras.poses, cameras.nearest_train, seed, appearance_id)
     return LensPlan(
         scene_name=scene.name,
         config=config,
