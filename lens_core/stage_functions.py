@@ -32,6 +32,7 @@ if TYPE_CHECKING:
     from lens_core.nerf.train import Trainer, TrainResult
     from lens_core.nerf.view_renderer import NerfRenderer, RenderedView
     from lens_core.regress.config import RegressConfig
+    from lens_core.regress.streaming import SyntheticStream
     from lens_core.regress.train import EpochRecord, TrainedRegressor
     from lens_core.stopping import StopFn
 
@@ -241,15 +242,17 @@ def train_regressor_stage(real: Scene, synthetic: Sequence[Scene], config: Regre
                           log: Callable[[str], None] | None = None,
                           on_epoch: Callable[[EpochRecord], None] | None = None,
                           on_step: Callable[[int, int], None] | None = None,
-                          should_stop: Callable[[], bool] | None = None, resume: bool = False) -> TrainedRegressor:
+                          should_stop: Callable[[], bool] | None = None, resume: bool = False,
+                          stream: SyntheticStream | None = None) -> TrainedRegressor:
     """Stage `train_regressor`: CoordiNet on the real scene's training frames plus the synthetic scenes (LENS
     sec. 3.5), evaluated on the real test split, written to `folder` (lens_core.regress.train.train_regressor).
     The embedded executor runs it twice, real only and real + LENS, to compare them. resume: continue the checkpoint
-    already in `folder` (weights, optimiser state and epoch; a fresh run when there is none)."""
+    already in `folder` (weights, optimiser state and epoch; a fresh run when there is none). stream: synthetic
+    views that arrive while it trains (the farm's streaming trainer, lens_core.regress.streaming)."""
     from lens_core.regress.train import train_regressor
 
     return train_regressor(real, synthetic, config, folder, resume=resume, device=device, progress=progress,
-                           log=log, on_epoch=on_epoch, on_step=on_step, should_stop=should_stop)
+                           log=log, on_epoch=on_epoch, on_step=on_step, should_stop=should_stop, stream=stream)
 
 
 STAGE_FUNCTIONS: Mapping[str, Callable] = MappingProxyType({

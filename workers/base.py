@@ -367,11 +367,17 @@ class JobTask(Task):
             return job.state == JobState.running
         self.check_dependencies(ctx)
         with ctx.session() as session:
-            started = jobstate.mark_running(session, job.id, self.stage, utcnow(), ctx.worker)
+            started = jobstate.mark_running(session, job.id, self.stage, utcnow(), ctx.worker,
+                                            current=not self.starts_beside(ctx))
             stage_started = None if self.stage is None else jobstate.stage_started_at(session, job.id, self.stage)
         if stage_started is not None:
             ctx.deadline = stage_started.timestamp() + ctx.settings.wall_time_s(self.stage)
         return started
+
+    def starts_beside(self, ctx: JobContext) -> bool:
+        """Whether this stage starts beside the job's current stage, which stays current (a streaming pipeline's
+        trainer beside rendering: `workers.trainer.tasks`)."""
+        return False
 
     def check_dependencies(self, ctx: JobContext) -> None:
         """Raise WaitForDependencies while a job this one depends on runs or its scene's validation is pending,
@@ -425,8 +431,11 @@ class JobTask(Task):
             if won:
                 jobstate.record_artifact_bytes(session, ctx.job_id, stored)
                 self.record_stage_duration(ctx, session, now)
-        if won:
+                next_state = jobstate.stage_state(session, ctx.job_id, next_stage)
+        if won and next_state == JobState.queued:
             self.send_stage(ctx, next_stage)
+        elif won:
+            ctx.info(f"next stage {next_stage} is already {next_state}")
 
     def record_stage_duration(self, ctx: JobContext, session: Session, now) -> None:
         """The stage this task just finished, start to end, into `lens_stage_duration_seconds`."""

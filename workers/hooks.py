@@ -1,4 +1,5 @@
-"""The worker's test seam: a hook called once a worker has claimed a render chunk, before it renders.
+"""The worker's test seam: a hook called at two points of a render chunk: once a worker has claimed it, before it
+renders (phase `claimed`), and once its views are stored, before it is finalised (phase `rendered`).
 
 A test harness installs one by naming its factory in `LENS_CHUNK_HOOK` (`module:function`, importable by the worker
 process): tests/faults arms its fault injection this way (tests/faults/faultinjection.py). Production names none,
@@ -11,16 +12,18 @@ from __future__ import annotations
 
 import importlib
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 if TYPE_CHECKING:
     from workers.settings import WorkerSettings
 
-ChunkHook = Callable[[str, int], None]
-"""Called with (job id, chunk index) before the chunk renders; what it raises fails that attempt of the chunk."""
+ChunkPhase = Literal["claimed", "rendered"]
+"""Where in a chunk the hook runs: claimed (before rendering) or rendered (views stored, not yet finalised)."""
+ChunkHook = Callable[[str, int, ChunkPhase], None]
+"""Called with (job id, chunk index, phase); what it raises fails that attempt of the chunk."""
 
 
-def no_chunk_hook(job_id: str, chunk_index: int) -> None:
+def no_chunk_hook(job_id: str, chunk_index: int, phase: ChunkPhase) -> None:
     """The hook of a worker that installs none: nothing happens."""
 
 

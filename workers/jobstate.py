@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import func, select, update
+from sqlalchemy import case, func, select, update
 from sqlalchemy.orm import Session
 
 from services.db import Job, JobStage, RenderChunk, utcnow
@@ -25,6 +25,7 @@ from services.domain.states import (
     succeed_job,
     touch_chunk,
     touch_stage,
+    version_chunk,
 )
 from services.domain.vocabulary import ACTIVE_STATES, JobKind, JobState
 
@@ -32,6 +33,7 @@ __all__ = [
     "ACTIVE",
     "ChunkClaim",
     "JobRecord",
+    "VersionedChunk",
     "add_progress",
     "chunk_state",
     "chunks_in",
@@ -52,6 +54,12 @@ __all__ = [
     "touch_chunk",
     "touch_stage",
     "unfinished_chunks",
+    "version_chunk",
+    "versioned_chunks",
+    "ledger_size",
+    "latest_dataset_version",
+    "last_chunk_finished_at",
+    "stage_state",
 ]
 
 ACTIVE = tuple(state.value for state in ACTIVE_STATES)
@@ -99,13 +107,22 @@ def job_state(session: Session, job_id: str) -> JobState | None:
     return None if state is None else JobState(state)
 
 
+def _if_current(stage: str, value, column):
+    """`value` where `stage` is the job's current stage, else the column unchanged: the job's progress is its current
+    stage's (a streaming pipeline's trainer runs beside the render stage, which stays current until it ends)."""
+    return case((Job.stage == stage, value), else_=column)
+
+
 def set_progress(session: Session, job_id: str, stage: str, done: int, total: int) -> JobState | None:
-    """Progress of `stage` and of the job (whatever its state: work that landed after a cancel still counts);
-    the job's state, so the caller sees a cancel in the same transaction. The job row is written first, as every
-    transition does (`services.domain.states`): the same lock order, so a cancel and a progress report never
-    deadlock."""
+    """Progress of `stage` and, while it is the job's current stage, of the job (whatever its state: work that
+    landed after a cancel still counts); the job's state, so the caller sees a cancel in the same transaction. The
+    job row is written first, as every transition does (`services.domain.states`): the same lock order, so a cancel
+    and a progress report never deadlock."""
     state = session.execute(
-        update(Job).where(Job.id == job_id).values(progress_done=done, progress_total=total).returning(Job.state)
+        update(Job).where(Job.id == job_id)
+        .values(progress_done=_if_current(stage, done, Job.progress_done),
+                progress_total=_if_current(stage, total, Job.progress_total))
+        .returning(Job.state)
     ).scalar_one_or_none()
     session.execute(
         update(JobStage)
@@ -117,7 +134,8 @@ def set_progress(session: Session, job_id: str, stage: str, done: int, total: in
 
 def set_total(session: Session, job_id: str, stage: str, total: int) -> None:
     """The item count of `stage` (and of the job), keeping what is done (the job row first, as in set_progress)."""
-    session.execute(update(Job).where(Job.id == job_id, Job.state.in_(ACTIVE)).values(progress_total=total))
+    session.execute(update(Job).where(Job.id == job_id, Job.state.in_(ACTIVE))
+                    .values(progress_total=_if_current(stage, total, Job.progress_total)))
     session.execute(
         update(JobStage).where(JobStage.job_id == job_id, JobStage.name == stage).values(progress_total=total)
     )
@@ -126,7 +144,8 @@ def set_total(session: Session, job_id: str, stage: str, total: int) -> None:
 def add_progress(session: Session, job_id: str, stage: str, count: int = 1) -> JobState | None:
     """Add `count` done items to `stage` and to the job (the job row first, as in set_progress); the job's state."""
     state = session.execute(
-        update(Job).where(Job.id == job_id).values(progress_done=Job.progress_done + count).returning(Job.state)
+        update(Job).where(Job.id == job_id)
+        .values(progress_done=_if_current(stage, Job.progress_done + count, Job.progress_done)).returning(Job.state)
     ).scalar_one_or_none()
     session.execute(
         update(JobStage)
@@ -186,4 +205,56 @@ def unfinished_chunks(session: Session, job_id: str) -> int:
 
 def chunk_state(session: Session, job_id: str, index: int) -> JobState | None:
     state = session.scalar(select(RenderChunk.state).where(RenderChunk.job_id == job_id, RenderChunk.index == index))
+    return None if state is None else JobState(state)
+
+
+@dataclass(frozen=True)
+class VersionedChunk:
+    """A finalised chunk of a streaming job's dataset."""
+
+    index: int
+    first_pose: int
+    pose_count: int
+    version: int
+    """The dataset version that first listed it."""
+
+
+def versioned_chunks(session: Session, job_id: str, up_to: int) -> list[VersionedChunk]:
+    """The chunks of dataset version `up_to`: every chunk whose version is at most that, by version."""
+    rows = session.execute(
+        select(RenderChunk.index, RenderChunk.first_pose, RenderChunk.pose_count, RenderChunk.dataset_version)
+        .where(RenderChunk.job_id == job_id, RenderChunk.dataset_version.is_not(None),
+               RenderChunk.dataset_version <= up_to)
+        .order_by(RenderChunk.dataset_version)
+    ).all()
+    return [VersionedChunk(*row) for row in rows]
+
+
+@dataclass(frozen=True)
+class LedgerSize:
+    chunks: int
+    views: int
+
+
+def ledger_size(session: Session, job_id: str) -> LedgerSize:
+    """The chunks of the job's render ledger and the views they hold."""
+    chunks, views = session.execute(
+        select(func.count(), func.coalesce(func.sum(RenderChunk.pose_count), 0)).where(RenderChunk.job_id == job_id)
+    ).one()
+    return LedgerSize(int(chunks), int(views))
+
+
+def latest_dataset_version(session: Session, job_id: str) -> int | None:
+    """The newest dataset version given to a chunk of the job (None: none yet, or the job does not stream)."""
+    return session.scalar(select(func.max(RenderChunk.dataset_version)).where(RenderChunk.job_id == job_id))
+
+
+def last_chunk_finished_at(session: Session, job_id: str) -> datetime | None:
+    """When the job's last succeeded chunk finished (its last view landed)."""
+    return session.scalar(select(func.max(RenderChunk.finished_at)).where(
+        RenderChunk.job_id == job_id, RenderChunk.state == JobState.succeeded.value))
+
+
+def stage_state(session: Session, job_id: str, stage: str) -> JobState | None:
+    state = session.scalar(select(JobStage.state).where(JobStage.job_id == job_id, JobStage.name == stage))
     return None if state is None else JobState(state)

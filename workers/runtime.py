@@ -48,9 +48,17 @@ class WorkerServices:
         self.settings = settings
         self.metrics = WorkerMetrics()
         """This worker's Prometheus metrics (per process in a prefork pool: see `workers.metrics`)."""
-        self.before_chunk = load_chunk_hook(settings)
-        """Run with (job id, chunk index) before each render chunk: the test seam of `workers.hooks`."""
+        self.chunk_hook = load_chunk_hook(settings)
+        """The test seam of `workers.hooks`, run at the two points of a render chunk below."""
         self._handles: _ProcessHandles | None = None
+
+    def before_chunk(self, job_id: str, chunk_index: int) -> None:
+        """The hook, once the chunk is claimed and before it renders."""
+        self.chunk_hook(job_id, chunk_index, "claimed")
+
+    def before_chunk_end(self, job_id: str, chunk_index: int) -> None:
+        """The hook, once the chunk's views are stored and before it is finalised."""
+        self.chunk_hook(job_id, chunk_index, "rendered")
 
     def _open(self) -> _ProcessHandles:
         if self._handles is not None and self._handles.pid == os.getpid():

@@ -342,13 +342,17 @@ def submit_train_regressor(scene_id: str, synthetic: tuple[str, ...], epochs: in
 @lens_options
 @render_options
 @regressor_options
+@click.option("--streaming", is_flag=True, help="Train CoordiNet while the farm renders, on each finished chunk "
+                                                 "(same steps; the last quarter waits for every view).")
 @job_options
 def submit_pipeline(scene_id: str, nerf_preset: str | None, nerf_steps: int | None, lens_preset: str | None,
                     params: tuple[str, ...], count: int | None, ratio: float | None, lens_seed: int, width: int,
                     height: int, appearance: str, embedding: int | None, appearance_seed: int,
                     chunk_size: int | None, epochs: int, backbone: str | None, batch_size: int | None,
-                    synthetic_fraction: float | None, regressor_seed: int, **options: Any) -> None:
-    """Every step on a scene: NeRF-W, LENS virtual cameras, their renders, CoordiNet on real + synthetic."""
+                    synthetic_fraction: float | None, regressor_seed: int, streaming: bool,
+                    **options: Any) -> None:
+    """Every step on a scene: NeRF-W, LENS virtual cameras, their renders, CoordiNet on real + synthetic
+    (--streaming: the trainer starts while the farm renders and takes each finished render chunk)."""
     nerf = {k: v for k, v in (("preset", nerf_preset), ("steps", nerf_steps)) if v is not None}
     body = {
         "kind": "pipeline",
@@ -356,7 +360,8 @@ def submit_pipeline(scene_id: str, nerf_preset: str | None, nerf_steps: int | No
         "nerf": nerf,
         "poses": pose_selection(lens_preset, params, count, ratio, lens_seed),
         "render": render_settings(width, height, appearance, embedding, appearance_seed, chunk_size),
-        "regressor": regressor_params(epochs, backbone, batch_size, synthetic_fraction, regressor_seed),
+        "regressor": {**regressor_params(epochs, backbone, batch_size, synthetic_fraction, regressor_seed),
+                      **({"mode": "streaming"} if streaming else {})},
     }
     send_job(body, options)
 

@@ -11,7 +11,8 @@ are seeded by (seed, epoch), and the optimiser state is saved with the weights, 
 run continues exactly as an uninterrupted one. Checkpoints (lens_core.regress.checkpoint) are
 written at epoch ends; stopping through `should_stop` drops the unfinished epoch from them.
 After the last epoch the real scene's test split is evaluated and its error CDF written to
-`error_cdf.png` beside the checkpoint.
+`error_cdf.png` beside the checkpoint. With a `stream` (lens_core.regress.streaming) the synthetic set grows
+between epochs while the schedule stays the batch run's.
 """
 
 from __future__ import annotations
@@ -48,6 +49,13 @@ from lens_core.regress.errors import RegressError
 from lens_core.regress.evaluate import PoseEstimate, PoseRegressor, evaluate, plot_error_cdf
 from lens_core.regress.loss import PoseLoss, heteroscedastic_loss
 from lens_core.regress.model import CoordiNet, default_device, recalibrate_batchnorm
+from lens_core.regress.streaming import (
+    StreamUpdate,
+    SyntheticStream,
+    check_stream,
+    streaming_real_probability,
+    streaming_step_budget,
+)
 
 CDF_PLOT_FILE = "error_cdf.png"
 
@@ -80,6 +88,10 @@ class EpochRecord:
     """Median translation error on the evaluation split (metres, or scene units when not metric)."""
     eval_rotation_deg: float | None = None
     """Median rotation error on the evaluation split, degrees."""
+    synthetic_frames: int = 0
+    """Synthetic frames the epoch drew from (a streaming run's set grows between epochs)."""
+    dataset_version: int | None = None
+    """The stream's dataset version the epoch trained on (None: not a streaming run)."""
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> EpochRecord:
@@ -167,6 +179,7 @@ def train_regressor(
     on_epoch: Callable[[EpochRecord], None] | None = None,
     on_step: Callable[[int, int], None] | None = None,
     should_stop: Callable[[], bool] | None = None,
+    stream: SyntheticStream | None = None,
 ) -> TrainedRegressor:
     """Train CoordiNet on `real`'s train split plus every frame of `synthetic`; checkpoints in `out_dir`.
 
@@ -174,15 +187,22 @@ def train_regressor(
     "cpu" preset otherwise. resume: continue the checkpoint in `out_dir` (a fresh run when there
     is none); without it an existing checkpoint there is an error. backbone_weights: a local
     .safetensors / .pth file for the backbone of a fresh run. on_step(step, total_steps) after
-    every optimiser step; on_epoch(record) after every epoch; should_stop() before every step.
+    every optimiser step; on_epoch(record) after every epoch; should_stop() before every step (and while a
+    stream is waited for). stream: synthetic frames that arrive during the run, taken at epoch boundaries
+    (lens_core.regress.streaming: same steps as a batch run over the planned set, the last `final_share` of them
+    on the complete set); `synthetic` is then what exists at the start.
     """
     say = log or (lambda message: None)
-    run = _Run.start(real, synthetic, config, Path(out_dir), resume, backbone_weights, device, say)
+    run = _Run.start(real, synthetic, config, Path(out_dir), resume, backbone_weights, device, say, stream)
     disable = not sys.stderr.isatty() if progress is None else not progress
     stopped = False
     with tqdm(total=run.total_steps, initial=min(run.step, run.total_steps), desc="regress train", unit="step",
               disable=disable) as bar:
         for epoch in range(run.start_epoch, run.config.train.epochs):
+            if stream is not None and not run.follow(stream, should_stop, say):
+                say(f"stopped before epoch {epoch + 1} while waiting for synthetic views")
+                stopped = True
+                break
             record = run.train_epoch(epoch, bar, on_step, should_stop)
             if record is None:
                 say(f"stopped during epoch {epoch + 1}; the checkpoint keeps epoch {epoch}")
@@ -216,6 +236,12 @@ class _Run:
     optimizer: torch.optim.Optimizer
     history: list[EpochRecord]
     start_epoch: int
+    datasets: list[PoseDataset] = dataclasses.field(default_factory=list)
+    """The real dataset, then one per synthetic scene (kept when a stream adds scenes: their image caches too)."""
+    stream_version: int | None = None
+    """The stream's dataset version taken last (None: not a streaming run)."""
+    stream_complete: bool = True
+    """Whether the stream has handed out every planned view."""
 
     @property
     def model(self) -> CoordiNet:
@@ -240,13 +266,19 @@ class _Run:
     @classmethod
     def start(cls, real: Scene, synthetic: Sequence[Scene], config: RegressConfig | None, folder: Path, resume: bool,
               backbone_weights: str | Path | None, device: torch.device | str | None,
-              say: Callable[[str], None]) -> _Run:
-        """Build the model, data and optimiser, fresh or from the checkpoint in `folder`."""
+              say: Callable[[str], None], stream: SyntheticStream | None = None) -> _Run:
+        """Build the model, data and optimiser, fresh or from the checkpoint in `folder` (with a stream: the steps
+        per epoch of the planned set, and the real share of what exists now)."""
         real_train = _check_scenes(real, synthetic)
         saved = read_checkpoint(folder) if has_checkpoint(folder) else None
         if saved is not None and not resume:
             raise RegressError(folder, "already holds a checkpoint; resume it or choose another folder")
         config = _resolve_config(config, None if saved is None else saved.config, folder)
+        if stream is not None:
+            check_stream(stream)
+            if config.train.steps_per_epoch is None:  # the batch run's epoch over the complete set
+                planned = len(real_train) + stream.planned_frames
+                config = config.replace(train={"steps_per_epoch": math.ceil(planned / config.train.batch_size)})
         device = torch.device(device) if device is not None else default_device()
         synthetic_frames = sum(len(s) for s in synthetic)
         with torch.random.fork_rng(devices=_cuda_devices(device)):
@@ -255,23 +287,27 @@ class _Run:
         if saved is None:
             normalization = fit_pose_normalization(real_train.poses, config.model.translation_radius, real.metric_scale)
         else:
-            _check_resume(saved, len(real_train), synthetic_frames)
+            _check_resume(saved, len(real_train), None if stream is not None else synthetic_frames)
             load_model_weights(model, folder / CHECKPOINT_WEIGHTS)
             normalization = saved.normalization
             say(f"resuming {folder} at epoch {saved.epoch}")
         regressor = PoseRegressor(model.to(device), normalization)
         size, train = config.model.image_size, config.train
-        dataset = mixed_dataset(
-            PoseDataset(real_train, normalization, size), [PoseDataset(s, normalization, size) for s in synthetic]
-        )
+        datasets = [PoseDataset(real_train, normalization, size),
+                    *(PoseDataset(scene, normalization, size) for scene in synthetic)]
+        real_probability = train.real_probability if synthetic_frames else 1.0
+        if stream is not None:
+            real_probability = streaming_real_probability(train.real_probability, synthetic_frames,
+                                                          stream.planned_frames, len(real_train))
         sampler = MixedBatchSampler(
             len(real_train), synthetic_frames, train.batch_size, train.steps_per_epoch,
-            train.real_probability if synthetic_frames else 1.0, train.fixed_ratio, train.seed,
+            real_probability, train.fixed_ratio, train.seed,
         )
+        dataset = mixed_dataset(datasets[0], datasets[1:])
         loader = DataLoader(dataset, batch_sampler=sampler, num_workers=train.workers,
                             persistent_workers=train.workers > 0, pin_memory=device.type == "cuda")
         optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
-        if train.real_probability is not None and train.real_probability < 1 and not synthetic_frames:
+        if train.real_probability is not None and train.real_probability < 1 and not synthetic_frames and not stream:
             say(f"real_probability = {train.real_probability} but no synthetic scenes: every image is real")
         if saved is not None and not load_optimizer_state(optimizer, saved):
             say(f"{folder}: no optimiser state saved; the moments restart from zero")
@@ -280,7 +316,48 @@ class _Run:
             f"{len(sampler)} batches of {train.batch_size} per epoch")
         history = [] if saved is None else [EpochRecord.from_dict(r) for r in saved.history]
         return cls(config, folder, real, len(real_train), synthetic_frames, regressor, device, sampler, loader,
-                   optimizer, history, 0 if saved is None else saved.epoch)
+                   optimizer, history, 0 if saved is None else saved.epoch, datasets,
+                   None if stream is None else 0, stream is None)
+
+    def follow(self, stream: SyntheticStream, should_stop: Callable[[], bool] | None,
+               say: Callable[[str], None]) -> bool:
+        """Before an epoch: take what the stream has; while the set is incomplete and this epoch would end past the
+        step budget of the data that exists (lens_core.regress.streaming), wait for more. False when `should_stop`
+        ended the wait."""
+        self.grow(stream.poll(), stream, say)
+        waited = False
+        while not self.stream_complete and self.step + len(self.sampler) > streaming_step_budget(
+                self.total_steps, stream.final_share, self.real_frames, self.synthetic_frames, stream.planned_frames):
+            if should_stop is not None and should_stop():
+                return False
+            if not waited:
+                say(f"step {self.step}: waiting for more synthetic views ({self.synthetic_frames} of "
+                    f"{stream.planned_frames} so far)")
+                waited = True
+            stream.wait()
+            self.grow(stream.poll(), stream, say)
+        return True
+
+    def grow(self, update: StreamUpdate, stream: SyntheticStream, say: Callable[[str], None]) -> None:
+        """Add the update's scenes to the data (same normalisation, same steps per epoch) and re-mix the batches."""
+        self.stream_complete = update.complete
+        self.stream_version = update.version
+        if not update.scenes:
+            return
+        _check_scenes(self.real, update.scenes)
+        size, train = self.config.model.image_size, self.config.train
+        normalization = self.regressor.normalization
+        self.datasets.extend(PoseDataset(scene, normalization, size) for scene in update.scenes)
+        self.synthetic_frames = sum(len(dataset) for dataset in self.datasets[1:])
+        real_probability = streaming_real_probability(train.real_probability, self.synthetic_frames,
+                                                      stream.planned_frames, self.real_frames)
+        self.sampler = MixedBatchSampler(self.real_frames, self.synthetic_frames, train.batch_size, len(self.sampler),
+                                         real_probability, train.fixed_ratio, train.seed)
+        self.loader = DataLoader(mixed_dataset(self.datasets[0], self.datasets[1:]), batch_sampler=self.sampler,
+                                 num_workers=train.workers, persistent_workers=train.workers > 0,
+                                 pin_memory=self.device.type == "cuda")
+        say(f"dataset version {update.version}: {self.synthetic_frames} of {stream.planned_frames} synthetic frames"
+            f"{' (complete)' if update.complete else ''}, real share {real_probability:.3f}")
 
     def out_of_time(self, more_seconds: float = 0.0) -> bool:
         """Whether the training time of the recorded epochs plus `more_seconds` reached max_seconds."""
@@ -315,7 +392,8 @@ class _Run:
                     on_step(step, self.total_steps)
         seconds = time.perf_counter() - started
         means = (sums / max(len(self.sampler), 1)).tolist()
-        return EpochRecord(epoch + 1, step, *means, lr=lr, seconds=seconds, images_per_s=images / max(seconds, 1e-9))
+        return EpochRecord(epoch + 1, step, *means, lr=lr, seconds=seconds, images_per_s=images / max(seconds, 1e-9),
+                           synthetic_frames=self.synthetic_frames, dataset_version=self.stream_version)
 
     def train_step(self, batch: PoseSample, lr: float, generator: torch.Generator) -> PoseLoss:
         """One optimiser step on an augmented batch."""
@@ -388,8 +466,9 @@ class _Run:
                         self.real_frames, self.synthetic_frames, evaluation)
 
 
-def _check_resume(saved: RegressCheckpoint, real_frames: int, synthetic_frames: int) -> None:
-    if saved.real_frames != real_frames or saved.synthetic_frames != synthetic_frames:
+def _check_resume(saved: RegressCheckpoint, real_frames: int, synthetic_frames: int | None) -> None:
+    """The checkpoint was trained on these frames (synthetic None: a streaming run, whose set grows)."""
+    if saved.real_frames != real_frames or synthetic_frames not in (None, saved.synthetic_frames):
         raise RegressError(saved.folder, f"resume: the checkpoint was trained on {saved.real_frames} real and "
                                          f"{saved.synthetic_frames} synthetic frames, not {real_frames} and "
                                          f"{synthetic_frames}")

@@ -226,6 +226,9 @@ class RenderChunk(Base):
     heartbeat_at: Mapped[datetime | None] = mapped_column(default=None)
     """Last sign of life: planned or re-sent while queued; claimed or a view stored while running. A running
     chunk whose heartbeat is older than the lease lost its worker (the reconciler hands it on)."""
+    dataset_version: Mapped[int | None] = mapped_column(Integer, default=None)
+    """The dataset version that first listed the chunk (a streaming pipeline: 1, 2, ... in the order chunks were
+    finalised, given once per chunk whoever rendered it; NULL: not finalised, or not a streaming job)."""
 
     __table_args__ = (UniqueConstraint("job_id", "index", name="uq_render_chunks_index"),)
 

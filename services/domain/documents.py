@@ -5,6 +5,8 @@
 - `RegressorMetrics`: `jobs/{id}/metrics.json` (written by `lens.train_regressor`): test-split errors, the data
   used and the per-epoch history.
 - `ChunkReport`: `jobs/{id}/render/chunks/{index}.json` (written by each `lens.render_chunk`): its timings.
+- `FinalisedChunk` and `DatasetVersion`: a streaming pipeline's growing dataset (written by `lens.render_chunk` as
+  each chunk is finalised, read by the streaming trainer): one chunk's views, and the chunks of one version.
 
 Each has a `version`; a file written before documents carried one reads as version 1. Unknown fields are
 ignored on read, so a reader accepts a newer writer's additions. `to_json()` writes the same JSON as the dicts
@@ -83,7 +85,55 @@ class DatasetManifest(Document):
         return cls.model_validate(manifest.get("metadata", {}) if isinstance(manifest, dict) else manifest)
 
 
+# ---- a streaming dataset -------------------------------------------------------------------------------------
+
+
+class FinalisedChunk(Document):
+    """The metadata of `jobs/{id}/dataset/chunks/{index}.json`, the manifest of one chunk's views (their keys,
+    sizes and sha256, listed after every view was stored)."""
+
+    job_id: str
+    index: int = Field(ge=0)
+    first_pose: int = Field(ge=0)
+    pose_count: int = Field(ge=1)
+
+
+class VersionedChunkRef(BaseModel):
+    index: int = Field(ge=0)
+    first_pose: int = Field(ge=0)
+    pose_count: int = Field(ge=1)
+    version: int = Field(ge=1, description="The dataset version that first listed the chunk.")
+    manifest_key: str = Field(description="Its FinalisedChunk manifest.")
+
+
+class DatasetVersion(Document):
+    """`jobs/{id}/dataset/versions/{v}.json`: every chunk finalised up to dataset version v (cumulative, so the
+    newest version alone says what exists; a version written late says the same as one written on time)."""
+
+    job_id: str
+    dataset_version: int = Field(ge=1)
+    planned_chunks: int = Field(ge=1, description="Chunks in the render ledger.")
+    planned_views: int = Field(ge=1)
+    chunks: list[VersionedChunkRef]
+
+    @property
+    def complete(self) -> bool:
+        return len(self.chunks) == self.planned_chunks
+
+
 # ---- regressor metrics ---------------------------------------------------------------------------------------
+
+
+class TrainingTimeline(BaseModel):
+    """When a train_regressor stage's milestones happened (epoch seconds), batch or streaming alike."""
+
+    mode: Literal["batch", "streaming"]
+    started_at: float = Field(description="The trainer started (this attempt).")
+    first_checkpoint_at: float | None = Field(description="The first usable regressor checkpoint (an epoch's "
+                                                          "weights, config and pose normalisation) was stored.")
+    last_view_at: float | None = Field(description="The last rendered view of the job's dataset was finalised.")
+    finished_at: float = Field(description="The final checkpoint, its export and plots were stored.")
+    dataset_versions: list[int] = Field(default_factory=list, description="Streaming: the versions taken, in order.")
 
 
 class RegressorMetrics(Document):
@@ -106,10 +156,11 @@ class RegressorMetrics(Document):
     median_rotation_deg: float | None = None
     translation_m: list[float] | None = Field(None, description="Per-frame errors; absent without test frames.")
     rotation_deg: list[float] | None = Field(None, description="Per-frame errors; absent without test frames.")
+    timeline: TrainingTimeline | None = Field(None, description="Milestones of the stage (absent in older files).")
 
     def to_json(self, indent: int | None = 2) -> bytes:
-        per_frame_absent = {name for name in ("translation_m", "rotation_deg") if getattr(self, name) is None}
-        return self.model_dump_json(indent=indent, exclude=per_frame_absent).encode()
+        absent = {name for name in ("translation_m", "rotation_deg", "timeline") if getattr(self, name) is None}
+        return self.model_dump_json(indent=indent, exclude=absent).encode()
 
 
 # ---- render chunk reports ------------------------------------------------------------------------------------

@@ -380,6 +380,12 @@ class RegressorSpec(StrictModel):
     batch_size: StrictInt = Field(32, ge=1, le=1024)
     synthetic_fraction: FiniteFloat = Field(0.5, ge=0, le=1, description="Share of synthetic images per batch.")
     seed: StrictInt = Field(0, ge=0)
+    mode: Literal["batch", "streaming"] = Field(
+        "batch", description="batch: train once every view is rendered; streaming (pipeline jobs only): start on the "
+                             "real images while the farm renders, taking each render chunk once it is finalised "
+                             "(same steps as batch; lens_core.regress.streaming).")
+    final_share: FiniteFloat = Field(0.25, gt=0, le=1, description="streaming: share of the steps that runs on the "
+                                                                   "complete dataset (the trainer waits for it).")
 
     def to_core(self, synthetic_frames: int, cuda: bool):
         """The lens_core RegressConfig: the "paper" preset on CUDA, else "cpu", with this backbone, epochs,
@@ -440,6 +446,14 @@ class TrainRegressorJob(RegressorSpec):
     )
     priority: Priority = 5
 
+    @field_validator("mode")
+    @classmethod
+    def _batch_only(cls, value: str) -> str:
+        if value != "batch":
+            raise ValueError("streaming needs a pipeline job: the trainer takes the chunks of the pipeline's own "
+                             "render stage as they are finalised")
+        return value
+
 
 class PipelineJob(StrictModel):
     """Every step in order: NeRF-W training, virtual cameras, rendering, CoordiNet training."""
@@ -474,6 +488,11 @@ def poses_spec(request: PosesJob | PipelineJob) -> PosesSpec:
 
 def render_spec(request: RenderJob | PipelineJob) -> RenderSpec:
     return request.render if isinstance(request, PipelineJob) else request
+
+
+def streams(request: JobRequest) -> bool:
+    """Whether the job is a pipeline whose trainer streams (starts with the render stage, takes finished chunks)."""
+    return isinstance(request, PipelineJob) and request.regressor.mode == "streaming"
 
 
 def regressor_spec(request: TrainRegressorJob | PipelineJob) -> RegressorSpec:

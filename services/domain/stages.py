@@ -6,8 +6,10 @@
     other     the stage named after the kind            the stage's task
 
 A stage is opened by one task (`STAGE_TASKS`); the render stage goes on in `lens.render_chunk` tasks and ends in
-`lens.finalize_render`. The API sends tasks by name (`services.dispatch`) and never imports worker code; the
-workers register their functions under the same names.
+`lens.finalize_render`. A streaming pipeline (`regressor.mode = "streaming"`) opens train_regressor beside render:
+`lens.plan_render` sends it, the job's current stage stays render until rendering ends, and the trainer ends the
+job after both (workers.trainer.tasks). The API sends tasks by name (`services.dispatch`) and never imports worker
+code; the workers register their functions under the same names.
 """
 
 from __future__ import annotations

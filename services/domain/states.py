@@ -12,6 +12,7 @@ returns False. Functions take an open session; the caller commits.
     stage        running --requeue--> queued (its lease lapsed: its worker is lost; the reconciler sends it again)
     chunk        queued --claim--> running (running too, once its worker is lost) --succeed--> succeeded
                  running --fail--> failed,  --requeue--> queued (its retry),  queued | running --cancel--> cancelled
+                 succeeded: given its job's next dataset version once (a streaming pipeline, `version_chunk`)
 """
 
 from __future__ import annotations
@@ -124,18 +125,21 @@ def _move_stage(session: Session, job_id: str, stage: str, transition: Transitio
     return result.rowcount > 0
 
 
-def mark_running(session: Session, job_id: str, stage: str | None, now: datetime, worker: str | None = None) -> bool:
+def mark_running(session: Session, job_id: str, stage: str | None, now: datetime, worker: str | None = None,
+                 current: bool = True) -> bool:
     """start: job (and `stage`) running, one more start of its current stage (`Job.attempts`: above 1 means a
-    retry or a redelivery); the stage's lease starts (its `worker`, its heartbeat now). False when the job already
-    finished or was cancelled."""
+    retry or a redelivery); the stage's lease starts (its `worker`, its heartbeat now). current False: the stage
+    starts beside the job's current stage (a streaming pipeline's trainer beside rendering), which stays current
+    and keeps its attempt count. False when the job already finished or was cancelled."""
     values: dict[str, Any] = {
         "state": running,
         "started_at": func.coalesce(Job.started_at, _time(now)),
-        "attempts": Job.attempts + 1,
         "error_reason": None,
         "error_message": None,
     }
-    if stage is not None:
+    if current:
+        values["attempts"] = Job.attempts + 1
+    if stage is not None and current:
         values["stage"] = stage
     start = _sources(JOB_TRANSITIONS, Transition.start)
     result = session.execute(update(Job).where(Job.id == job_id, Job.state.in_(start)).values(**values))
@@ -334,6 +338,30 @@ def end_chunk(
         )
     )
     return result.rowcount == 1
+
+
+def version_chunk(session: Session, job_id: str, index: int) -> int | None:
+    """A succeeded chunk of a streaming job gets its job's next dataset version, once: a chunk that has one keeps
+    it (its re-render after a lost worker, a redelivered finaliser). The chunk's version; None while the chunk has
+    not succeeded. The job's row is locked first (as every transition here), so two chunks finalised at once get
+    two versions."""
+    _lock_job(session, job_id)
+    row = session.execute(
+        select(RenderChunk.state, RenderChunk.dataset_version)
+        .where(RenderChunk.job_id == job_id, RenderChunk.index == index)
+    ).one_or_none()
+    if row is None or row.state != succeeded:
+        return None
+    if row.dataset_version is not None:
+        return row.dataset_version
+    latest = session.scalar(select(func.max(RenderChunk.dataset_version)).where(RenderChunk.job_id == job_id))
+    version = (latest or 0) + 1
+    session.execute(
+        update(RenderChunk)
+        .where(RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.dataset_version.is_(None))
+        .values(dataset_version=version)
+    )
+    return version
 
 
 def stale(column, cutoff: datetime):

@@ -11,6 +11,8 @@ jobs/{job_id}/views/{index:06d}.png        rendered views
 jobs/{job_id}/transforms.json              the rendered views as a nerfstudio scene (file paths views/...)
 jobs/{job_id}/virtual_poses.txt            the rendered views' poses, Cambridge Landmarks format
 jobs/{job_id}/dataset.json                 dataset manifest (real + synthetic frames)
+jobs/{job_id}/dataset/chunks/{index:06d}.json    a streaming pipeline's finalised chunk: the manifest of its views
+jobs/{job_id}/dataset/versions/{v:06d}.json      a streaming pipeline's dataset version v: every chunk listed so far
 jobs/{job_id}/regressor/{name}             CoordiNet weights
 jobs/{job_id}/metrics.json                 regressor metrics
 jobs/{job_id}/plots/{name}                 plots
@@ -123,6 +125,22 @@ def dataset_manifest_key(job_id: str) -> str:
     return f"{job_prefix(job_id)}dataset.json"
 
 
+def chunk_manifest_key(job_id: str, index: int) -> str:
+    if index < 0:
+        raise InvalidKey(f"chunk index {index}: must be >= 0")
+    return f"{job_prefix(job_id)}dataset/chunks/{index:06d}.json"
+
+
+def dataset_versions_prefix(job_id: str) -> str:
+    return f"{job_prefix(job_id)}dataset/versions/"
+
+
+def dataset_version_key(job_id: str, version: int) -> str:
+    if version < 1:
+        raise InvalidKey(f"dataset version {version}: must be >= 1")
+    return f"{dataset_versions_prefix(job_id)}{version:06d}.json"
+
+
 def regressor_key(job_id: str, name: str = "model.safetensors") -> str:
     return f"{job_prefix(job_id)}regressor/{_id(name)}"
 
@@ -145,6 +163,7 @@ _KIND_OF_FOLDER = {
     "views": ArtifactKind.view,
     "regressor": ArtifactKind.regressor,
     "plots": ArtifactKind.plot,
+    "dataset": ArtifactKind.dataset_manifest,
 }
 _KIND_OF_FILE = {
     "poses.json": ArtifactKind.poses,

@@ -16,7 +16,7 @@ from services.db import Base, Database, Job, JobStage, RenderChunk, SchemaTooNew
 from services.db.session import SchemaNotCurrentError, check_current, migrate
 
 TABLES = {"alembic_version", "api_keys", "scenes", "jobs", "job_stages", "render_chunks", "dispatch_outbox"}
-HEAD = "0004_issue18l"
+HEAD = "0005_issue20"
 """The newest revision, written out: a migration added without moving this (or a second head) fails here."""
 
 

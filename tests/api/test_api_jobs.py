@@ -247,6 +247,12 @@ def _render(poses, **extra) -> dict:
         ({"kind": "pipeline", "scene_id": "s", "poses": {"preset": "indoor", "n": 5, "placement": "greedy"},
           "render": {"resolution": RESOLUTION}, "regressor": {"epochs": 1}},
          ["body", "poses", "placement"], "literal_error"),
+        # A streaming trainer takes the chunks of its own pipeline's render stage: a train_regressor job has none.
+        ({"kind": "train_regressor", "scene_id": "s", "epochs": 1, "mode": "streaming"}, ["body", "mode"],
+         "value_error"),
+        ({"kind": "pipeline", "scene_id": "s", "poses": {"preset": "indoor", "n": 5},
+          "render": {"resolution": RESOLUTION}, "regressor": {"epochs": 1, "mode": "streaming", "final_share": 0}},
+         ["body", "regressor", "final_share"], "greater_than"),
     ],
 )
 def test_bad_bodies_are_422_naming_the_field(sqlite_api, body, loc, error_type):

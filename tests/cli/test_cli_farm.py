@@ -100,6 +100,8 @@ def test_flags_build_the_job_bodies_the_api_documents(tmp_path):
         "render": {"resolution": {"width": 320, "height": 240}, "appearance": {"mode": "interpolate", "seed": 0},
                    "chunk_size": 16},
         "regressor": {"epochs": 30, "seed": 0}}
+    assert dry_run("pipeline", "--scene", "S", "--lens-preset", "indoor", "--n", "8", "--width", "40", "--height",
+                   "30", "--epochs", "4", "--streaming")["regressor"] == {"epochs": 4, "seed": 0, "mode": "streaming"}
     assert dry_run("train-regressor", "--scene", "S", "--synthetic", "R1", "--synthetic", "file:///d/dataset.json",
                    "--epochs", "2", "--synthetic-fraction", "0.25") == {
         "kind": "train_regressor", "scene_id": "S", "synthetic": [{"job_id": "R1"}, {"uri": "file:///d/dataset.json"}],

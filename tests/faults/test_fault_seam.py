@@ -6,6 +6,8 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import threading
+import time
 
 import pytest
 from faultinjection import InjectedFault
@@ -33,13 +35,31 @@ def test_a_worker_without_a_hook_runs_the_empty_one():
 def test_the_installed_hook_fires_on_the_named_chunks_only():
     settings = WorkerSettings(env="development", chunk_hook="faultinjection:chunk_hook",
                               fault_injection="raise:job-a:2, raise:job-b:0")
-    before_chunk = load_chunk_hook(settings)
-    before_chunk("job-a", 1)  # another chunk of the poisoned job: nothing
-    before_chunk("job-c", 2)  # the same index of another job: nothing
+    hook = load_chunk_hook(settings)
+    hook("job-a", 1, "claimed")  # another chunk of the poisoned job: nothing
+    hook("job-c", 2, "claimed")  # the same index of another job: nothing
+    hook("job-a", 2, "rendered")  # the right chunk, after its views: raise and kill act when it is claimed
     with pytest.raises(InjectedFault, match="injected fault in render chunk 2 of job job-a"):
-        before_chunk("job-a", 2)
+        hook("job-a", 2, "claimed")
     with pytest.raises(InjectedFault, match="render chunk 0 of job job-b"):
-        before_chunk("job-b", 0)
+        hook("job-b", 0, "claimed")
+
+
+def test_a_held_chunk_waits_for_its_release_file_after_its_views(tmp_path, monkeypatch):
+    monkeypatch.setenv("LENS_FAULT_HOLD_DIR", str(tmp_path))
+    hook = load_chunk_hook(WorkerSettings(env="development", chunk_hook="faultinjection:chunk_hook",
+                                          fault_injection="hold:*:1"))
+    hook("job-a", 1, "claimed")  # before its views: no hold
+    (tmp_path / "release-1").touch()
+    started = time.monotonic()
+    hook("job-b", 1, "rendered")  # any job (`*`), released already: returns at once
+    assert time.monotonic() - started < 1.0
+    (tmp_path / "release-1").unlink()
+    releaser = threading.Timer(0.5, (tmp_path / "release-1").touch)
+    releaser.start()
+    started = time.monotonic()
+    hook("job-a", 1, "rendered")  # held until the file appears, 0.5 s later (polled every 0.1 s)
+    assert 0.4 < time.monotonic() - started < 5.0
 
 
 def test_a_bad_rule_fails_when_the_hook_is_installed():

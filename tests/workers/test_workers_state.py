@@ -159,3 +159,31 @@ def test_a_resume_checkpoint_is_read_from_the_last_complete_slot(tmp_path):
     assert (resumed / "model.safetensors").read_bytes() == bytes([16]) * 4
     saver.drop()
     assert store.list("jobs/job-1/") == []
+
+
+def test_a_finalised_chunk_gets_one_dataset_version_and_a_beside_stage_leaves_the_current_one(workers):
+    job_id = workers.add_job(JobKind.pipeline.value, {}, PIPELINE_STAGES)
+    with workers.db.session() as session:
+        assert jobstate.mark_running(session, job_id, "render", utcnow())
+        jobstate.ensure_chunks(session, job_id, pose_count=12, chunk_size=4)  # chunks 0, 1, 2 of 4 poses
+        for index in (2, 0):
+            jobstate.claim_chunk(session, job_id, index, "w1", utcnow(), lease_s=60)
+        assert jobstate.version_chunk(session, job_id, 2) is None  # running: not finalised, no version
+        assert jobstate.end_chunk(session, job_id, 2, JobState.succeeded, utcnow())
+        assert jobstate.end_chunk(session, job_id, 0, JobState.succeeded, utcnow())
+    with workers.db.session() as session:
+        # Versions in the order chunks were finalised: chunk 2 first (1), then chunk 0 (2); a second call (a
+        # redelivered message, the worker that re-rendered it) keeps the version the chunk has.
+        assert [jobstate.version_chunk(session, job_id, i) for i in (2, 0, 2)] == [1, 2, 1]
+        assert jobstate.latest_dataset_version(session, job_id) == 2
+        assert [(c.index, c.version) for c in jobstate.versioned_chunks(session, job_id, 1)] == [(2, 1)]
+        assert [(c.index, c.version) for c in jobstate.versioned_chunks(session, job_id, 2)] == [(2, 1), (0, 2)]
+        assert jobstate.ledger_size(session, job_id) == jobstate.LedgerSize(chunks=3, views=12)
+        # The streaming trainer starts beside rendering: the job's stage, attempts and progress stay rendering's.
+        jobstate.set_progress(session, job_id, "render", 8, 12)
+        assert jobstate.mark_running(session, job_id, "train_regressor", utcnow(), current=False)
+        jobstate.set_progress(session, job_id, "train_regressor", 1, 30)
+    job = workers.job(job_id)
+    assert (job.stage, job.attempts, job.progress_done, job.progress_total) == ("render", 1, 8, 12)
+    with workers.db.session() as session:
+        assert jobstate.stage_state(session, job_id, "train_regressor") == JobState.running

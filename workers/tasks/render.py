@@ -16,10 +16,19 @@
   dataset manifest `jobs/{id}/dataset.json`; finishing the stage is one
   conditional UPDATE, so when several finalisers race exactly one moves the job on (for a pipeline: to CoordiNet
   training).
+
+A streaming pipeline (`regressor.mode = "streaming"`) also publishes its dataset as it grows: `plan_render` opens
+the train_regressor stage beside the render stage; each chunk, once its views are stored, writes the manifest of
+its views (`jobs/{id}/dataset/chunks/{index}.json`, sha256 of each), and the worker that finishes it gives it the
+job's next dataset version in the same transaction (`services.domain.states.version_chunk`, once per chunk) and
+writes that version's cumulative chunk list (`jobs/{id}/dataset/versions/{v}.json`). A chunk whose worker was
+lost has no version until another worker finishes it; the trainer (workers.trainer.streaming) reads only listed
+chunks. `finalize_render` writes the newest list again, so the complete one exists even when its writer died.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import time
 
@@ -33,18 +42,24 @@ from services.db import utcnow
 from services.domain.documents import (
     ChunkReport,
     DatasetManifest,
+    DatasetVersion,
+    FinalisedChunk,
     RealFrame,
     RealScene,
     SyntheticFrame,
     SyntheticViews,
+    VersionedChunkRef,
 )
-from services.domain.specs import PipelineJob, RenderJob, RenderSpec, render_spec
-from services.domain.stages import TaskName
+from services.domain.specs import PipelineJob, RenderJob, RenderSpec, render_spec, streams
+from services.domain.stages import TaskName, stage_task_id
 from services.domain.vocabulary import ErrorReason, JobState, Stage
+from services.storage import ObjectInfo
 from services.storage.keys import (
     cambridge_poses_key,
+    chunk_manifest_key,
     chunk_report_key,
     dataset_manifest_key,
+    dataset_version_key,
     job_prefix,
     plot_key,
     render_query_key,
@@ -56,6 +71,7 @@ from services.storage.manifest import write_manifest
 from workers import jobstate
 from workers.base import SENT_AT_HEADER, JobContext, JobFailure, JobTask, Outcome, error_reason, transient_reason
 from workers.job_requests import checkpoint_location, parse_request, poses_location
+from workers.jobstate import ChunkClaim
 from workers.leases import LeaseKeeper
 
 RENDER_STAGE = Stage.render
@@ -151,6 +167,10 @@ def plan_render(ctx: JobContext) -> Outcome:
     for index in queued:
         ctx.send(TaskName.render_chunk, RenderChunkPayload(job_id=ctx.job_id, chunk_index=index),
                  chunk_task_id(ctx.job_id, index))
+    if streams(request) and ctx.job.stages.get(Stage.train_regressor) == JobState.queued:
+        ctx.info("streaming: the trainer starts beside the render stage")
+        ctx.send(TaskName.train_regressor, JobPayload(job_id=ctx.job_id),
+                 stage_task_id(ctx.job_id, Stage.train_regressor))
     if unfinished == 0:
         send_finalize(ctx)
     return Outcome.continues
@@ -158,6 +178,41 @@ def plan_render(ctx: JobContext) -> Outcome:
 
 def send_finalize(ctx: JobContext) -> None:
     ctx.send(TaskName.finalize_render, JobPayload(job_id=ctx.job_id), finalize_task_id(ctx.job_id))
+
+
+def job_streams(ctx: JobContext) -> bool:
+    """Whether the job is a streaming pipeline (its chunks are published as they are finalised)."""
+    return streams(parse_request(ctx.job, RenderJob, PipelineJob))
+
+
+def store_chunk_manifest(ctx: JobContext, chunk: ChunkClaim, stored: dict[str, ObjectInfo]) -> None:
+    """The manifest of the chunk's views, after every one is stored: `stored` has the infos (with sha256) of the
+    views this attempt wrote; the others (an earlier attempt's) are read back to hash them."""
+    keys = [view_key(ctx.job_id, i) for i in range(chunk.first_pose, chunk.first_pose + chunk.pose_count)]
+    infos = []
+    for key in keys:
+        info = stored.get(key)
+        if info is None:
+            data = ctx.store.get_bytes(key)
+            info = ObjectInfo(key, len(data), None, hashlib.sha256(data).hexdigest())
+        infos.append(info)
+    document = FinalisedChunk(job_id=ctx.job_id, index=chunk.index, first_pose=chunk.first_pose,
+                              pose_count=chunk.pose_count)
+    write_manifest(ctx.store, chunk_manifest_key(ctx.job_id, chunk.index), infos, document.model_dump(mode="json"))
+
+
+def publish_dataset_version(ctx: JobContext, version: int | None) -> None:
+    """Write dataset version `version`'s chunk list (every chunk of version <= it); nothing for None."""
+    if version is None:
+        return
+    with ctx.session() as session:
+        chunks = jobstate.versioned_chunks(session, ctx.job_id, version)
+        planned = jobstate.ledger_size(session, ctx.job_id)
+    refs = [VersionedChunkRef(index=c.index, first_pose=c.first_pose, pose_count=c.pose_count, version=c.version,
+                              manifest_key=chunk_manifest_key(ctx.job_id, c.index)) for c in chunks]
+    document = DatasetVersion(job_id=ctx.job_id, dataset_version=version, planned_chunks=planned.chunks,
+                              planned_views=planned.views, chunks=refs)
+    ctx.store.put_bytes(dataset_version_key(ctx.job_id, version), document.to_json(), "application/json")
 
 
 # ---- one chunk -------------------------------------------------------------------------------------------------
@@ -184,8 +239,9 @@ class ChunkTask(JobTask):
             state = None if ctx.chunk is not None else jobstate.chunk_state(session, ctx.job_id, index)
         if ctx.chunk is None:
             ctx.info(f"chunk {index} skipped: it is {state}" + (" on a live worker" if state == "running" else ""))
-            if state == JobState.succeeded:
-                self.finalize_if_last(ctx)  # redelivered after it finished: the finaliser may not have been sent
+            if state == JobState.succeeded:  # redelivered after it finished: its version and the finaliser
+                self.publish(ctx, index)      # may not have been written and sent
+                self.finalize_if_last(ctx)
             return False
         cap = ctx.settings.chunk_max_attempts
         if ctx.chunk.attempts > cap:
@@ -208,13 +264,24 @@ class ChunkTask(JobTask):
                 if chunk is not None else f"render chunk {ctx.payload.chunk_index}")
 
     def end(self, ctx: JobContext, outcome: Outcome | None) -> None:
+        streaming = job_streams(ctx)
         with ctx.session() as session:
             owned = jobstate.end_chunk(session, ctx.job_id, ctx.chunk.index, JobState.succeeded, utcnow(),
                                        worker=ctx.worker)
+            version = jobstate.version_chunk(session, ctx.job_id, ctx.chunk.index) if owned and streaming else None
         if not owned:
             ctx.info(f"{self.describe(ctx)} was handed to another worker before it finished here")
             return
+        publish_dataset_version(ctx, version)
         self.finalize_if_last(ctx)
+
+    def publish(self, ctx: JobContext, index: int) -> None:
+        """A succeeded chunk of a streaming job: its version (given once) and that version's list."""
+        if not job_streams(ctx):
+            return
+        with ctx.session() as session:
+            version = jobstate.version_chunk(session, ctx.job_id, index)
+        publish_dataset_version(ctx, version)
 
     def finalize_if_last(self, ctx: JobContext) -> None:
         with ctx.session() as session:
@@ -279,11 +346,13 @@ def render_chunk(ctx: JobContext) -> Outcome:
     present = {info.key for info in store.list(views_prefix(ctx.job_id), start_after=after, limit=len(keys))}
     missing = [index for index, key in enumerate(keys, start=chunk.first_pose) if key not in present]
     store_s = bookkeeping_s = 0.0
+    stored: dict[str, ObjectInfo] = {}
 
     def store_view(index: int, view) -> None:
         nonlocal store_s, bookkeeping_s
         timer = time.perf_counter()
-        store.put_bytes(view_key(ctx.job_id, index), png_bytes(view.rgb), "image/png")
+        info = store.put_bytes(view_key(ctx.job_id, index), png_bytes(view.rgb), "image/png")
+        stored[info.key] = info
         store_s += time.perf_counter() - timer
         timer = time.perf_counter()
         camera = query.intrinsics[index]
@@ -293,6 +362,9 @@ def render_chunk(ctx: JobContext) -> Outcome:
 
     views = render_views_stage(renderer, query, missing, store_view)
     rendered, render_s = views.rendered, views.render_seconds
+    ctx.services.before_chunk_end(ctx.job_id, chunk.index)
+    if job_streams(ctx):
+        store_chunk_manifest(ctx, chunk, stored)
     sent_at = ctx.task.request.get(SENT_AT_HEADER)
     report = ChunkReport(
         job_id=ctx.job_id, index=chunk.index, worker=ctx.worker, attempt=chunk.attempts,
@@ -353,6 +425,10 @@ def finalize_render(ctx: JobContext) -> Outcome | None:
     if missing:
         raise JobFailure(ErrorReason.views_missing,
                          f"{len(missing)} rendered views are not in the store, e.g. {missing[0]}")
+    if job_streams(ctx):  # the complete list, in case the last chunk's worker died before writing it
+        with ctx.session() as session:
+            latest = jobstate.latest_dataset_version(session, ctx.job_id)
+        publish_dataset_version(ctx, latest)
     store_contact_sheet(ctx, keys[:CONTACT_SHEET_VIEWS])
     relative = [key[len(prefix):] for key in keys]  # views/000000.png, beside transforms.json
     with ctx.workdir() as work:
