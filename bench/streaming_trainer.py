@@ -21,6 +21,7 @@ Writes bench/results/streaming_trainer.json.
 
     .venv/bin/python bench/streaming_trainer.py --short          # one seed, a smaller job (a few minutes)
     .venv/bin/python bench/streaming_trainer.py --seeds 0 1 2    # the full run
+    .venv/bin/python bench/streaming_trainer.py --resummarise    # the summary again from the stored rows
 """
 
 from __future__ import annotations
@@ -170,7 +171,15 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--short", action="store_true", help="one seed of a smaller job (a quick check)")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--resummarise", action="store_true", help="recompute the summary of --out from its rows")
     args = parser.parse_args()
+    if args.resummarise:
+        document = json.loads(args.out.read_text())
+        rows = [Row(**row) for row in document["rows"]]
+        document.update(summarise(rows))
+        print_table(rows, document)
+        args.out.write_text(json.dumps(document, indent=2) + "\n")
+        return
     shape, seeds = (SHORT, [0]) if args.short else (FULL, args.seeds)
     info = machine()
     from lens_core.datasets.toyworld import make_scene, write_scene

@@ -97,10 +97,15 @@ def render_query_key(job_id: str) -> str:
     return f"{job_prefix(job_id)}render/query.json"
 
 
+def _counter(value: int, what: str, least: int = 0) -> int:
+    """A chunk index, view index or version in a key: at least `least`, else InvalidKey naming it."""
+    if value < least:
+        raise InvalidKey(f"{what} {value}: must be >= {least}")
+    return value
+
+
 def chunk_report_key(job_id: str, index: int) -> str:
-    if index < 0:
-        raise InvalidKey(f"chunk index {index}: must be >= 0")
-    return f"{job_prefix(job_id)}render/chunks/{index:06d}.json"
+    return f"{job_prefix(job_id)}render/chunks/{_counter(index, 'chunk index'):06d}.json"
 
 
 def views_prefix(job_id: str) -> str:
@@ -108,9 +113,7 @@ def views_prefix(job_id: str) -> str:
 
 
 def view_key(job_id: str, index: int) -> str:
-    if index < 0:
-        raise InvalidKey(f"view index {index}: must be >= 0")
-    return f"{views_prefix(job_id)}{index:06d}.png"
+    return f"{views_prefix(job_id)}{_counter(index, 'view index'):06d}.png"
 
 
 def transforms_key(job_id: str) -> str:
@@ -126,9 +129,7 @@ def dataset_manifest_key(job_id: str) -> str:
 
 
 def chunk_manifest_key(job_id: str, index: int) -> str:
-    if index < 0:
-        raise InvalidKey(f"chunk index {index}: must be >= 0")
-    return f"{job_prefix(job_id)}dataset/chunks/{index:06d}.json"
+    return f"{job_prefix(job_id)}dataset/chunks/{_counter(index, 'chunk index'):06d}.json"
 
 
 def dataset_versions_prefix(job_id: str) -> str:
@@ -136,9 +137,7 @@ def dataset_versions_prefix(job_id: str) -> str:
 
 
 def dataset_version_key(job_id: str, version: int) -> str:
-    if version < 1:
-        raise InvalidKey(f"dataset version {version}: must be >= 1")
-    return f"{dataset_versions_prefix(job_id)}{version:06d}.json"
+    return f"{dataset_versions_prefix(job_id)}{_counter(version, 'dataset version', least=1):06d}.json"
 
 
 def regressor_key(job_id: str, name: str = "model.safetensors") -> str:

@@ -9,7 +9,9 @@ from services.storage.keys import (
     ArtifactKind,
     artifact_kind,
     checkpoint_key,
+    chunk_manifest_key,
     dataset_manifest_key,
+    dataset_version_key,
     job_manifest_key,
     metrics_key,
     plot_key,
@@ -60,5 +62,15 @@ def test_ids_must_be_one_safe_segment(bad):
 def test_bad_archive_kind_and_index():
     with pytest.raises(InvalidKey):
         scene_archive_key("s", "rar")
-    with pytest.raises(InvalidKey):
+    with pytest.raises(InvalidKey, match="view index -1: must be >= 0"):
         view_key(JOB, -1)
+    with pytest.raises(InvalidKey, match="chunk index -2: must be >= 0"):
+        chunk_manifest_key(JOB, -2)
+    with pytest.raises(InvalidKey, match="dataset version 0: must be >= 1"):
+        dataset_version_key(JOB, 0)
+
+
+def test_a_streaming_dataset_keys():
+    assert chunk_manifest_key(JOB, 3) == f"jobs/{JOB}/dataset/chunks/000003.json"
+    assert dataset_version_key(JOB, 12) == f"jobs/{JOB}/dataset/versions/000012.json"
+    assert artifact_kind(dataset_version_key(JOB, 1)) == ArtifactKind.dataset_manifest
