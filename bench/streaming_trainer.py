@@ -47,7 +47,7 @@ RESULTS = REPO_ROOT / "bench" / "results" / "streaming_trainer.json"
 GOAL_REDUCTION = 0.25
 MODES = ("batch", "streaming")
 FINAL_SHARE = 0.25
-"""The regressor spec's default final_share (the bench does not change it)."""
+"""The regressor spec's default final_share (`--final-share` runs another, reported beside the default)."""
 ONE_THREAD = {"LENS_TORCH_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
@@ -84,7 +84,7 @@ SHORT = JobShape(nerf_steps=40, views=32, width=32, height=24, chunk_size=8, epo
                  train_frames=12, test_frames=12)
 
 
-def pipeline_body(scene_id: str, shape: JobShape, mode: str, seed: int) -> dict:
+def pipeline_body(scene_id: str, shape: JobShape, mode: str, seed: int, final_share: float = FINAL_SHARE) -> dict:
     return {
         "kind": "pipeline",
         "scene_id": scene_id,
@@ -93,7 +93,7 @@ def pipeline_body(scene_id: str, shape: JobShape, mode: str, seed: int) -> dict:
                                  "e_max_m": 1.0, "theta_deg": 15.0}, "n": shape.views, "seed": 0},
         "render": {"resolution": {"width": shape.width, "height": shape.height}, "chunk_size": shape.chunk_size},
         "regressor": {"backbone": "mobilenet_v3_small", "epochs": shape.epochs, "batch_size": shape.batch_size,
-                      "seed": seed, "mode": mode},
+                      "seed": seed, "mode": mode, "final_share": final_share},
     }
 
 
@@ -106,8 +106,8 @@ def stage_span(job: dict, name: str) -> float:
     return stamp(stage["finished_at"]) - stamp(stage["started_at"])
 
 
-def run_job(farm: Farm, scene_id: str, shape: JobShape, mode: str, seed: int) -> Row:
-    job_id = farm.submit(pipeline_body(scene_id, shape, mode, seed))
+def run_job(farm: Farm, scene_id: str, shape: JobShape, mode: str, seed: int, final_share: float) -> Row:
+    job_id = farm.submit(pipeline_body(scene_id, shape, mode, seed, final_share))
     job = farm.wait_job(job_id, 3600)
     if job["state"] != "succeeded":
         raise SystemExit(f"{mode} seed {seed}: job {job_id} {job['state']}: {job.get('error')}\n{farm.logs()}")
@@ -120,13 +120,13 @@ def run_job(farm: Farm, scene_id: str, shape: JobShape, mode: str, seed: int) ->
                steps=metrics["history"][-1]["steps"], synthetic_frames=metrics["synthetic_frames"])
 
 
-def summarise(rows: list[Row]) -> dict:
+def summarise(rows: list[Row], final_share: float = FINAL_SHARE) -> dict:
     """Per-seed reductions of the total (1 - streaming / batch), their mean and range; first-regressor times; the
     accuracy check (streaming's mean error inside batch's min..max over seeds)."""
     by = {(row.mode, row.seed): row for row in rows}
     seeds = sorted({row.seed for row in rows if ("batch", row.seed) in by and ("streaming", row.seed) in by})
     reductions = [1.0 - by["streaming", s].total_s / by["batch", s].total_s for s in seeds]
-    bounds = [min(by["batch", s].render_s, (1 - FINAL_SHARE) * by["batch", s].train_s) / by["batch", s].total_s
+    bounds = [min(by["batch", s].render_s, (1 - final_share) * by["batch", s].train_s) / by["batch", s].total_s
               for s in seeds]
     batch_errors = [by["batch", s].median_translation_m for s in seeds]
     streaming_errors = [by["streaming", s].median_translation_m for s in seeds]
@@ -171,12 +171,14 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
     parser.add_argument("--short", action="store_true", help="one seed of a smaller job (a quick check)")
     parser.add_argument("--out", type=Path, default=RESULTS)
+    parser.add_argument("--final-share", type=float, default=FINAL_SHARE,
+                        help="the streaming trainer's final_share (batch mode ignores it)")
     parser.add_argument("--resummarise", action="store_true", help="recompute the summary of --out from its rows")
     args = parser.parse_args()
     if args.resummarise:
         document = json.loads(args.out.read_text())
         rows = [Row(**row) for row in document["rows"]]
-        document.update(summarise(rows))
+        document.update(summarise(rows, document.get("final_share", FINAL_SHARE)))
         print_table(rows, document)
         args.out.write_text(json.dumps(document, indent=2) + "\n")
         return
@@ -198,14 +200,15 @@ def main() -> None:
             for seed in seeds:
                 for mode in (MODES if seed % 2 == 0 else MODES[::-1]):
                     started = time.monotonic()
-                    rows.append(run_job(farm, scene_id, shape, mode, seed))
+                    rows.append(run_job(farm, scene_id, shape, mode, seed, args.final_share))
                     print(f"{mode} seed {seed}: {time.monotonic() - started:.0f} s", flush=True)
     rows.sort(key=lambda row: (row.seed, MODES.index(row.mode)))
-    summary = summarise(rows)
+    summary = summarise(rows, args.final_share)
     print_table(rows, summary)
     document = {
         "bench": "streaming_trainer", "machine": info, "command": " ".join(["python", *sys.argv]),
-        "job": asdict(shape), "threads_per_worker": 1, "rows": [asdict(row) for row in rows], **summary,
+        "job": asdict(shape), "final_share": args.final_share, "threads_per_worker": 1,
+        "rows": [asdict(row) for row in rows], **summary,
     }
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(document, indent=2) + "\n")
