@@ -71,7 +71,7 @@ class Milestones:
 
 
 def last_view_at(ctx: JobContext) -> float | None:
-    """When the job's (or, for a train_regressor job, none: its datasets are other jobs') last view landed."""
+    """When the job's own last render chunk finished (None for a train_regressor job: its views are other jobs')."""
     with ctx.session() as session:
         finished = jobstate.last_chunk_finished_at(session, ctx.job_id)
     return None if finished is None else finished.timestamp()
