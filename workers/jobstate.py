@@ -21,6 +21,7 @@ from services.domain.states import (
     end_chunk,
     fail_job,
     finish_stage,
+    latest_dataset_version,
     mark_running,
     succeed_job,
     touch_chunk,
@@ -242,11 +243,6 @@ def ledger_size(session: Session, job_id: str) -> LedgerSize:
         select(func.count(), func.coalesce(func.sum(RenderChunk.pose_count), 0)).where(RenderChunk.job_id == job_id)
     ).one()
     return LedgerSize(int(chunks), int(views))
-
-
-def latest_dataset_version(session: Session, job_id: str) -> int | None:
-    """The newest dataset version given to a chunk of the job (None: none yet, or the job does not stream)."""
-    return session.scalar(select(func.max(RenderChunk.dataset_version)).where(RenderChunk.job_id == job_id))
 
 
 def last_chunk_finished_at(session: Session, job_id: str) -> datetime | None:

@@ -43,7 +43,7 @@ from lens_core.regress.checkpoint import (
     read_checkpoint,
     save_checkpoint,
 )
-from lens_core.regress.config import RegressConfig, regress_preset
+from lens_core.regress.config import RegressConfig, TrainConfig, regress_preset
 from lens_core.regress.data import MixedBatchSampler, PoseDataset, PoseSample, fit_pose_normalization, mixed_dataset
 from lens_core.regress.errors import RegressError
 from lens_core.regress.evaluate import PoseEstimate, PoseRegressor, evaluate, plot_error_cdf
@@ -299,13 +299,7 @@ class _Run:
         if stream is not None:
             real_probability = streaming_real_probability(train.real_probability, synthetic_frames,
                                                           stream.planned_frames, len(real_train))
-        sampler = MixedBatchSampler(
-            len(real_train), synthetic_frames, train.batch_size, train.steps_per_epoch,
-            real_probability, train.fixed_ratio, train.seed,
-        )
-        dataset = mixed_dataset(datasets[0], datasets[1:])
-        loader = DataLoader(dataset, batch_sampler=sampler, num_workers=train.workers,
-                            persistent_workers=train.workers > 0, pin_memory=device.type == "cuda")
+        sampler, loader = _mixed_batches(datasets, train, train.steps_per_epoch, real_probability, device)
         optimizer = torch.optim.AdamW(model.parameters(), lr=train.lr, weight_decay=train.weight_decay)
         if train.real_probability is not None and train.real_probability < 1 and not synthetic_frames and not stream:
             say(f"real_probability = {train.real_probability} but no synthetic scenes: every image is real")
@@ -351,11 +345,8 @@ class _Run:
         self.synthetic_frames = sum(len(dataset) for dataset in self.datasets[1:])
         real_probability = streaming_real_probability(train.real_probability, self.synthetic_frames,
                                                       stream.planned_frames, self.real_frames)
-        self.sampler = MixedBatchSampler(self.real_frames, self.synthetic_frames, train.batch_size, len(self.sampler),
-                                         real_probability, train.fixed_ratio, train.seed)
-        self.loader = DataLoader(mixed_dataset(self.datasets[0], self.datasets[1:]), batch_sampler=self.sampler,
-                                 num_workers=train.workers, persistent_workers=train.workers > 0,
-                                 pin_memory=self.device.type == "cuda")
+        self.sampler, self.loader = _mixed_batches(self.datasets, train, len(self.sampler), real_probability,
+                                                   self.device)
         say(f"dataset version {update.version}: {self.synthetic_frames} of {stream.planned_frames} synthetic frames"
             f"{' (complete)' if update.complete else ''}, real share {real_probability:.3f}")
 
@@ -464,6 +455,17 @@ class _Run:
         save_checkpoint(self.folder, self.regressor, self.config, self.epochs_done,
                         [dataclasses.asdict(r) for r in self.history], self.optimizer, self.real.name,
                         self.real_frames, self.synthetic_frames, evaluation)
+
+
+def _mixed_batches(datasets: Sequence[PoseDataset], train: TrainConfig, steps_per_epoch: int | None,
+                   real_probability: float, device: torch.device) -> tuple[MixedBatchSampler, DataLoader]:
+    """The batch sampler and loader over the real dataset (first) and the synthetic ones (LENS sec. 3.5)."""
+    synthetic_frames = sum(len(dataset) for dataset in datasets[1:])
+    sampler = MixedBatchSampler(len(datasets[0]), synthetic_frames, train.batch_size, steps_per_epoch,
+                                real_probability, train.fixed_ratio, train.seed)
+    loader = DataLoader(mixed_dataset(datasets[0], datasets[1:]), batch_sampler=sampler, num_workers=train.workers,
+                        persistent_workers=train.workers > 0, pin_memory=device.type == "cuda")
+    return sampler, loader
 
 
 def _check_resume(saved: RegressCheckpoint, real_frames: int, synthetic_frames: int | None) -> None:

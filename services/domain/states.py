@@ -340,6 +340,11 @@ def end_chunk(
     return result.rowcount == 1
 
 
+def latest_dataset_version(session: Session, job_id: str) -> int | None:
+    """The newest dataset version given to a chunk of the job (None: none yet, or the job does not stream)."""
+    return session.scalar(select(func.max(RenderChunk.dataset_version)).where(RenderChunk.job_id == job_id))
+
+
 def version_chunk(session: Session, job_id: str, index: int) -> int | None:
     """A succeeded chunk of a streaming job gets its job's next dataset version, once: a chunk that has one keeps
     it (its re-render after a lost worker, a redelivered finaliser). The chunk's version; None while the chunk has
@@ -354,8 +359,7 @@ def version_chunk(session: Session, job_id: str, index: int) -> int | None:
         return None
     if row.dataset_version is not None:
         return row.dataset_version
-    latest = session.scalar(select(func.max(RenderChunk.dataset_version)).where(RenderChunk.job_id == job_id))
-    version = (latest or 0) + 1
+    version = (latest_dataset_version(session, job_id) or 0) + 1
     session.execute(
         update(RenderChunk)
         .where(RenderChunk.job_id == job_id, RenderChunk.index == index, RenderChunk.dataset_version.is_(None))

@@ -16,6 +16,7 @@ import hashlib
 import json
 import time
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from pydantic import ValidationError
 
@@ -26,6 +27,9 @@ from services.storage.keys import dataset_versions_prefix, job_prefix, render_qu
 from services.storage.manifest import read_manifest
 from workers import jobstate
 from workers.base import JobContext, JobFailure
+
+if TYPE_CHECKING:
+    from lens_core.lens.pose_query import PoseQuery
 
 STREAM_FILE = "stream-chunk-{index:06d}.json"
 """The local nerfstudio transforms of one taken chunk, beside the cached views (file paths `views/...`)."""
@@ -46,6 +50,8 @@ class ChunkStream:
     """Chunk index -> its views, for every chunk handed out."""
     versions: list[int] = field(default_factory=list)
     """Each dataset version that brought chunks, in the order taken."""
+    query: PoseQuery | None = None
+    """The job's render query (lens_core PoseQuery: every view's pose and camera), read once."""
 
     @classmethod
     def open(cls, ctx: JobContext, final_share: float, poll_s: float) -> ChunkStream:
@@ -54,7 +60,10 @@ class ChunkStream:
             size = jobstate.ledger_size(session, ctx.job_id)
         if size.chunks == 0:
             raise JobFailure(ErrorReason.input_missing, "streaming: the render stage has no ledger yet")
-        return cls(ctx, final_share, poll_s, size.views, size.chunks)
+        from lens_core.lens.pose_query import PoseQuery
+
+        query = PoseQuery.from_dict(json.loads(ctx.store.get_bytes(render_query_key(ctx.job_id))))
+        return cls(ctx, final_share, poll_s, size.views, size.chunks, query=query)
 
     def poll(self):
         """The chunks of the newest dataset version not taken yet; complete once every chunk is taken and the
@@ -94,7 +103,6 @@ class ChunkStream:
         """The chunk as a Scene of its views, each checked against its manifest's sha256."""
         from lens_core.datasets import load_scene
         from lens_core.datasets.nerfstudio import write_transforms_json
-        from lens_core.lens.pose_query import PoseQuery
 
         store, files, job_id = self.ctx.store, self.ctx.services.files, self.ctx.job_id
         try:
@@ -113,7 +121,7 @@ class ChunkStream:
         for key, path in zip(keys, files.fetch_all(keys), strict=True):
             if hashlib.sha256(path.read_bytes()).hexdigest() != listed[key]:
                 raise JobFailure(ErrorReason.views_missing, f"{key}: its bytes differ from the chunk manifest's sha256")
-        query = PoseQuery.from_dict(json.loads(files.fetch(render_query_key(job_id)).read_text()))
+        query = self.query
         folder = files.path(job_prefix(job_id).rstrip("/"))
         names = [key[len(job_prefix(job_id)):] for key in keys]  # views/000012.png, beside the JSON
         transforms = write_transforms_json(folder / STREAM_FILE.format(index=ref.index), names,
